@@ -1,0 +1,184 @@
+"""The run state that every backend advances in place, and the constants it runs under.
+
+Everything a run needs to continue is in :class:`RunState` (tensors only), so a checkpoint is just its
+``state_dict`` and a backend switch mid-run is legal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from ..dynamics import RewardScheme, Tables
+
+#: Per-episode metric outputs, ``[B, T]`` (``out_return`` is ``[B, T, K]``).
+OUTPUTS = (
+    "out_team",
+    "out_first",
+    "out_success",
+    "out_on_targets",
+    "out_collisions",
+    "out_agent_steps",
+    "out_return",
+)
+
+
+@dataclass
+class Context:
+    """Constants of a run (never changed by a step)."""
+
+    tables: Tables
+    scheme: RewardScheme
+    n_agents: int
+    episodes: int
+    max_steps: int
+    seed: int
+    group: int  # W, worlds per SAE group (1 without SAE)
+    alpha: float
+    gamma: float
+    eps_thr: torch.Tensor  # [T] int64 explore thresholds
+    tie_first: bool = False
+    decompose: bool = False
+    share_within: bool = False
+    share_across: bool = False
+    sae_average: bool = False
+    share_period: int = 1
+    roi_explore: bool = False
+    roi_learn: bool = False
+    reselect_every: bool = False
+    roi_reserve: bool = False
+    learn: bool = True
+    entry_cells: torch.Tensor | None = (
+        None  # [M, E] random start cells (ROI pre-training), -1 padded
+    )
+    entry_count: torch.Tensor | None = None  # [M] number of valid entry cells
+    roi_target_reward: float = 10.0
+
+
+@dataclass
+class RunState:
+    q1: (
+        torch.Tensor
+    )  # [B, K, S, A] float32: SQL table, or the sub-task-1 table of decomposed methods
+    qroi: (
+        torch.Tensor
+    )  # [B, Kt, R, A] float32: per-target ROI tables (decomposed), else [B, 1, 1, A]
+    pos: torch.Tensor  # [B, K] int64 cell
+    finished: torch.Tensor  # [B, K] bool, on a target
+    taken: torch.Tensor  # [B, K] bool, target taken
+    chosen: torch.Tensor  # [B, K] int64, Eq. 5 choice (-1 none)
+    last_s: torch.Tensor  # [B, K] int64 last learning pair (for the team bonus)
+    last_a: torch.Tensor  # [B, K] int64 (-1: none this episode)
+    last_term: torch.Tensor  # [B, K] bool, that pair ended the agent's sub-task
+    finish_step: torch.Tensor  # [B, K] int64 step at which the agent took a target (0: not yet)
+    ret: torch.Tensor  # [B, K] float32 return this episode
+    coll: torch.Tensor  # [B, K] int64 collisions this episode
+    step: torch.Tensor  # [B] int64 steps done this episode
+    ep: torch.Tensor  # [B] int64 episodes done
+    waiting: torch.Tensor  # [B] bool, waiting for the SAE exchange
+    ep_agent_steps: torch.Tensor  # [B] int64 agent moves this episode
+    period_score: torch.Tensor  # [B] int64 team steps summed over the current SAE period
+    map_idx: torch.Tensor  # [B] int64
+    world_id: torch.Tensor  # [B] int64, keys the world's random stream
+    out_team: torch.Tensor  # [B, T] int64
+    out_first: torch.Tensor
+    out_success: torch.Tensor  # [B, T] bool
+    out_on_targets: torch.Tensor
+    out_collisions: torch.Tensor
+    out_agent_steps: torch.Tensor
+    out_return: torch.Tensor  # [B, T, K] float32
+
+    @property
+    def batch(self) -> int:
+        return self.pos.shape[0]
+
+    def state_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_state_dict(cls, d: dict) -> RunState:
+        names = [f.name for f in fields(cls)]
+        missing = [n for n in names if n not in d]
+        if missing:
+            raise ValueError(f"checkpoint: run state lacks {missing}")
+        return cls(**{n: d[n] for n in names})
+
+    def clone(self) -> RunState:
+        return RunState(**{k: v.clone() for k, v in self.state_dict().items()})
+
+    def to(self, device) -> RunState:
+        return RunState(**{k: v.to(device) for k, v in self.state_dict().items()})
+
+
+def new_state(
+    ctx: Context, batch: int, q1: torch.Tensor, qroi: torch.Tensor, map_idx, world_id, device
+) -> RunState:
+    B, K, T = batch, ctx.n_agents, ctx.episodes
+    z = lambda *s, dt=torch.int64: torch.zeros(s, dtype=dt, device=device)  # noqa: E731
+    st = RunState(
+        q1=q1,
+        qroi=qroi,
+        pos=z(B, K),
+        finished=z(B, K, dt=torch.bool),
+        taken=z(B, K, dt=torch.bool),
+        chosen=torch.full((B, K), -1, dtype=torch.int64, device=device),
+        last_s=z(B, K),
+        last_a=torch.full((B, K), -1, dtype=torch.int64, device=device),
+        last_term=z(B, K, dt=torch.bool),
+        finish_step=z(B, K),
+        ret=z(B, K, dt=torch.float32),
+        coll=z(B, K),
+        step=z(B),
+        ep=z(B),
+        waiting=z(B, dt=torch.bool),
+        ep_agent_steps=z(B),
+        period_score=z(B),
+        map_idx=torch.as_tensor(map_idx, dtype=torch.int64, device=device),
+        world_id=torch.as_tensor(world_id, dtype=torch.int64, device=device),
+        out_team=z(B, T),
+        out_first=z(B, T),
+        out_success=z(B, T, dt=torch.bool),
+        out_on_targets=z(B, T),
+        out_collisions=z(B, T),
+        out_agent_steps=z(B, T),
+        out_return=z(B, T, K, dt=torch.float32),
+    )
+    reset_worlds(ctx, st, torch.ones(B, dtype=torch.bool, device=device))
+    return st
+
+
+def start_cells(ctx: Context, st: RunState, worlds: torch.Tensor) -> torch.Tensor:
+    """``[B, K]`` start cells for a fresh episode (fixed starts, or a drawn entry cell)."""
+    if ctx.entry_cells is None:
+        return ctx.tables.starts[st.map_idx]
+    from .. import rng
+
+    K = ctx.n_agents
+    ekey = rng.episode_key(rng.world_key(ctx.seed, st.world_id), st.ep)
+    ctr = ctx.max_steps * K + torch.arange(K, device=st.pos.device)
+    _, v = rng.draws(ekey[:, None], ctr[None, :])
+    n = ctx.entry_count[st.map_idx][:, None]
+    return ctx.entry_cells[st.map_idx[:, None], rng.pick(v, n)]
+
+
+def reset_worlds(ctx: Context, st: RunState, worlds: torch.Tensor) -> None:
+    """Start a new episode in the masked ``[B]`` worlds (one reset path for all and for some)."""
+    w = worlds[:, None]
+    st.pos.copy_(torch.where(w, start_cells(ctx, st, worlds), st.pos))
+    for name, val in (
+        ("finished", False),
+        ("taken", False),
+        ("chosen", -1),
+        ("last_s", 0),
+        ("last_a", -1),
+        ("last_term", False),
+        ("finish_step", 0),
+        ("ret", 0.0),
+        ("coll", 0),
+    ):
+        t = getattr(st, name)
+        t.copy_(torch.where(w, torch.full_like(t, val), t))
+    for name in ("step", "ep_agent_steps"):
+        t = getattr(st, name)
+        t.copy_(torch.where(worlds, torch.zeros_like(t), t))

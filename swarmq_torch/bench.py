@@ -1,0 +1,320 @@
+"""``swarmq bench``: training throughput of every backend against the plain baseline, in one run.
+
+Each point runs in its own subprocess (so its peak RSS is its own) from a fresh run at episode 0 of
+the paper's map (50 x 50, K = 16, 5 % obstacles): early episodes, epsilon near 1, almost every agent
+active, the phase that dominates a run's agent-steps. Throughput counts agent-steps (moves made by
+agents still active). The baseline is ``scripts/plain_baseline.py`` (NumPy tables, Python loops),
+measured on the same method and number of worlds in the same ``swarmq bench`` invocation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def bench_episodes(B: int) -> int:
+    """Episodes per world: enough that no point runs out within its measurement."""
+    return max(400, 20000 // B)
+
+
+def _baseline_module():
+    import importlib.util
+
+    p = Path(__file__).resolve().parents[1] / "scripts" / "plain_baseline.py"
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"bench: the plain baseline {p} is missing (run swarmq bench from a source checkout)"
+        )
+    spec = importlib.util.spec_from_file_location("plain_baseline", p)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _setup(method: str, B: int, backend: str, threads: int, device: str):
+    import torch
+
+    from . import backends
+    from .backends.state import new_state
+    from .methods import TrainConfig
+    from .train import _tables_for, make_context, pretrain_roi, trial_worlds
+
+    cfg = TrainConfig(
+        method=method,
+        trials=B,
+        episodes=bench_episodes(B),
+        eps_decay=0.0,
+        backend=backend,
+        threads=threads,
+        device=device,
+        roi_episodes=1000,
+    )
+    worlds = trial_worlds(cfg)
+    tables = _tables_for(cfg, worlds, device)
+    ctx = make_context(cfg, tables)
+    K, S = tables.n_agents, tables.n_states
+    if cfg.spec.decompose:
+        one = TrainConfig(
+            method=method,
+            trials=1,
+            backend="auto" if device == "cpu" else "torch",
+            roi_episodes=1000,
+        )
+        qroi = pretrain_roi(one, worlds).qroi.to(device).expand(B, -1, -1, -1).contiguous()
+    else:
+        qroi = torch.zeros(B, 1, 1, 4, device=device)
+    q1 = torch.zeros(B, K, S, 4, device=device)
+    st = new_state(ctx, B, q1, qroi, [0] * B, torch.arange(B), device)
+    return cfg, ctx, st, backends, qroi
+
+
+def measure_point(
+    backend: str, method: str, B: int, threads: int, seconds: float, device: str = "cpu"
+) -> dict:
+    import resource
+
+    import torch
+
+    torch.set_num_threads(threads)
+    from . import backends as _b  # noqa: F401  (imports count in the floor, not the run)
+
+    floor = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    cfg, ctx, st, backends, _ = _setup(method, B, backend, threads, device)
+
+    def sync():
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    def done_steps():
+        return int(st.out_agent_steps.sum()) + int(st.ep_agent_steps.sum())
+
+    t0 = time.perf_counter()
+    backends.advance(ctx, st, backend, 1, threads)
+    sync()
+    first = time.perf_counter() - t0
+    n = 1
+    s0 = done_steps()
+    t0 = time.perf_counter()
+    while True:
+        backends.advance(ctx, st, backend, n, threads)
+        sync()
+        dt = time.perf_counter() - t0
+        if dt >= seconds or int(st.ep.max()) >= ctx.episodes:
+            break
+        if backend == "numba":
+            n = min(4096, n * 2)
+    steps = done_steps() - s0
+    q_mb = st.q1.numel() * 4 / 2**20
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if device.startswith("cuda"):
+        peak_gpu = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak_gpu = None
+    return {
+        "backend": backend if device == "cpu" else f"{backend}-{device}",
+        "method": method,
+        "worlds": B,
+        "agents": st.pos.shape[1],
+        "threads": threads,
+        "agent_steps": steps,
+        "seconds": dt,
+        "ran_out_of_episodes": int(st.ep.max()) >= ctx.episodes,
+        "agent_steps_per_s": steps / dt,
+        "first_step_s": first,
+        "peak_rss_mb": peak,
+        "rss_after_imports_mb": floor,
+        "peak_rss_above_imports_mb": peak - floor,
+        "peak_gpu_mb": peak_gpu,
+        "q_table_mb": q_mb,
+        "memory_target_mb": 1.5 * q_mb + 300,
+    }
+
+
+def measure_baseline(method: str, B: int, seconds: float) -> dict:
+    import resource
+
+    import torch
+
+    torch.set_num_threads(1)
+    cfg, ctx, st, _, qroi = _setup(method, B, "torch", 1, "cpu")
+    mod = _baseline_module()
+    r = mod.measure(
+        ctx.tables, method, B, seconds, qroi=qroi[0].numpy() if cfg.spec.decompose else None
+    )
+    r.update(
+        {
+            "method": method,
+            "worlds": B,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        }
+    )
+    return r
+
+
+def _sub(args: dict) -> dict:
+    cmd = [sys.executable, "-m", "swarmq_torch.bench", json.dumps(args)]
+    env = dict(os.environ)
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
+    if out.returncode != 0:
+        raise RuntimeError(f"bench point {args} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_bench(
+    out,
+    quick: bool = False,
+    exp1: bool = False,
+    device: str = "cpu",
+    worlds: str | None = None,
+    smoke: bool = False,
+) -> dict:
+    import torch
+
+    from . import backends
+    from .io import atomic_write_text
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    Bs = (
+        [int(x) for x in worlds.split(",")]
+        if worlds
+        else ([1, 10, 1000] if quick else [1, 10, 100, 1000])
+    )
+    secs = 1.0 if quick else 3.0
+    base_secs = 1.5 if quick else 4.0
+    thread_opts = [1, 2] if (os.cpu_count() or 1) >= 2 else [1]
+    methods = ["sql", "sql-sie"]
+    if smoke:  # the test suite's check that the harness runs end to end; its numbers mean nothing
+        Bs, secs, base_secs, thread_opts, methods = [1], 0.2, 0.2, [1], ["sql"]
+    rows = []
+    base = {}
+    t_all = time.perf_counter()
+    for m in methods:
+        for B in Bs:
+            base[(m, B)] = _sub(
+                {"kind": "baseline", "method": m, "worlds": B, "seconds": base_secs}
+            )
+            print(
+                f"baseline {m:8s} B={B:5d}: {base[(m, B)]['agent_steps_per_s']:,.0f} agent-steps/s",
+                flush=True,
+            )
+    devs = ["cpu"] + ([device] if device.startswith("cuda") and torch.cuda.is_available() else [])
+    for dev in devs:
+        for be in backends.available(dev):
+            for m in methods:
+                for B in Bs:
+                    for th in thread_opts if dev == "cpu" else [1]:
+                        if be == "torch" and dev == "cpu" and B >= 1000 and quick:
+                            continue
+                        r = _sub(
+                            {
+                                "kind": "point",
+                                "backend": be,
+                                "method": m,
+                                "worlds": B,
+                                "threads": th,
+                                "seconds": secs,
+                                "device": dev,
+                            }
+                        )
+                        b = base[(m, B)]["agent_steps_per_s"]
+                        r["baseline_agent_steps_per_s"] = b
+                        r["ratio"] = r["agent_steps_per_s"] / b
+                        rows.append(r)
+                        print(
+                            f"{r['backend']:10s} {m:8s} B={B:5d} threads={th}: {r['agent_steps_per_s']:14,.0f} agent-steps/s  x{r['ratio']:8.1f}  peak {r['peak_rss_mb']:.0f} MB",
+                            flush=True,
+                        )
+    result = {
+        "machine": _machine(),
+        "quick": quick,
+        "rows": rows,
+        "baseline": [base[k] for k in base],
+        "cuda": torch.cuda.is_available(),
+        "seconds": None,
+    }
+    if exp1:
+        result["exp1"] = time_exp1()
+    result["seconds"] = time.perf_counter() - t_all
+    atomic_write_text(out / "bench.json", json.dumps(result, indent=1))
+    atomic_write_text(out / "bench.md", bench_md(result))
+    print(f"wrote {out}/bench.json and {out}/bench.md")
+    return result
+
+
+def time_exp1() -> dict:
+    from .methods import TrainConfig
+    from .train import train
+
+    res = {}
+    t0 = time.perf_counter()
+    for m in ("sql", "sql-d", "sql-sie"):
+        t = time.perf_counter()
+        r = train(TrainConfig(method=m))
+        res[m] = {
+            "wall_seconds": time.perf_counter() - t,
+            "agent_steps": r.agent_steps,
+            "team_steps_after": r.summary()["team_steps_after"]["mean"],
+        }
+        print(
+            f"exp1 {m}: {res[m]['wall_seconds']:.1f} s, {r.agent_steps:,} agent-steps", flush=True
+        )
+    res["total_wall_seconds"] = time.perf_counter() - t0
+    return res
+
+
+def _machine() -> str:
+    import platform
+
+    import torch
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+def bench_md(r: dict) -> str:
+    lines = [
+        f"Machine: {r['machine']}. Paper map (50 x 50, K = 16), fresh runs (epsilon ~ 1). Ratios are against the plain baseline measured in the same run.",
+        "",
+        "Peak RSS is the whole process; 'above imports' subtracts the RSS right after importing torch, numba and the library.",
+        "",
+        "| backend | method | worlds | threads | agent-steps/s | baseline | ratio | first step (s) | peak RSS (MB) | above imports (MB) | Q-tables (MB) | memory target (MB) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for x in r["rows"]:
+        lines.append(
+            f"| {x['backend']} | {x['method']} | {x['worlds']} | {x['threads']} | {x['agent_steps_per_s']:,.0f} | {x['baseline_agent_steps_per_s']:,.0f} | {x['ratio']:,.1f} | {x['first_step_s']:.2f} | {x['peak_rss_mb']:.0f} | {x['peak_rss_above_imports_mb']:.0f} | {x['q_table_mb']:.1f} | {x['memory_target_mb']:.0f} |"
+        )
+    if r.get("exp1"):
+        e = r["exp1"]
+        lines += [
+            "",
+            f"Full default Experiment 1 (SQL, SQL-D, SQL-SIE; 10 trials x 10 000 episodes each): **{e['total_wall_seconds']:.1f} s** wall.",
+        ]
+        for m in ("sql", "sql-d", "sql-sie"):
+            lines.append(
+                f"- {m}: {e[m]['wall_seconds']:.1f} s, {e[m]['agent_steps']:,} agent-steps, team steps after episode 3000 {e[m]['team_steps_after']:.1f}"
+            )
+    if not r.get("cuda"):
+        lines += ["", "No CUDA device on this machine: no GPU rows."]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    a = json.loads(sys.argv[1])
+    if a["kind"] == "baseline":
+        res = measure_baseline(a["method"], a["worlds"], a["seconds"])
+    else:
+        res = measure_point(
+            a["backend"],
+            a["method"],
+            a["worlds"],
+            a["threads"],
+            a["seconds"],
+            a.get("device", "cpu"),
+        )
+    print(json.dumps(res))

@@ -1,0 +1,249 @@
+"""``swarmq`` command line: ``train``, ``render``, ``reproduce``, ``bench``, ``world``.
+
+Only argument handling lives here; the work is in :mod:`.train`, :mod:`.experiments` and :mod:`.bench`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .methods import METHODS, TrainConfig, load_config
+from .world import WorldConfig
+
+
+def _int_ge(lo):
+    def f(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        return v
+
+    return f
+
+
+def _add_common(p, defaults_paper=True):
+    p.add_argument("--trials", type=_int_ge(1), help="independent trials (default 10)")
+    p.add_argument("--episodes", type=_int_ge(1), help="episodes per trial (default 10000)")
+    p.add_argument("--seed", type=_int_ge(0), help="run seed (default 0)")
+    p.add_argument("--device", help="cpu | cuda[:N] (default cpu)")
+    p.add_argument(
+        "--backend", choices=["auto", "torch", "numba"], help="training backend (default auto)"
+    )
+    p.add_argument(
+        "--threads", type=_int_ge(1), help="CPU threads (default: all cores for numba, 1 for torch)"
+    )
+    p.add_argument(
+        "--config", help="JSON or TOML file of TrainConfig fields (a [world] table for the map)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field (JSON value), e.g. --set world.width=20 --set bonus=none",
+    )
+
+
+def _apply_sets(d: dict, sets: list[str]) -> dict:
+    for item in sets:
+        if "=" not in item:
+            raise ValueError(f"--set: expected KEY=VALUE, got {item!r}")
+        key, val = item.split("=", 1)
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        parts = key.split(".")
+        tgt = d
+        for p in parts[:-1]:
+            tgt = tgt.setdefault(p, {})
+        tgt[parts[-1]] = v
+    return d
+
+
+def build_config(args, **fixed) -> TrainConfig:
+    d: dict = {}
+    if getattr(args, "config", None):
+        d.update(load_config(args.config))
+    for name in ("trials", "episodes", "seed", "device", "backend", "threads"):
+        v = getattr(args, name, None)
+        if v is not None:
+            d[name] = v
+    d.update({k: v for k, v in fixed.items() if v is not None})
+    d = _apply_sets(d, getattr(args, "set", []) or [])
+    return TrainConfig.from_dict(d)
+
+
+def cmd_train(args) -> int:
+    from .train import train
+
+    fixed = {"method": args.method}
+    cfg_d = {}
+    if args.agents is not None:
+        cfg_d["agents"] = args.agents
+    cfg = build_config(args, **fixed)
+    if cfg_d:
+        wd = cfg.world.to_dict()
+        wd.update(cfg_d)
+        cfg.world = WorldConfig.from_dict(wd)
+    out = Path(args.out)
+    if args.resume:
+        from .io import load_checkpoint
+
+        ck = load_checkpoint(out / "checkpoint.pt")
+        saved = TrainConfig.from_dict(ck["config"])
+        for k in ("backend", "device", "threads"):
+            if getattr(args, k, None) is not None:
+                setattr(saved, k, getattr(args, k))
+        cfg = saved
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out / "config.json")
+    try:
+        res = train(cfg, out=out, resume=args.resume, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: checkpoint saved in {out / 'checkpoint.pt'}; continue with: swarmq train --resume --out {out}",
+            file=sys.stderr,
+        )
+        return 130
+    from .experiments import write_run_outputs
+
+    summ = write_run_outputs(res, out)
+    print(format_summary(summ))
+    print(f"wrote {out}/config.json, episodes.csv, summary.json, learning_curve.png, checkpoint.pt")
+    return 0
+
+
+def format_summary(s: dict) -> str:
+    def ms(d):
+        if d is None or d.get("mean") is None:
+            return "n/a"
+        return (
+            f"{d['mean']:.1f} ± {d['std']:.1f}" if d.get("std") is not None else f"{d['mean']:.1f}"
+        )
+
+    def ms3(d):
+        return "n/a" if d is None or d.get("mean") is None else f"{d['mean']:.3f}"
+
+    lines = [
+        f"method {s['method']}  agents {s['agents']}  trials {s['trials']}  episodes {s['episodes']}",
+        f"  team steps after episode {s['window_start']}: {ms(s['team_steps_after'])}   first-to-last gap: {ms(s['gap_after'])}",
+        f"  success after: {ms3(s['success_after'])}   greedy team steps: {ms(s.get('greedy_team_steps'))}   lower bound: {ms(s['lower_bound'])}",
+        f"  wall {s['wall_seconds']:.1f} s   agent-steps {s['agent_steps']:,}   ({s['agent_steps_per_second'] / 1e6:.1f} M/s, backend {s['timings'].get('backend')})",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_render(args) -> int:
+    from .experiments import render_run
+
+    path = render_run(args.run, args.out, trial=args.trial, max_frames=args.frames)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_world(args) -> int:
+    from .world import make_world
+
+    d = _apply_sets(load_config(args.config) if args.config else {}, args.set)
+    w = make_world(WorldConfig.from_dict(d))
+    print(w.to_ascii(mark_areas=True))
+    print(f"lower bound (bottleneck assignment of BFS distances): {w.lower_bound()} steps")
+    if args.out:
+        w.save(args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from .experiments import reproduce
+
+    cfg_base = build_config(args)
+    reproduce(args.what, cfg_base, args.out, quiet=args.quiet)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    run_bench(
+        args.out,
+        quick=args.quick,
+        exp1=args.exp1,
+        device=args.device or "cpu",
+        worlds=args.worlds,
+        smoke=args.smoke,
+    )
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarmq",
+        description="Swarm Q-learning for formation control (SQL, SQL-SAE, SQL-D, SQL-SIE).",
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    t = sub.add_parser(
+        "train",
+        help="train one method; writes config.json, episodes.csv, summary.json, learning_curve.png, checkpoint.pt",
+    )
+    t.add_argument("--method", choices=list(METHODS), default="sql-sie")
+    t.add_argument("--agents", type=_int_ge(1), help="K agents (default 16)")
+    _add_common(t)
+    t.add_argument("--out", required=True, help="run folder")
+    t.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from its checkpoint"
+    )
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_train)
+
+    r = sub.add_parser("render", help="animate the greedy policy of a trained run (.gif or .png)")
+    r.add_argument("--run", required=True, help="run folder written by swarmq train")
+    r.add_argument("--out", required=True, help="FILE.gif or FILE.png")
+    r.add_argument("--trial", type=_int_ge(0), default=0)
+    r.add_argument("--frames", type=_int_ge(2), default=120, help="at most this many GIF frames")
+    r.set_defaults(func=cmd_render)
+
+    w = sub.add_parser("world", help="print (and save) a world as ASCII with its lower bound")
+    w.add_argument("--config", help="JSON/TOML of WorldConfig fields")
+    w.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    w.add_argument("--out", help="save the world as JSON")
+    w.set_defaults(func=cmd_world)
+
+    rp = sub.add_parser("reproduce", help="the paper's experiments: tables, figures, statistics")
+    rp.add_argument("what", choices=["roi", "exp1", "exp2", "exp3", "sensitivity", "all"])
+    _add_common(rp)
+    rp.add_argument("--out", required=True)
+    rp.add_argument("--quiet", action="store_true")
+    rp.set_defaults(func=cmd_reproduce)
+
+    b = sub.add_parser("bench", help="throughput against a plain numpy/Python baseline")
+    b.add_argument("--out", required=True)
+    b.add_argument("--quick", action="store_true", help="fewer points, shorter measurements")
+    b.add_argument("--exp1", action="store_true", help="also time a full default Experiment 1")
+    b.add_argument("--device", help="cpu | cuda")
+    b.add_argument("--worlds", help="comma-separated list of B (default 1,10,100,1000)")
+    b.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    p = make_parser()
+    args = p.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"swarmq {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,639 @@
+"""The paper's experiments (ROI learning, Experiments 1-3), the sensitivity to its open choices,
+tables, statistics and figures. Training itself is :func:`swarmq_torch.train.train`."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from .io import atomic_write_text
+from .methods import TrainConfig
+from .metrics import area_under_curve, mean_std, per_trial, welch_t
+from .train import TrainResult, evaluate, load_run, pretrain_roi, save_run, train, trial_worlds
+
+#: The paper's numbers (Tables II and III, Section V.B, and the p-values of Section V.C.2).
+PAPER = {
+    "team_steps_after": {"sql": (378.0, 103.2), "sql-d": (128.0, 2.1), "sql-sie": (98.5, 0.2)},
+    "gap_after": {"sql": (298.2, 103.4), "sql-d": (41.1, 2.5), "sql-sie": (21.3, 0.3)},
+    "p_team_steps": {"sql-sie vs sql": 9.15e-8, "sql-sie vs sql-d": 7.17e-20},
+    "p_gap": {"sql-sie vs sql": 1.08e-7, "sql-sie vs sql-d": 2.08e-15},
+    "roi_best_steps": [5, 2, 5, 8],
+}
+
+
+def _log(quiet, *a):
+    if not quiet:
+        print(*a, flush=True)
+
+
+def write_run_outputs(res: TrainResult, out) -> dict:
+    """Everything ``swarmq train`` writes besides the checkpoint: config, episodes, summary, curve."""
+    summ = save_run(res, out)
+    try:
+        from .render import learning_curve
+
+        learning_curve(
+            Path(out) / "learning_curve.png",
+            {
+                res.config.method: res.metrics["team_steps"]
+                .reshape(res.config.trials, -1, res.config.episodes)
+                .double()
+                .mean(1)
+            },
+            title=f"{res.config.method}, K={res.q1.shape[1]}, {res.config.trials} trials (mean, min-max band)",
+            window_start=res.config.window_start(),
+        )
+    except ImportError:
+        pass
+    return summ
+
+
+def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
+    """Animate (``.gif``) or draw (``.png``) one greedy episode of a trained run."""
+    from . import dynamics
+    from .backends.state import new_state
+    from .backends.torch_ref import step_once
+    from .render import save_gif, save_png
+    from .train import _map_idx, _tables_for, make_context
+
+    res = load_run(run)
+    cfg = res.config
+    if not 0 <= trial < cfg.trials:
+        raise ValueError(f"trial: must be in [0, {cfg.trials}), got {trial}")
+    worlds = trial_worlds(cfg)
+    tables = _tables_for(cfg, worlds, "cpu")
+    ctx = make_context(
+        cfg, tables, learn=False, episodes=1, seed=12345, eps=torch.zeros(1, dtype=torch.float64)
+    )
+    qroi = res.qroi if res.qroi is not None else torch.zeros(cfg.batch, 1, 1, 4)
+    st = new_state(
+        ctx, cfg.batch, res.q1.clone(), qroi.clone(), _map_idx(cfg), torch.arange(cfg.batch), "cpu"
+    )
+    b = trial * cfg.worlds_per_trial
+    traj = [st.pos[b].clone()]
+    while int(st.ep[b]) < 1:
+        step_once(ctx, st)
+        if int(st.ep[b]) < 1:
+            traj.append(st.pos[b].clone())
+    # The episode ended: the final positions are those before the reset.
+    del dynamics
+    tr = torch.stack(traj).numpy()
+    world = worlds[int(st.map_idx[b])]
+    out = Path(out)
+    if out.suffix == ".png":
+        H = world.height
+        save_png(
+            out,
+            world,
+            agents=[(int(c) // H, int(c) % H) for c in tr[-1]],
+            trajectories=tr,
+            title=f"{cfg.method} greedy, {len(tr) - 1}+ steps",
+        )
+    elif out.suffix == ".gif":
+        every = max(1, len(tr) // max_frames)
+        save_gif(out, world, tr, every=every)
+    else:
+        raise ValueError(f"out: expected a .gif or .png file, got {out.name!r}")
+    return out
+
+
+# --------------------------------------------------------------------------- helpers
+def _machine() -> str:
+    import os
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, python {platform.python_version()}"
+
+
+def _cfg(base: TrainConfig, **kw) -> TrainConfig:
+    d = copy.deepcopy(base.to_dict())
+    world = d.pop("world")
+    wkw = kw.pop("world", {})
+    world.update(wkw)
+    d.update(kw)
+    d["world"] = world
+    return TrainConfig.from_dict(d)
+
+
+def _trial_curves(res: TrainResult) -> torch.Tensor:
+    c = res.config
+    return res.metrics["team_steps"].reshape(c.trials, -1, c.episodes).double().mean(1)
+
+
+def _row(name: str, res: TrainResult, paper_key: str | None = None) -> dict:
+    s = res.summary()
+    row = {
+        "method": name,
+        "team_steps_after": s["team_steps_after"],
+        "gap_after": s["gap_after"],
+        "success_after": s["success_after"],
+        "greedy_team_steps": s.get("greedy_team_steps"),
+        "lower_bound": s["lower_bound"],
+        "optimality_gap": s.get("optimality_gap"),
+        "wall_seconds": s["wall_seconds"],
+        "agent_steps": s["agent_steps"],
+        "ours_only": not res.config.spec.paper or name != res.config.method,
+    }
+    if paper_key in PAPER["team_steps_after"]:
+        row["paper_team_steps_after"] = PAPER["team_steps_after"][paper_key]
+        row["paper_gap_after"] = PAPER["gap_after"][paper_key]
+    return row
+
+
+def _fmt(d, digits=1):
+    if d is None or d.get("mean") is None:
+        return "n/a"
+    if d.get("std") is None:
+        return f"{d['mean']:.{digits}f}"
+    sd = (
+        digits + 1 if 0 < d["std"] < 0.5 * 10**-digits else digits
+    )  # never print a non-zero std as 0.0
+    return f"{d['mean']:.{digits}f} ± {d['std']:.{sd}f}"
+
+
+def _paper(p):
+    return f"{p[0]} ± {p[1]}" if p else "—"
+
+
+def _tests(results: dict, a: str, b: str, window: int) -> dict:
+    """Welch tests of ``a`` against ``b`` on team steps and gap: over the per-trial means (n = trials)
+    and over every episode of the window (n = trials * episodes, as large samples as the paper's
+    p-values suggest it used)."""
+    ra, rb = results[a], results[b]
+    out = {}
+    for key in ("team_steps", "gap"):
+        na, nb = ra.config.trials, rb.config.trials
+        out[f"{key}_trials"] = welch_t(
+            per_trial(ra.metrics[key], na, window), per_trial(rb.metrics[key], nb, window)
+        )
+        ea = ra.metrics[key][:, window:].double().reshape(-1)
+        eb = rb.metrics[key][:, window:].double().reshape(-1)
+        out[f"{key}_episodes"] = welch_t(ea, eb)
+    return out
+
+
+def _table_md(rows: list[dict]) -> str:
+    lines = [
+        "| method | team steps after (ours) | paper Table II | first-to-last gap (ours) | paper Table III | success after | greedy team steps | lower bound | optimality gap |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        name = r["method"] + (" (ours, not in the paper)" if r.get("ours_only") else "")
+        og = r.get("optimality_gap")
+        ogs = f"{100 * og['mean']:.1f} %" if og and og.get("mean") is not None else "n/a"
+        lines.append(
+            f"| {name} | {_fmt(r['team_steps_after'])} | {_paper(r.get('paper_team_steps_after'))} | {_fmt(r['gap_after'])} | "
+            f"{_paper(r.get('paper_gap_after'))} | {_fmt(r['success_after'], 3)} | {_fmt(r['greedy_team_steps'])} | {_fmt(r['lower_bound'], 0)} | {ogs} |"
+        )
+    return "\n".join(lines)
+
+
+def _rows_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(
+        [
+            "experiment",
+            "method",
+            "team_steps_mean",
+            "team_steps_std",
+            "paper_team_steps_mean",
+            "paper_team_steps_std",
+            "gap_mean",
+            "gap_std",
+            "paper_gap_mean",
+            "paper_gap_std",
+            "success_mean",
+            "greedy_team_steps_mean",
+            "lower_bound",
+            "optimality_gap_mean",
+            "wall_seconds",
+            "agent_steps",
+        ]
+    )
+    for r in rows:
+        pt = r.get("paper_team_steps_after") or (None, None)
+        pg = r.get("paper_gap_after") or (None, None)
+        g = r.get("greedy_team_steps") or {}
+        og = r.get("optimality_gap") or {}
+        w.writerow(
+            [
+                r.get("experiment", ""),
+                r["method"],
+                r["team_steps_after"]["mean"],
+                r["team_steps_after"]["std"],
+                pt[0],
+                pt[1],
+                r["gap_after"]["mean"],
+                r["gap_after"]["std"],
+                pg[0],
+                pg[1],
+                r["success_after"]["mean"],
+                g.get("mean"),
+                r["lower_bound"]["mean"],
+                og.get("mean"),
+                r["wall_seconds"],
+                r["agent_steps"],
+            ]
+        )
+    return buf.getvalue()
+
+
+def _fig(out: Path, name: str, curves: dict, title: str, window=None, inset=None):
+    try:
+        from .render import learning_curve
+    except ImportError:
+        return None
+    learning_curve(out / "figures" / name, curves, title=title, window_start=window)
+    if inset is not None:
+        lo, hi = inset
+        learning_curve(
+            out / "figures" / name.replace(".png", f"_{lo}-{hi}.png"),
+            {k: v[:, lo:hi] for k, v in curves.items()},
+            title=title + f" (episodes {lo}-{hi}, x from {lo})",
+            smooth=20,
+        )
+    return f"figures/{name}"
+
+
+# --------------------------------------------------------------------------- parts
+def run_roi(base: TrainConfig, out: Path, quiet=False) -> dict:
+    t0 = time.perf_counter()
+    cfg = _cfg(base, method="sql-sie")
+    worlds = trial_worlds(cfg)
+    roi = pretrain_roi(cfg, worlds)
+    steps = roi.steps.double()  # [trials, Kt, E]
+    mean = steps.mean(0)
+    last = max(1, cfg.roi_episodes // 10)
+    from .train import roi_worlds
+    from .world import bfs
+
+    rws, cells = roi_worlds(worlds[0])
+    opt = []
+    for w, c in zip(rws, cells):
+        tx, ty = int(w.targets[0, 0]), int(w.targets[0, 1])
+        d = bfs(w.obstacles, (tx, ty))
+        opt.append(float(sum(d[int(x) // w.height, int(x) % w.height] for x in c) / len(c)))
+    per_target = [
+        {
+            "target": j + 1,
+            "cell": [int(v) for v in worlds[0].targets[j]],
+            "steps_last_10pct": mean_std(steps[:, j, -last:].mean(1)),
+            "best_mean_curve": float(mean[j].min()),
+            "optimal_mean_from_entry": opt[j],
+        }
+        for j in range(steps.shape[1])
+    ]
+    figs = [
+        _fig(
+            out,
+            "fig3_roi.png",
+            {f"target {j + 1}": steps[:, j] for j in range(min(4, steps.shape[1]))},
+            f"ROI learning, {cfg.trials} trials (Fig. 3)",
+        )
+    ]
+    res = {
+        "per_target": per_target,
+        "seconds": time.perf_counter() - t0,
+        "figures": figs,
+        "paper_best_steps_targets_1_4": PAPER["roi_best_steps"],
+        "config": {
+            "roi_episodes": cfg.roi_episodes,
+            "roi_max_steps": cfg.roi_max_steps,
+            "roi_eps_decay": cfg.roi_eps_decay,
+            "trials": cfg.trials,
+        },
+    }
+    _log(quiet, f"roi: {steps.shape[1]} targets, {res['seconds']:.1f} s")
+    return res
+
+
+def run_exp1(base: TrainConfig, out: Path, quiet=False) -> tuple[dict, dict]:
+    results = {}
+    for name, kw in (
+        ("sql", {"method": "sql"}),
+        ("sql-sae", {"method": "sql-sae"}),
+        ("sql-d", {"method": "sql-d"}),
+        ("sql-sie", {"method": "sql-sie"}),
+        ("sql-sie+reserve", {"method": "sql-sie", "roi_assign": "reserve"}),
+    ):
+        cfg = _cfg(base, **kw)
+        results[name] = train(cfg, progress=not quiet)
+        _log(
+            quiet,
+            f"exp1 {name}: team steps after {_fmt(results[name].summary()['team_steps_after'])} ({results[name].timings['total_seconds']:.1f} s)",
+        )
+    ws = base.window_start()
+    rows = [_row(n, r, n) for n, r in results.items()]
+    for r in rows:
+        r["experiment"] = "exp1"
+    tests = {
+        f"sql-sie vs {o}": _tests(results, "sql-sie", o, ws) for o in ("sql", "sql-d", "sql-sae")
+    }
+    figs = [
+        _fig(
+            out,
+            "fig4_methods.png",
+            {n: _trial_curves(r) for n, r in results.items() if n != "sql-sie+reserve"},
+            f"Team steps per episode, {base.trials} trials (Fig. 4)",
+            ws,
+        )
+    ]
+    return {
+        "rows": rows,
+        "tests": tests,
+        "paper_p": {"team_steps": PAPER["p_team_steps"], "gap": PAPER["p_gap"]},
+        "figures": figs,
+    }, results
+
+
+def run_exp2(
+    base: TrainConfig, out: Path, quiet=False, exp1_sie: TrainResult | None = None
+) -> dict:
+    results = {}
+    for P in (1, 20, 50):
+        if P == 1 and exp1_sie is not None and exp1_sie.config.share_period == 1:
+            results[P] = exp1_sie
+        else:
+            results[P] = train(_cfg(base, method="sql-sie", share_period=P), progress=not quiet)
+        _log(
+            quiet, f"exp2 P={P}: team steps after {_fmt(results[P].summary()['team_steps_after'])}"
+        )
+    rows = []
+    for P, r in results.items():
+        row = _row(f"sql-sie P={P}", r)
+        row["experiment"] = "exp2"
+        curves = _trial_curves(r)
+        row["auc"] = mean_std(torch.tensor([area_under_curve(c) for c in curves]))
+        rows.append(row)
+    figs = [
+        _fig(
+            out,
+            "fig5_sharing_period.png",
+            {
+                f"P = {P} (AUC {rows[i]['auc']['mean']:.3g})": _trial_curves(r)
+                for i, (P, r) in enumerate(results.items())
+            },
+            "SQL-SIE by sharing period (Fig. 5)",
+            base.window_start(),
+        )
+    ]
+    return {"rows": rows, "figures": figs}
+
+
+def run_exp3(
+    base: TrainConfig, out: Path, quiet=False, exp1_sie: TrainResult | None = None
+) -> dict:
+    results, skipped = {}, {}
+    for K in (4, 9, 16):
+        if K == base.world.agents and exp1_sie is not None:
+            results[K] = exp1_sie
+        else:
+            try:
+                cfg = _cfg(base, method="sql-sie", world={"agents": K})
+                trial_worlds(cfg)
+            except ValueError as e:  # K does not fit this (user-chosen) world
+                skipped[K] = str(e)
+                _log(quiet, f"exp3 K={K}: skipped ({e})")
+                continue
+            results[K] = train(cfg, progress=not quiet)
+        _log(
+            quiet, f"exp3 K={K}: team steps after {_fmt(results[K].summary()['team_steps_after'])}"
+        )
+    rows = []
+    for K, r in results.items():
+        row = _row(f"sql-sie K={K}", r)
+        row["experiment"] = "exp3"
+        rows.append(row)
+    T = base.episodes
+    inset = (2000, 4000) if T >= 4000 else None
+    figs = [
+        _fig(
+            out,
+            "fig6_agents.png",
+            {f"K = {K}": _trial_curves(r) for K, r in results.items()},
+            "SQL-SIE by number of agents (Fig. 6)",
+            base.window_start(),
+            inset=inset,
+        )
+    ]
+    return {"rows": rows, "figures": figs, "skipped": skipped}
+
+
+#: The paper's open choices: (name, what it changes, config overrides). The first of each group is
+#: our default reading.
+SENSITIVITY = [
+    ("default", "our default reading", {}),
+    ("bonus=none", "no end-of-episode team bonus", {"bonus": "none"}),
+    ("bonus=td", "team bonus as a terminal TD update of the last pair", {"bonus": "td"}),
+    ("bonus=add", "team bonus added as alpha * r to the last pair", {"bonus": "add"}),
+    ("q_init=10", "optimistic Q-table initialisation (10)", {"q_init": 10.0}),
+    ("tie_break=first", "greedy ties to the first action (up)", {"tie_break": "first"}),
+    (
+        "roi explore+learn",
+        "explore and learn inside the ROI during sub-task 2",
+        {"roi_explore": True, "roi_learn": True},
+    ),
+    ("roi_border=free", "agents may leave the ROI", {"roi_border": "free"}),
+    ("reselect=every_step", "Eq. 5 choice re-made every step", {"reselect": "every_step"}),
+    ("roi_assign=reserve", "coordinated target choice (ours)", {"roi_assign": "reserve"}),
+    ("map_per_trial", "one obstacle map per trial", {"map_per_trial": True}),
+    (
+        "max_steps-1",
+        "Algorithm 1's literal 'while phi < phi_max' (999 of 1000 steps)",
+        lambda b: {"max_steps": b.max_steps - 1},
+    ),
+    ("compact starts", "start lattice spacing 1", {"world": {"start_spacing": 1}}),
+    ("compact box", "box formation spacing 1", {"world": {"spacing": 1}}),
+]
+
+
+def run_sensitivity(
+    base: TrainConfig,
+    out: Path,
+    quiet=False,
+    methods=("sql", "sql-d", "sql-sie"),
+    trials: int | None = None,
+) -> dict:
+    trials = trials or min(base.trials, 3)
+    rows = []
+    t0 = time.perf_counter()
+    done: dict = {}
+    for name, what, kw in SENSITIVITY:
+        kw = kw(base) if callable(kw) else kw
+        for m in methods:
+            spec_decomp = m != "sql"
+            if not spec_decomp and any(
+                k in kw for k in ("roi_explore", "roi_border", "reselect", "roi_assign")
+            ):
+                continue
+            cfg = _cfg(base, method=m, trials=trials, **copy.deepcopy(kw))
+            # A choice that resolves to the default reading reuses the default's run.
+            key = json.dumps(
+                {
+                    **cfg.to_dict(),
+                    "bonus": cfg.reward_scheme().bonus,
+                    "roi_border": cfg.resolved_roi_border(),
+                },
+                sort_keys=True,
+            )
+            same = key in done
+            r = done[key] if same else train(cfg)
+            done[key] = r
+            s = r.summary()
+            ws = cfg.window_start()
+            succ = r.metrics["success"][:, ws:]
+            ts = r.metrics["team_steps"][:, ws:].double()
+            ok_mean = float(ts[succ].mean()) if bool(succ.any()) else None
+            rows.append(
+                {
+                    "choice": name + (" (= default)" if same else ""),
+                    "what": what,
+                    "method": m,
+                    "team_steps_after": s["team_steps_after"],
+                    "team_steps_successful_only": ok_mean,
+                    "gap_after": s["gap_after"],
+                    "success_after": s["success_after"],
+                    "greedy_team_steps": s.get("greedy_team_steps"),
+                    "lower_bound": s["lower_bound"],
+                    "wall_seconds": s["wall_seconds"],
+                }
+            )
+            _log(
+                quiet,
+                f"sensitivity {name:22s} {m:8s} team steps after {_fmt(s['team_steps_after'])}  success {_fmt(s['success_after'], 3)}",
+            )
+    return {"rows": rows, "trials": trials, "seconds": time.perf_counter() - t0}
+
+
+def _sens_md(sens: dict) -> str:
+    lines = [
+        f"Sensitivity to the paper's open choices ({sens['trials']} trials each; team steps after the window, mean ± std over trials; "
+        "'successful only' averages only the episodes in which every target was taken).",
+        "",
+        "| choice | method | team steps after | successful only | gap after | success after | greedy team steps |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in sens["rows"]:
+        so = (
+            f"{r['team_steps_successful_only']:.1f}"
+            if r["team_steps_successful_only"] is not None
+            else "n/a"
+        )
+        lines.append(
+            f"| {r['choice']} | {r['method']} | {_fmt(r['team_steps_after'])} | {so} | {_fmt(r['gap_after'])} | {_fmt(r['success_after'], 3)} | {_fmt(r['greedy_team_steps'])} |"
+        )
+    return "\n".join(lines)
+
+
+def reproduce(what: str, base: TrainConfig, out, quiet: bool = False) -> dict:
+    """Run ``what`` (roi | exp1 | exp2 | exp3 | sensitivity | all) and write tables.md, tables.csv,
+    results.json and figures/ into ``out``."""
+    out = Path(out)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    parts = ["roi", "exp1", "exp2", "exp3", "sensitivity"] if what == "all" else [what]
+    results: dict = {"machine": _machine(), "base_config": base.to_dict(), "parts": {}}
+    rows: list[dict] = []
+    md = [f"# swarmq reproduce {what}", "", f"Machine: {results['machine']}", ""]
+    exp1_res = None
+    for part in parts:
+        t0 = time.perf_counter()
+        if part == "roi":
+            r = run_roi(base, out, quiet)
+            md += [
+                "## ROI learning (Section V.B, Fig. 3)",
+                "",
+                "| target | cell | steps, last 10 % of episodes | best of the mean curve | optimal (mean over entry cells) |",
+                "|---|---|---|---|---|",
+            ]
+            md += [
+                f"| {t['target']} | {tuple(t['cell'])} | {_fmt(t['steps_last_10pct'])} | {t['best_mean_curve']:.1f} | {t['optimal_mean_from_entry']:.2f} |"
+                for t in r["per_target"]
+            ]
+            md += [
+                "",
+                f"Paper: best policies for targets 1-4 have {PAPER['roi_best_steps']} steps (from an unstated start).",
+                "",
+            ]
+        elif part == "exp1":
+            r, exp1_res = run_exp1(base, out, quiet)
+            rows += r["rows"]
+            md += [
+                "## Experiment 1 (Tables II and III, Fig. 4)",
+                "",
+                _table_md(r["rows"]),
+                "",
+                "Welch's t-test p-values (two-sided):",
+                "",
+                "| comparison | team steps, n = trials | team steps, n = episodes | gap, n = trials | gap, n = episodes | paper (team steps / gap) |",
+                "|---|---|---|---|---|---|",
+            ]
+            for k, t in r["tests"].items():
+                pp = (PAPER["p_team_steps"].get(k), PAPER["p_gap"].get(k))
+                md.append(
+                    f"| {k} | {_p(t['team_steps_trials'])} | {_p(t['team_steps_episodes'])} | {_p(t['gap_trials'])} | {_p(t['gap_episodes'])} | {pp[0] if pp[0] else '—'} / {pp[1] if pp[1] else '—'} |"
+                )
+            md.append("")
+        elif part == "exp2":
+            sie = exp1_res.get("sql-sie") if exp1_res else None
+            r = run_exp2(base, out, quiet, sie)
+            rows += r["rows"]
+            md += [
+                "## Experiment 2 (sharing period, Fig. 5)",
+                "",
+                "| period | team steps after | gap after | area under the curve |",
+                "|---|---|---|---|",
+            ]
+            md += [
+                f"| {x['method']} | {_fmt(x['team_steps_after'])} | {_fmt(x['gap_after'])} | {_fmt(x['auc'], 0)} |"
+                for x in r["rows"]
+            ]
+            md.append("")
+        elif part == "exp3":
+            sie = exp1_res.get("sql-sie") if exp1_res else None
+            r = run_exp3(base, out, quiet, sie)
+            rows += r["rows"]
+            md += [
+                "## Experiment 3 (number of agents, Fig. 6)",
+                "",
+                "| agents | team steps after | gap after | greedy team steps | lower bound |",
+                "|---|---|---|---|---|",
+            ]
+            md += [
+                f"| {x['method']} | {_fmt(x['team_steps_after'])} | {_fmt(x['gap_after'])} | {_fmt(x['greedy_team_steps'])} | {_fmt(x['lower_bound'], 0)} |"
+                for x in r["rows"]
+            ]
+            md.append("")
+        elif part == "sensitivity":
+            r = run_sensitivity(base, out, quiet)
+            md += ["## Sensitivity", "", _sens_md(r), ""]
+        else:
+            raise ValueError(
+                f"what: got {part!r}, allowed values are roi, exp1, exp2, exp3, sensitivity, all"
+            )
+        r["wall_seconds"] = time.perf_counter() - t0
+        r["agent_steps"] = int(sum(x.get("agent_steps", 0) for x in r.get("rows", [])))
+        results["parts"][part] = r
+        md.append(f"_{part}: wall {r['wall_seconds']:.1f} s, {r['agent_steps']:,} agent-steps._")
+        md.append("")
+        # Write after every part: an interrupted run keeps what it finished.
+        atomic_write_text(out / "results.json", json.dumps(results, indent=1, default=str))
+        atomic_write_text(out / "tables.md", "\n".join(md))
+        atomic_write_text(out / "tables.csv", _rows_csv(rows))
+    _log(quiet, f"wrote {out}/tables.md, tables.csv, results.json, figures/")
+    return results
+
+
+def _p(t: dict) -> str:
+    if t.get("p") is None:
+        return "n/a"
+    return "< 1e-300" if t["p"] == 0 else f"{t['p']:.3g}"
+
+
+__all__ = ["reproduce", "write_run_outputs", "render_run", "evaluate", "PAPER", "SENSITIVITY"]

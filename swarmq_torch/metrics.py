@@ -1,0 +1,106 @@
+"""Metrics: one definition each, used by training, evaluation, the CLI and the experiments.
+
+Per world and episode (``[B, T]``):
+
+===================  ===================================================================================
+team_steps           the last agent's finishing step, the paper's mission completion time; an agent that
+                     never takes a target counts as the step limit
+first_step           the first agent's finishing step (same convention)
+gap                  team_steps - first_step (Table III)
+success              every target taken
+on_targets           agents on a target at the end
+collisions           collisions summed over agents
+agent_steps          moves made by agents still active, summed over agents
+return               ``[B, T, K]`` return of each agent (step rewards plus the team bonus, if any)
+epsilon              the exploration rate of the episode
+===================  ===================================================================================
+
+A run summary averages each trial's episodes from ``window_start`` on (the paper's "after episode
+3000"), over the SAE worlds of the trial first, then gives the mean and the sample std over trials.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+
+METRICS = (
+    "team_steps",
+    "first_step",
+    "gap",
+    "success",
+    "on_targets",
+    "collisions",
+    "agent_steps",
+    "epsilon",
+)
+
+
+def episode_metrics(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> TensorDict:
+    """TensorDict ``[B, hi - lo]`` of the metrics of episodes ``lo .. hi-1`` (all finished)."""
+    B = st.out_team.shape[0]
+    sl = slice(lo, hi)
+    team = st.out_team[:, sl]
+    first = st.out_first[:, sl]
+    d = {
+        "episode": torch.arange(lo, hi).expand(B, hi - lo),
+        "team_steps": team,
+        "first_step": first,
+        "gap": team - first,
+        "success": st.out_success[:, sl],
+        "on_targets": st.out_on_targets[:, sl],
+        "collisions": st.out_collisions[:, sl],
+        "agent_steps": st.out_agent_steps[:, sl],
+        "return": st.out_return[:, sl],
+    }
+    if eps is not None:
+        d["epsilon"] = eps[sl].float().expand(B, hi - lo)
+    return TensorDict({k: v.clone() for k, v in d.items()}, batch_size=[B, hi - lo])
+
+
+def mean_std(x) -> dict:
+    """``{"mean", "std", "n"}`` with the sample (n-1) std; std is None for a single value."""
+    x = torch.as_tensor(x, dtype=torch.float64).reshape(-1)
+    n = int(x.numel())
+    if n == 0:
+        return {"mean": None, "std": None, "n": 0}
+    mean = float(x.mean())
+    std = float(x.std(unbiased=True)) if n > 1 else None
+    return {"mean": mean, "std": std, "n": n}
+
+
+def per_trial(x: torch.Tensor, trials: int, start: int, end: int | None = None) -> torch.Tensor:
+    """``[B, T]`` -> ``[trials]``: the mean over episodes ``start:end`` and over each trial's worlds."""
+    x = x[:, start:end].double()
+    return x.reshape(trials, -1).mean(1)
+
+
+def welch_t(a, b) -> dict:
+    """Welch's unequal-variance t-test (two-sided), as the paper reports its p-values."""
+    from scipy import stats
+
+    a = torch.as_tensor(a, dtype=torch.float64).numpy()
+    b = torch.as_tensor(b, dtype=torch.float64).numpy()
+    if len(a) < 2 or len(b) < 2:
+        return {"t": None, "p": None, "df": None}
+    res = stats.ttest_ind(a, b, equal_var=False)
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    df = (
+        (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+        if (va + vb) > 0
+        else float("nan")
+    )
+    t, p = float(res.statistic), float(res.pvalue)
+    return {
+        "t": None if math.isnan(t) else t,
+        "p": None if math.isnan(p) else p,
+        "df": None if math.isnan(df) else float(df),
+    }
+
+
+def area_under_curve(curve) -> float:
+    """Area under a learning curve (team steps per episode), by the trapezoidal rule."""
+    c = torch.as_tensor(curve, dtype=torch.float64)
+    return float(torch.trapz(c)) if c.numel() > 1 else float(c.sum())

@@ -1,0 +1,94 @@
+"""Every backend gives the same trajectories, tables and metrics, step for step, bit for bit."""
+
+import pytest
+import torch
+
+from conftest import SMALL
+from swarmq_torch import backends
+from swarmq_torch.backends.state import new_state
+from swarmq_torch.methods import TrainConfig
+from swarmq_torch.train import _map_idx, _tables_for, make_context, pretrain_roi, trial_worlds
+from swarmq_torch.world import WorldConfig
+
+pytestmark = pytest.mark.skipif(
+    "numba" not in backends.available("cpu"), reason="numba not installed"
+)
+
+CASES = [
+    dict(method="sql"),
+    dict(method="sql-sie"),
+    dict(method="sql-d"),
+    dict(method="sql-sae"),
+    dict(method="sql-sae", sae_strategy="average", share_period=2),
+    dict(method="sql-d-sae"),
+    dict(method="sql", tie_break="first", bonus="add"),
+    dict(method="sql-sie", share_period=3, q_init=0.5),
+    dict(method="sql-sie", roi_explore=True, roi_learn=True),
+    dict(method="sql-d", roi_border="free", reselect="every_step"),
+    dict(method="sql-sie", roi_assign="reserve"),
+    dict(method="sql", agent_blocking=True),
+    dict(method="sql-sie", agent_blocking=True, map_per_trial=True, bonus="td"),
+]
+
+
+def make(kw, backend):
+    cfg = TrainConfig(
+        trials=3,
+        episodes=12,
+        max_steps=60,
+        eps_decay=0.1,
+        roi_episodes=60,
+        sae_worlds=2,
+        backend=backend,
+        world=WorldConfig(**SMALL),
+        **kw,
+    )
+    worlds = trial_worlds(cfg)
+    tb = _tables_for(cfg, worlds, "cpu")
+    ctx = make_context(cfg, tb)
+    K, S, B = tb.n_agents, tb.n_states, cfg.batch
+    if cfg.spec.decompose:
+        qroi = pretrain_roi(cfg, worlds).qroi.repeat_interleave(cfg.worlds_per_trial, 0)
+    else:
+        qroi = torch.zeros(B, 1, 1, 4)
+    st = new_state(
+        ctx, B, torch.full((B, K, S, 4), cfg.q_init), qroi, _map_idx(cfg), torch.arange(B), "cpu"
+    )
+    return ctx, st
+
+
+def assert_same(a, b, where):
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, getattr(b, k)), f"{where}: state field {k} differs"
+
+
+@pytest.mark.parametrize("kw", CASES, ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
+def test_numba_equals_torch_step_for_step(kw):
+    ctx_t, st_t = make(kw, "torch")
+    ctx_n, st_n = make(kw, "numba")
+    assert_same(st_t, st_n, "init")
+    done = 0
+    for n in [1] * 30 + [7, 50, 100, 400, 10000]:
+        backends.advance(ctx_t, st_t, "torch", n)
+        backends.advance(ctx_n, st_n, "numba", n)
+        done += n
+        assert_same(st_t, st_n, f"after {done} steps")
+        if int(st_t.ep.min()) >= ctx_t.episodes:
+            break
+    assert int(st_n.ep.min()) == ctx_n.episodes
+
+
+def test_roi_pretraining_equal_across_backends():
+    cfg = TrainConfig(method="sql-sie", trials=2, roi_episodes=80, world=WorldConfig(**SMALL))
+    a = pretrain_roi(TrainConfig(**{**cfg.__dict__, "backend": "torch"}), trial_worlds(cfg))
+    b = pretrain_roi(TrainConfig(**{**cfg.__dict__, "backend": "numba"}), trial_worlds(cfg))
+    assert torch.equal(a.qroi, b.qroi) and torch.equal(a.steps, b.steps)
+
+
+def test_chunking_and_threads_do_not_change_results():
+    ctx, s1 = make(dict(method="sql-sie"), "numba")
+    _, s2 = make(dict(method="sql-sie"), "numba")
+    backends.advance(ctx, s1, "numba", 100000, threads=1)
+    for _ in range(400):
+        backends.advance(ctx, s2, "numba", 3, threads=2)
+    assert_same(s1, s2, "chunked")

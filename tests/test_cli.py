@@ -1,0 +1,179 @@
+"""One subprocess smoke run per command, checking the files it writes and their fields."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+SMALLW = [
+    "--set",
+    "world.width=12",
+    "--set",
+    "world.height=12",
+    "--set",
+    "world.roi_size=4",
+    "--set",
+    "world.base_size=4",
+    "--set",
+    "max_steps=120",
+]
+
+
+def swarmq(*args, check=True):
+    p = subprocess.run(
+        [sys.executable, "-m", "swarmq_torch.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if check and p.returncode != 0:
+        raise AssertionError(
+            f"swarmq {' '.join(args)} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}"
+        )
+    return p
+
+
+def test_train_render_and_resume(tmp_path):
+    out = tmp_path / "run"
+    p = swarmq(
+        "train",
+        "--method",
+        "sql-sie",
+        "--agents",
+        "4",
+        "--trials",
+        "2",
+        "--episodes",
+        "60",
+        "--quiet",
+        *SMALLW,
+        "--out",
+        str(out),
+    )
+    assert "team steps after episode" in p.stdout
+    for f in ("config.json", "episodes.csv", "summary.json", "learning_curve.png", "checkpoint.pt"):
+        assert (out / f).is_file(), f
+    s = json.loads((out / "summary.json").read_text())
+    assert (
+        s["method"] == "sql-sie" and s["agents"] == 4 and s["trials"] == 2 and s["episodes"] == 60
+    )
+    for key in (
+        "team_steps_after",
+        "gap_after",
+        "success_after",
+        "greedy_team_steps",
+        "lower_bound",
+    ):
+        assert set(s[key]) >= {"mean", "std"}
+    swarmq("render", "--run", str(out), "--out", str(tmp_path / "ep.gif"), "--frames", "5")
+    swarmq("render", "--run", str(out), "--out", str(tmp_path / "ep.png"))
+    assert (tmp_path / "ep.gif").read_bytes()[:3] == b"GIF"
+    assert (tmp_path / "ep.png").read_bytes()[:4] == b"\x89PNG"
+    # A finished run resumes to the same summary.
+    swarmq("train", "--resume", "--quiet", "--out", str(out))
+    s2 = json.loads((out / "summary.json").read_text())
+    assert s2["team_steps_after"] == s["team_steps_after"]
+
+
+@pytest.mark.parametrize("what", ["roi", "exp1", "exp2", "exp3", "sensitivity"])
+def test_reproduce_parts(tmp_path, what):
+    args = [
+        "reproduce",
+        what,
+        "--trials",
+        "2",
+        "--episodes",
+        "40",
+        "--quiet",
+        *SMALLW,
+        "--set",
+        "world.agents=4",
+        "--set",
+        "roi_episodes=60",
+        "--out",
+        str(tmp_path),
+    ]
+    if what == "exp3":  # a 5x5 ROI holds the 3x3 box of K = 9 but not the 4x4 of K = 16
+        args[-2:-2] = ["--set", "world.roi_size=5", "--set", "world.base_size=5"]
+    swarmq(*args)
+    res = json.loads((tmp_path / "results.json").read_text())
+    part = res["parts"][what]
+    assert part["wall_seconds"] > 0
+    md = (tmp_path / "tables.md").read_text()
+    assert (tmp_path / "tables.csv").is_file()
+    if what == "exp1":
+        names = [r["method"] for r in part["rows"]]
+        assert names == ["sql", "sql-sae", "sql-d", "sql-sie", "sql-sie+reserve"]
+        assert "378.0 ± 103.2" in md and "98.5 ± 0.2" in md  # the paper's values beside ours
+        assert "sql-sie vs sql" in part["tests"]
+        assert (tmp_path / "figures" / "fig4_methods.png").is_file()
+    if what == "roi":
+        assert len(part["per_target"]) == 4 and (tmp_path / "figures" / "fig3_roi.png").is_file()
+    if what == "exp2":
+        assert [r["method"] for r in part["rows"]] == [
+            "sql-sie P=1",
+            "sql-sie P=20",
+            "sql-sie P=50",
+        ]
+        assert all(r["auc"]["mean"] > 0 for r in part["rows"])
+    if what == "exp3":
+        assert [r["method"] for r in part["rows"]] == ["sql-sie K=4", "sql-sie K=9"]
+        assert 16 in {int(k) for k in part["skipped"]}  # 16 agents do not fit a 4x4 ROI
+    if what == "sensitivity":
+        choices = {r["choice"].split(" (")[0] for r in part["rows"]}
+        assert {"default", "bonus=none", "q_init=10", "tie_break=first", "map_per_trial"} <= choices
+
+
+def test_bench_smoke(tmp_path):
+    swarmq("bench", "--smoke", "--out", str(tmp_path))
+    b = json.loads((tmp_path / "bench.json").read_text())
+    row = b["rows"][0]
+    for key in (
+        "backend",
+        "method",
+        "worlds",
+        "agents",
+        "threads",
+        "agent_steps_per_s",
+        "baseline_agent_steps_per_s",
+        "ratio",
+        "peak_rss_mb",
+    ):
+        assert key in row
+    assert (tmp_path / "bench.md").is_file()
+
+
+def test_world_command(tmp_path):
+    p = swarmq(
+        "world",
+        "--set",
+        "width=10",
+        "--set",
+        "height=10",
+        "--set",
+        "agents=1",
+        "--set",
+        "roi_size=3",
+        "--set",
+        "base_size=3",
+        "--out",
+        str(tmp_path / "w.json"),
+    )
+    assert "lower bound" in p.stdout and (tmp_path / "w.json").is_file()
+
+
+@pytest.mark.parametrize(
+    "args,msg",
+    [
+        (["train", "--method", "sql-x", "--out", "x"], "invalid choice"),
+        (["train", "--episodes", "0", "--out", "x"], "must be >= 1"),
+        (["train", "--set", "alpha=2", "--out", "x"], "alpha"),
+        (["train", "--set", "nonsense=1", "--out", "x"], "config.nonsense"),
+        (["train", "--agents", "30", "--episodes", "1", "--out", "x"], "formation"),
+    ],
+)
+def test_bad_arguments(tmp_path, args, msg):
+    args = [a if a != "x" else str(tmp_path / "x") for a in args]
+    p = swarmq(*args, check=False)
+    assert p.returncode != 0 and msg in p.stderr

@@ -1,0 +1,158 @@
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import RewardSum, StepCounter, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from conftest import SMALL, tiny_world
+from swarmq_torch import dynamics
+from swarmq_torch.env import FormationEnv
+from swarmq_torch.world import RIGHT, UP, WorldConfig, make_world
+
+
+def small_env(B=3, **kw):
+    return FormationEnv(WorldConfig(**SMALL), batch_size=B, max_steps=25, **kw)
+
+
+@pytest.mark.parametrize("B", [1, 4])
+@pytest.mark.parametrize("bwad", [True, False, "both"])
+def test_check_env_specs(B, bwad):
+    check_env_specs(small_env(B), break_when_any_done=bwad)
+
+
+def test_spec_shapes():
+    env = small_env(2)
+    K = 4
+    assert env.action_spec["agents", "action"].shape == (2, K)
+    assert env.full_done_spec["agents", "terminated"].shape == (2, K, 1)
+    assert env.full_done_spec["terminated"].shape == (2, 1)
+    assert env.full_reward_spec["agents", "reward"].shape == (2, K, 1)
+    assert env.observation_spec["agents", "coords"].shape == (2, K, 2)
+
+
+def test_collector_with_random_policy_and_transforms():
+    env = TransformedEnv(small_env(2), StepCounter())
+    env.append_transform(
+        RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")])
+    )
+    check_env_specs(env)
+    col = Collector(env, policy=None, frames_per_batch=100, total_frames=200)
+    n = 0
+    for td in col:
+        assert td["next", "agents", "reward"].shape[-3:] == (4, 1) or td[
+            "next", "agents", "reward"
+        ].shape[-2:] == (4, 1)
+        assert ("next", "agents", "episode_reward") in td.keys(True)
+        n += 1
+    assert n == 2
+
+
+def test_env_matches_pure_core():
+    w = make_world(WorldConfig(**SMALL))
+    env = FormationEnv(w, batch_size=2, max_steps=40)
+    tb = dynamics.build_tables(w)
+    g = torch.Generator().manual_seed(0)
+    td = env.reset()
+    pos = tb.starts[[0, 0]].clone()
+    fin = torch.zeros(2, 4, dtype=torch.bool)
+    taken = torch.zeros(2, 4, dtype=torch.bool)
+    running = torch.ones(2, dtype=torch.bool)
+    steps = torch.zeros(2, dtype=torch.long)
+    sch = dynamics.sql_rewards()
+    for _ in range(40):
+        a = torch.randint(0, 4, (2, 4), generator=g)
+        td["agents", "action"] = a
+        td = env.step(td)
+        out = dynamics.step(tb, torch.zeros(2, dtype=torch.long), pos, a, fin, taken, running)
+        r = dynamics.step_rewards(sch, out)
+        assert torch.equal(td["next", "agents", "cell"], out.pos)
+        assert torch.equal(td["next", "agents", "reward"].squeeze(-1), r)
+        assert torch.equal(td["next", "agents", "terminated"].squeeze(-1), out.finished)
+        pos, fin, taken = out.pos, out.finished, out.taken
+        steps += running.long()
+        running = running & ~(taken.all(1) | (steps >= 40))
+        td = td["next"]
+    assert td["truncated"].all() | td["terminated"].all()
+
+
+def test_scripted_episode_terminates_with_team_bonus():
+    w = tiny_world(["..TT", "....", "A..A"], roi=[2, 2, 2, 1], base=[0, 0, 1, 1])
+    env = FormationEnv(w, batch_size=1, max_steps=10)
+    td = env.reset()
+    script = [(RIGHT, UP), (RIGHT, UP), (UP, UP), (UP, UP)]
+    rewards = []
+    for a in script:
+        td["agents", "action"] = torch.tensor([list(a)])
+        td = env.step(td)
+        rewards.append(td["next", "agents", "reward"].squeeze(-1)[0].tolist())
+        nxt = td["next"]
+        if nxt["done"].all():
+            break
+        td = nxt
+    # agent 1 (3,0) goes up twice to (3,2): takes target 1 at step 2; agent 0 (0,0) -> (2,0) -> (2,2) at step 4
+    assert rewards == [[0.0, 0.0], [0.0, 10.0], [0.0, 0.0], [10.0, 0.0]]
+    assert bool(nxt["terminated"].all()) and not bool(nxt["truncated"].any())
+    assert nxt["agents", "team_bonus"].squeeze(-1).tolist() == [[10.0, 10.0]]
+
+
+def test_step_limit_truncates_not_terminates():
+    env = small_env(1)
+    td = env.reset()
+    for _ in range(25):
+        td["agents", "action"] = torch.zeros(
+            1, 4, dtype=torch.long
+        )  # everyone bumps the top? no: up
+        td = env.step(td)["next"]
+    assert bool(td["truncated"].all()) and not bool(td["terminated"].any())
+    assert td["agents", "truncated"].all()
+    assert td["agents", "team_bonus"].squeeze(-1).tolist() == [[-2.0] * 4]
+
+
+def test_partial_reset_only_masked_worlds():
+    env = small_env(2)
+    td = env.reset()
+    td["agents", "action"] = torch.full((2, 4), UP)
+    td = env.step(td)["next"]
+    moved = td["agents", "cell"].clone()
+    r = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+    assert torch.equal(r["agents", "cell"][0], env.tables.starts[0])
+    assert torch.equal(r["agents", "cell"][1], moved[1])
+
+
+@pytest.mark.parametrize(
+    "action,msg",
+    [
+        (torch.zeros(2, 4, 2, dtype=torch.long), "shape"),
+        (torch.zeros(2, 4), "integer"),
+        (torch.full((2, 4), 4), "allowed values"),
+        (torch.full((2, 4), -1), "allowed values"),
+    ],
+)
+def test_invalid_actions(action, msg):
+    env = small_env(2)
+    td = env.reset()
+    td["agents", "action"] = action
+    with pytest.raises(ValueError, match=msg):
+        env.step(td)
+
+
+def test_same_seed_same_trajectory():
+    def run(seed):
+        env = small_env(2)
+        env.set_seed(seed)
+        return env.rollout(30, break_when_any_done=False)["next", "agents", "cell"]
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.equal(run(3), run(4))
+
+
+def test_render_ascii_and_rgb():
+    env = small_env(1)
+    env.reset()
+    txt = env.render()
+    assert len(txt.splitlines()) == 12 and "0" in txt
+    pytest.importorskip("matplotlib")
+    img = env.render("rgb", trajectories=True)
+    assert img.ndim == 3 and img.shape[2] == 3 and img.dtype.name == "uint8"
+    with pytest.raises(ValueError, match="mode"):
+        env.render("svg")
