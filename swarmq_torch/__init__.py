@@ -15,4 +15,16 @@ from .world import World, WorldConfig, make_world
 
 __version__ = "0.1.0"
 
-__all__ = ["FormationEnv", "METHODS", "TrainConfig", "TrainResult", "World", "WorldConfig", "evaluate", "load_run", "make_world", "save_run", "train"]
+__all__ = [
+    "FormationEnv",
+    "METHODS",
+    "TrainConfig",
+    "TrainResult",
+    "World",
+    "WorldConfig",
+    "evaluate",
+    "load_run",
+    "make_world",
+    "save_run",
+    "train",
+]

@@ -57,7 +57,6 @@ def write_run_outputs(res: TrainResult, out) -> dict:
 
 def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
     """Animate (``.gif``) or draw (``.png``) one greedy episode of a trained run."""
-    from . import dynamics
     from .backends.state import new_state
     from .backends.torch_ref import step_once
     from .render import save_gif, save_png
@@ -78,12 +77,10 @@ def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
     )
     b = trial * cfg.worlds_per_trial
     traj = [st.pos[b].clone()]
+    rec: list = []
     while int(st.ep[b]) < 1:
-        step_once(ctx, st)
-        if int(st.ep[b]) < 1:
-            traj.append(st.pos[b].clone())
-    # The episode ended: the final positions are those before the reset.
-    del dynamics
+        step_once(ctx, st, record=rec)
+        traj.append(rec[-1].next_cell[b].clone())  # the step's end, before any reset
     tr = torch.stack(traj).numpy()
     world = worlds[int(st.map_idx[b])]
     out = Path(out)
@@ -94,7 +91,7 @@ def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
             world,
             agents=[(int(c) // H, int(c) % H) for c in tr[-1]],
             trajectories=tr,
-            title=f"{cfg.method} greedy, {len(tr) - 1}+ steps",
+            title=f"{cfg.method} greedy episode, trial {trial}: {len(tr) - 1} steps",
         )
     elif out.suffix == ".gif":
         every = max(1, len(tr) // max_frames)
@@ -300,6 +297,7 @@ def run_roi(base: TrainConfig, out: Path, quiet=False) -> dict:
     ]
     res = {
         "per_target": per_target,
+        "roi_agent_steps": int(roi.agent_steps),
         "seconds": time.perf_counter() - t0,
         "figures": figs,
         "paper_best_steps_targets_1_4": PAPER["roi_best_steps"],
@@ -503,6 +501,7 @@ def run_sensitivity(
                     "greedy_team_steps": s.get("greedy_team_steps"),
                     "lower_bound": s["lower_bound"],
                     "wall_seconds": s["wall_seconds"],
+                    "agent_steps": 0 if same else s["agent_steps"],
                 }
             )
             _log(
@@ -618,7 +617,9 @@ def reproduce(what: str, base: TrainConfig, out, quiet: bool = False) -> dict:
                 f"what: got {part!r}, allowed values are roi, exp1, exp2, exp3, sensitivity, all"
             )
         r["wall_seconds"] = time.perf_counter() - t0
-        r["agent_steps"] = int(sum(x.get("agent_steps", 0) for x in r.get("rows", [])))
+        r["agent_steps"] = int(sum(x.get("agent_steps", 0) for x in r.get("rows", []))) + int(
+            r.get("roi_agent_steps", 0)
+        )
         results["parts"][part] = r
         md.append(f"_{part}: wall {r['wall_seconds']:.1f} s, {r['agent_steps']:,} agent-steps._")
         md.append("")

@@ -124,6 +124,7 @@ class RoiResult:
     qroi: torch.Tensor  # [trials, Kt, R, A]
     steps: torch.Tensor  # [trials, Kt, roi_episodes] steps per episode
     seconds: float
+    agent_steps: int = 0
 
 
 def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResult:
@@ -171,7 +172,12 @@ def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResu
         backends.advance(ctx, st, backend, 4096 if backend == "numba" else 64, cfg.threads)
     qroi = st.q1[:, 0].reshape(cfg.trials, Kt, R, N_ACTIONS)
     steps = st.out_team.reshape(cfg.trials, Kt, T)
-    return RoiResult(qroi=qroi, steps=steps, seconds=time.perf_counter() - t0)
+    return RoiResult(
+        qroi=qroi,
+        steps=steps,
+        seconds=time.perf_counter() - t0,
+        agent_steps=int(st.out_agent_steps.sum()),
+    )
 
 
 # --------------------------------------------------------------------------- results
@@ -338,10 +344,6 @@ def train(
             qroi = torch.zeros(B, 1, 1, N_ACTIONS, device=device)
         q1 = torch.full((B, K, S, N_ACTIONS), cfg.q_init, dtype=torch.float32, device=device)
         st = new_state(ctx, B, q1, qroi, _map_idx(cfg), torch.arange(B), device)
-    if qf is not None:
-        qf_use = qf
-    else:
-        qf_use = None
 
     def save_ckpt():
         if ckpt_path is None:
@@ -362,7 +364,7 @@ def train(
     eps = epsilon_schedule(cfg.eps0, cfg.eps_decay, cfg.eps_min, cfg.episodes)
     col = EpisodeCollector(
         ctx, st, backend, episodes_per_batch=min(cfg.checkpoint_every, cfg.episodes),
-        chunk_steps=cfg.chunk_steps if backend == "numba" else 1, qf=qf_use, threads=threads, eps=eps,
+        chunk_steps=cfg.chunk_steps if backend == "numba" else 1, qf=qf, threads=threads, eps=eps,
     )  # fmt: skip
     bar = _progress(progress, cfg.episodes, int(st.ep.min()), f"{cfg.method} x{cfg.trials}")
     t_train = time.perf_counter()

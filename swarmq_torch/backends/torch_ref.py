@@ -95,12 +95,12 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
     out = dynamics.step(tb, st.map_idx, st.pos, action, st.finished, st.taken, running)
     r = dynamics.step_rewards(ctx.scheme, out)
 
+    upd = out.active & ~roi_mode
+    term = out.took | (out.entered_roi if ctx.decompose else torch.zeros_like(out.took))
+    tr = Transitions(st.pos, coords, action, r, out.pos, _coords(tb, out.pos), term, upd)
+    if record is not None:
+        record.append(tr)
     if ctx.learn:
-        upd = out.active & ~roi_mode
-        term = out.took | (out.entered_roi if ctx.decompose else torch.zeros_like(out.took))
-        tr = Transitions(st.pos, coords, action, r, out.pos, _coords(tb, out.pos), term, upd)
-        if record is not None:
-            record.append(tr)
         qf.update(tr)
         st.last_s.copy_(torch.where(upd, st.pos, st.last_s))
         st.last_a.copy_(torch.where(upd, action, st.last_a))
