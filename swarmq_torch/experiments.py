@@ -148,9 +148,8 @@ def _fmt(d, digits=1):
         return "n/a"
     if d.get("std") is None:
         return f"{d['mean']:.{digits}f}"
-    sd = (
-        digits + 1 if 0 < d["std"] < 0.5 * 10**-digits else digits
-    )  # never print a non-zero std as 0.0
+    # Never print a non-zero std as 0.0.
+    sd = digits + 1 if 0 < d["std"] < 0.5 * 10**-digits else digits
     return f"{d['mean']:.{digits}f} ± {d['std']:.{sd}f}"
 
 

@@ -38,7 +38,7 @@ if AVAILABLE:
     def _end_episode(
         b, success, learn, bonus_mode, share_within, share_across, share_period, max_steps,
         al, g, sc_succ, sc_on, sc_off,
-        q1, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
+        q1, dirty, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
         step, ep, waiting, ep_agent_steps, period_score, map_idx, starts,
         out_team, out_first, out_success, out_on, out_coll, out_steps, out_ret,
         wkey, has_entry, entry_cells, entry_count,
@@ -58,6 +58,8 @@ if AVAILABLE:
                     s = last_s[b, k]
                     a = last_a[b, k]
                     q = q1[b, k, s, a]
+                    if share_within:
+                        dirty[b, s] = True
                     if bonus_mode == 2:
                         q1[b, k, s, a] = q + al * rb
                     else:
@@ -97,7 +99,11 @@ if AVAILABLE:
         due = ((e + 1) % share_period) == 0
         if learn and share_within and due:
             ninf = np.float32(-np.inf)
+            # Entries no agent updated since the last share are equal across agents already.
             for s in range(S):
+                if not dirty[b, s]:
+                    continue
+                dirty[b, s] = False
                 for a in range(A):
                     mx = ninf
                     for k in range(K):
@@ -142,7 +148,7 @@ if AVAILABLE:
         roi_explore, roi_learn, reselect_every, roi_reserve, learn, blocking,
         r_coll, r_target, r_roi, bonus_mode, sc_succ, sc_on, sc_off, roi_target_reward,
         next_state, collide, target_of, in_roi, roi_local, starts,
-        q1, qroi, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
+        q1, dirty, qroi, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
         step, ep, waiting, ep_agent_steps, period_score, map_idx, world_id,
         out_team, out_first, out_success, out_on, out_coll, out_steps, out_ret,
         has_entry, entry_cells, entry_count,
@@ -311,6 +317,8 @@ if AVAILABLE:
                                         qn = q1[b, k, s2, aa]
                                 tgt = r + g * qn
                             q1[b, k, s, a] = q + al * (tgt - q)
+                            if share_within:
+                                dirty[b, s] = True
                             last_s[b, k] = s
                             last_a[b, k] = a
                             last_term[b, k] = term
@@ -361,7 +369,7 @@ if AVAILABLE:
                         _end_episode(
                             b, success, learn, bonus_mode, share_within, share_across, share_period, max_steps,
                             al, g, sc_succ, sc_on, sc_off,
-                            q1, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
+                            q1, dirty, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
                             step, ep, waiting, ep_agent_steps, period_score, map_idx, starts,
                             out_team, out_first, out_success, out_on, out_coll, out_steps, out_ret,
                             wkeys[w], has_entry, entry_cells, entry_count,
@@ -459,6 +467,7 @@ def run_steps(ctx: Context, st: RunState, n: int, threads: int | None = None) ->
             _np(tb.roi_local),
             _np(tb.starts),
             _np(st.q1),
+            _np(st.dirty),
             _np(st.qroi),
             _np(st.pos),
             _np(st.finished),

@@ -58,35 +58,37 @@ class Context:
 
 @dataclass
 class RunState:
-    q1: (
-        torch.Tensor
-    )  # [B, K, S, A] float32: SQL table, or the sub-task-1 table of decomposed methods
-    qroi: (
-        torch.Tensor
-    )  # [B, Kt, R, A] float32: per-target ROI tables (decomposed), else [B, 1, 1, A]
+    """Shapes: ``B`` worlds, ``K`` agents, ``S`` cells, ``A`` actions, ``R`` ROI cells, ``T`` episodes."""
+
+    #: [B, K, S, A] float32: the SQL table, or the sub-task-1 table of the decomposed methods
+    q1: torch.Tensor
+    #: [B, S] bool: cells updated since the last SIE share (kept only with SIE)
+    dirty: torch.Tensor
+    #: [B, Kt, R, A] float32: per-target ROI tables (decomposed methods), else [B, 1, 1, A]
+    qroi: torch.Tensor
     pos: torch.Tensor  # [B, K] int64 cell
     finished: torch.Tensor  # [B, K] bool, on a target
     taken: torch.Tensor  # [B, K] bool, target taken
     chosen: torch.Tensor  # [B, K] int64, Eq. 5 choice (-1 none)
-    last_s: torch.Tensor  # [B, K] int64 last learning pair (for the team bonus)
+    last_s: torch.Tensor  # [B, K] int64, last learning pair (for the bonus)
     last_a: torch.Tensor  # [B, K] int64 (-1: none this episode)
-    last_term: torch.Tensor  # [B, K] bool, that pair ended the agent's sub-task
-    finish_step: torch.Tensor  # [B, K] int64 step at which the agent took a target (0: not yet)
+    last_term: torch.Tensor  # [B, K] bool, that pair ended the sub-task
+    finish_step: torch.Tensor  # [B, K] int64, step of taking a target
     ret: torch.Tensor  # [B, K] float32 return this episode
     coll: torch.Tensor  # [B, K] int64 collisions this episode
     step: torch.Tensor  # [B] int64 steps done this episode
     ep: torch.Tensor  # [B] int64 episodes done
     waiting: torch.Tensor  # [B] bool, waiting for the SAE exchange
     ep_agent_steps: torch.Tensor  # [B] int64 agent moves this episode
-    period_score: torch.Tensor  # [B] int64 team steps summed over the current SAE period
+    period_score: torch.Tensor  # [B] int64 team steps over the SAE period
     map_idx: torch.Tensor  # [B] int64
-    world_id: torch.Tensor  # [B] int64, keys the world's random stream
+    world_id: torch.Tensor  # [B] int64, keys the random stream
     out_team: torch.Tensor  # [B, T] int64
-    out_first: torch.Tensor
+    out_first: torch.Tensor  # [B, T] int64
     out_success: torch.Tensor  # [B, T] bool
-    out_on_targets: torch.Tensor
-    out_collisions: torch.Tensor
-    out_agent_steps: torch.Tensor
+    out_on_targets: torch.Tensor  # [B, T] int64
+    out_collisions: torch.Tensor  # [B, T] int64
+    out_agent_steps: torch.Tensor  # [B, T] int64
     out_return: torch.Tensor  # [B, T, K] float32
 
     @property
@@ -118,6 +120,7 @@ def new_state(
     z = lambda *s, dt=torch.int64: torch.zeros(s, dtype=dt, device=device)  # noqa: E731
     st = RunState(
         q1=q1,
+        dirty=torch.zeros(B, q1.shape[2], dtype=torch.bool, device=device),
         qroi=qroi,
         pos=z(B, K),
         finished=z(B, K, dt=torch.bool),

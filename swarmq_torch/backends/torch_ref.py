@@ -102,6 +102,8 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
         record.append(tr)
     if ctx.learn:
         qf.update(tr)
+        if ctx.share_within:
+            _mark_dirty(st, st.pos, upd)
         st.last_s.copy_(torch.where(upd, st.pos, st.last_s))
         st.last_a.copy_(torch.where(upd, action, st.last_a))
         st.last_term.copy_(torch.where(upd, term, st.last_term))
@@ -121,6 +123,11 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
     end = running & (success | (st.step >= ctx.max_steps))
     if bool(end.any()):
         end_episodes(ctx, st, qf, end, success)
+
+
+def _mark_dirty(st: RunState, cells: torch.Tensor, mask: torch.Tensor) -> None:
+    b, k = mask.nonzero(as_tuple=True)
+    st.dirty[b, cells[b, k]] = True
 
 
 def _roi_learn(ctx: Context, st: RunState, out, action, roi_mode) -> None:
@@ -162,6 +169,8 @@ def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: tor
         )
         if isinstance(qf, QTable):
             qf.update(tr, additive=sch.bonus == "add")
+            if ctx.share_within:
+                _mark_dirty(st, st.last_s, mask)
         st.ret.add_(torch.where(end[:, None], rb, torch.zeros_like(rb)))
     elif sch.bonus != "none":
         rb = dynamics.team_bonus(sch, st.finished, success)
@@ -181,7 +190,8 @@ def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: tor
 
     due = end & (((st.ep + 1) % ctx.share_period) == 0)
     if ctx.learn and ctx.share_within and bool(due.any()):
-        qf.share_within(due)
+        qf.share_within(due)  # the full Eq. 6; the kernel reduces only the dirty cells, same result
+        st.dirty[due] = False
     if ctx.learn and ctx.share_across:
         st.period_score.add_(torch.where(end, team, torch.zeros_like(team)))
         st.waiting.copy_(st.waiting | due)
