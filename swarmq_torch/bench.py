@@ -156,9 +156,13 @@ def measure_baseline(method: str, B: int, seconds: float) -> dict:
     return r
 
 
-def _sub(args: dict) -> dict:
+def _sub(args: dict, cold_cache: bool = False) -> dict:
+    import tempfile
+
     cmd = [sys.executable, "-m", "swarmq_torch.bench", json.dumps(args)]
     env = dict(os.environ)
+    if cold_cache:  # an empty numba cache: the first step includes compiling the kernel
+        env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="swarmq-numba-cold-")
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
     if out.returncode != 0:
         raise RuntimeError(f"bench point {args} failed:\n{out.stderr[-2000:]}")
@@ -230,10 +234,31 @@ def run_bench(
                             f"{r['backend']:10s} {m:8s} B={B:5d} threads={th}: {r['agent_steps_per_s']:14,.0f} agent-steps/s  x{r['ratio']:8.1f}  peak {r['peak_rss_mb']:.0f} MB",
                             flush=True,
                         )
+    cold = []
+    if "numba" in backends.available("cpu") and not smoke:
+        for m in [
+            "sql"
+        ]:  # SQL-SIE pre-trains its ROI tables with the kernel before the clock starts
+            args = {
+                "kind": "point",
+                "backend": "numba",
+                "method": m,
+                "worlds": 10,
+                "threads": thread_opts[-1],
+                "seconds": 0.5,
+                "device": "cpu",
+            }
+            r = _sub(args, cold_cache=True)
+            cold.append({"method": m, "worlds": 10, "first_step_s": r["first_step_s"]})
+            print(
+                f"numba {m}: first step with an empty kernel cache {r['first_step_s']:.1f} s",
+                flush=True,
+            )
     result = {
         "machine": _machine(),
         "quick": quick,
         "rows": rows,
+        "cold_start": cold,
         "baseline": [base[k] for k in base],
         "cuda": torch.cuda.is_available(),
         "seconds": None,
@@ -289,6 +314,15 @@ def bench_md(r: dict) -> str:
         lines.append(
             f"| {x['backend']} | {x['method']} | {x['worlds']} | {x['threads']} | {x['agent_steps_per_s']:,.0f} | {x['baseline_agent_steps_per_s']:,.0f} | {x['ratio']:,.1f} | {x['first_step_s']:.2f} | {x['peak_rss_mb']:.0f} | {x['peak_rss_above_imports_mb']:.0f} | {x['q_table_mb']:.1f} | {x['memory_target_mb']:.0f} |"
         )
+    if r.get("cold_start"):
+        lines += [
+            "",
+            "Time to first step with an empty numba cache (compiling the kernel; later runs load it from the cache):",
+        ]
+        lines += [
+            f"- numba {c['method']}, B = {c['worlds']}: {c['first_step_s']:.1f} s"
+            for c in r["cold_start"]
+        ]
     if r.get("exp1"):
         e = r["exp1"]
         lines += [

@@ -177,3 +177,41 @@ def test_bad_arguments(tmp_path, args, msg):
     args = [a if a != "x" else str(tmp_path / "x") for a in args]
     p = swarmq(*args, check=False)
     assert p.returncode != 0 and msg in p.stderr
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    args = [
+        sys.executable,
+        "-m",
+        "swarmq_torch.cli",
+        "train",
+        "--method",
+        "sql",
+        "--trials",
+        "4",
+        "--episodes",
+        "100000",
+        "--quiet",
+        "--set",
+        "checkpoint_every=100000",
+        "--out",
+        str(out),
+    ]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "config.json").is_file() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(4.0)  # let it train a while
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "checkpoint saved" in err
+    from swarmq_torch.io import load_checkpoint
+
+    ck = load_checkpoint(out / "checkpoint.pt")
+    done = int(ck["state"]["ep"].min())
+    assert 0 < done < 100000

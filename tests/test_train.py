@@ -250,3 +250,23 @@ def test_torchrl_dqn_loss_reproduces_the_tabular_update():
     Q2 = q_update(Q, s[None], a[None], r[None], s2[None], term[None], alpha, gamma)
     expected = Q2[0, torch.arange(N), s, a]
     assert torch.allclose(table.q.detach()[s, a], expected, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_paper_scale_sql_sie_learns():
+    r = train(TrainConfig(method="sql-sie", trials=3, episodes=4000))
+    s = r.summary()
+    assert s["team_steps_after"]["mean"] < 130 and s["success_after"]["mean"] > 0.99
+    assert s["greedy_team_steps"]["mean"] < 1.25 * s["lower_bound"]["mean"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["sql", "sql-sie"])
+def test_paper_scale_backends_agree(method):
+    pytest.importorskip("numba")
+    kw = dict(method=method, trials=2, episodes=30, roi_episodes=200)
+    a = train(TrainConfig(backend="torch", **kw))
+    b = train(TrainConfig(backend="numba", **kw))
+    assert torch.equal(a.q1, b.q1) and all(
+        torch.equal(a.metrics[k], b.metrics[k]) for k in a.metrics
+    )
