@@ -241,19 +241,23 @@ def _rows_csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def _fig(out: Path, name: str, curves: dict, title: str, window=None, inset=None):
+def _fig(
+    out: Path, name: str, curves: dict, title: str, window=None, inset=None, ylabel="team steps"
+):
     try:
         from .render import learning_curve
     except ImportError:
         return None
-    learning_curve(out / "figures" / name, curves, title=title, window_start=window)
+    learning_curve(out / "figures" / name, curves, title=title, window_start=window, ylabel=ylabel)
     if inset is not None:
         lo, hi = inset
         learning_curve(
             out / "figures" / name.replace(".png", f"_{lo}-{hi}.png"),
             {k: v[:, lo:hi] for k, v in curves.items()},
-            title=title + f" (episodes {lo}-{hi}, x from {lo})",
+            title=title + f" (episodes {lo}-{hi})",
             smooth=20,
+            x0=lo,
+            ylabel=ylabel,
         )
     return f"figures/{name}"
 
@@ -292,6 +296,7 @@ def run_roi(base: TrainConfig, out: Path, quiet=False) -> dict:
             "fig3_roi.png",
             {f"target {j + 1}": steps[:, j] for j in range(min(4, steps.shape[1]))},
             f"ROI learning, {cfg.trials} trials (Fig. 3)",
+            ylabel="steps to the target",
         )
     ]
     res = {

@@ -147,6 +147,7 @@ def learning_curve(
     xlabel: str = "episode",
     smooth: int = 50,
     window_start=None,
+    x0: int = 0,
 ) -> None:
     """Plot ``{label: [trials, episodes] tensor}`` as mean (smoothed) with a min-max band over trials."""
     import torch
@@ -160,7 +161,7 @@ def learning_curve(
         k = max(1, min(smooth, c.shape[1]))
         ker = torch.ones(1, 1, k, dtype=torch.float64) / k
         sm = torch.nn.functional.conv1d(c[:, None], ker).squeeze(1)
-        x = np.arange(sm.shape[1]) + (k - 1)
+        x = np.arange(sm.shape[1]) + (k - 1) + x0
         mean = sm.mean(0).numpy()
         ax.plot(x, mean, label=label, lw=1.2)
         ax.fill_between(x, sm.amin(0).numpy(), sm.amax(0).numpy(), alpha=0.2)
