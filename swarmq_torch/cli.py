@@ -194,7 +194,9 @@ def make_parser() -> argparse.ArgumentParser:
         "train",
         help="train one method; writes config.json, episodes.csv, summary.json, learning_curve.png, checkpoint.pt",
     )
-    t.add_argument("--method", choices=list(METHODS), default="sql-sie")
+    t.add_argument(
+        "--method", choices=list(METHODS), help="default sql-sie (or the --config file's)"
+    )
     t.add_argument("--agents", type=_int_ge(1), help="K agents (default 16)")
     _add_common(t)
     t.add_argument("--out", required=True, help="run folder")

@@ -26,16 +26,9 @@ import math
 import torch
 from tensordict import TensorDict
 
-METRICS = (
-    "team_steps",
-    "first_step",
-    "gap",
-    "success",
-    "on_targets",
-    "collisions",
-    "agent_steps",
-    "epsilon",
-)
+#: The per-episode scalars, in the order of ``episodes.csv``.
+SCALARS = ("team_steps", "first_step", "gap", "success", "on_targets", "collisions", "agent_steps")
+METRICS = (*SCALARS, "epsilon")
 
 
 def episode_metrics(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> TensorDict:

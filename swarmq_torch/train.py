@@ -20,7 +20,7 @@ from .backends.state import Context, RunState, new_state
 from .dynamics import RewardScheme, Tables, build_tables
 from .io import CHECKPOINT_FORMAT, atomic_torch_save, atomic_write_text, load_checkpoint
 from .methods import TrainConfig, epsilon_schedule
-from .metrics import mean_std, per_trial
+from .metrics import SCALARS, mean_std, per_trial
 from .rng import eps_thresholds, mix32
 from .world import N_ACTIONS, World, make_world
 
@@ -281,9 +281,7 @@ def evaluate(
     from .metrics import episode_metrics
 
     td = episode_metrics(st, 0, episodes)
-    return {
-        k: td[k] for k in ("team_steps", "first_step", "gap", "success", "on_targets", "collisions")
-    }
+    return {k: td[k] for k in SCALARS}
 
 
 def _check_resume(cfg: TrainConfig, saved: dict) -> None:
@@ -436,19 +434,7 @@ def _metrics_from_state(st: RunState) -> dict:
     T = st.out_team.shape[1]
     done = int(st.ep.min())
     td = episode_metrics(st, 0, max(done, 0) if done < T else T)
-    return {
-        k: td[k]
-        for k in (
-            "team_steps",
-            "first_step",
-            "gap",
-            "success",
-            "on_targets",
-            "collisions",
-            "agent_steps",
-            "return",
-        )
-    }
+    return {k: td[k] for k in (*SCALARS, "return")}
 
 
 def _progress(on: bool, total: int, initial: int, desc: str):
@@ -492,18 +478,7 @@ def save_run(res: TrainResult, out) -> dict:
             "mean_return",
         ]
     )
-    cols = [
-        m[k].tolist()
-        for k in (
-            "team_steps",
-            "first_step",
-            "gap",
-            "success",
-            "on_targets",
-            "collisions",
-            "agent_steps",
-        )
-    ]
+    cols = [m[k].tolist() for k in SCALARS]
     mr = m["return"].double().mean(-1).tolist()
     for b in range(B):
         for e in range(T):

@@ -347,7 +347,9 @@ def bfs(obstacles: np.ndarray, src: tuple[int, int]) -> np.ndarray:
     return dist
 
 
-def _has_perfect_matching(ok: np.ndarray) -> bool:
+def _max_matching(ok: np.ndarray) -> list[int]:
+    """Augmenting-path bipartite matching on the boolean ``[rows, cols]`` matrix ``ok``; returns
+    ``match[col] = row`` (-1 unmatched)."""
     n_a, n_t = ok.shape
     match_t = [-1] * n_t
 
@@ -360,7 +362,13 @@ def _has_perfect_matching(ok: np.ndarray) -> bool:
                     return True
         return False
 
-    return all(augment(a, [False] * n_t) for a in range(n_a))
+    for a in range(n_a):
+        augment(a, [False] * n_t)
+    return match_t
+
+
+def _has_perfect_matching(ok: np.ndarray) -> bool:
+    return sum(m >= 0 for m in _max_matching(ok)) == ok.shape[0]
 
 
 def bottleneck_assignment(dist: np.ndarray) -> tuple[int, np.ndarray]:
@@ -383,21 +391,8 @@ def bottleneck_assignment(dist: np.ndarray) -> tuple[int, np.ndarray]:
         else:
             lo = mid + 1
     ok = (dist >= 0) & (dist <= vals[lo])
-    # Recover one matching at the bottleneck.
-    n_a, n_t = ok.shape
-    match_t = [-1] * n_t
-
-    def augment(a, seen):
-        for t in np.nonzero(ok[a])[0]:
-            if not seen[t]:
-                seen[t] = True
-                if match_t[t] < 0 or augment(match_t[t], seen):
-                    match_t[t] = a
-                    return True
-        return False
-
-    for a in range(n_a):
-        augment(a, [False] * n_t)
+    match_t = _max_matching(ok)
+    n_a = ok.shape[0]
     assign = np.full(n_a, -1, dtype=np.int64)
     for t, a in enumerate(match_t):
         if a >= 0:

@@ -215,3 +215,19 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path):
     ck = load_checkpoint(out / "checkpoint.pt")
     done = int(ck["state"]["ep"].min())
     assert 0 < done < 100000
+
+
+def test_toml_config_file(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        'method = "sql-d"\ntrials = 1\nepisodes = 20\nmax_steps = 80\n'
+        "[world]\nwidth = 12\nheight = 12\nagents = 4\nroi_size = 4\nbase_size = 4\n"
+    )
+    out = tmp_path / "run"
+    swarmq("train", "--config", str(cfg), "--quiet", "--out", str(out))
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["method"] == "sql-d" and saved["world"]["width"] == 12 and saved["max_steps"] == 80
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[world]\nwidht = 12\n")
+    p = swarmq("train", "--config", str(bad), "--out", str(out), check=False)
+    assert p.returncode == 2 and "world.widht" in p.stderr
