@@ -361,7 +361,7 @@ def train(
 
     eps = epsilon_schedule(cfg.eps0, cfg.eps_decay, cfg.eps_min, cfg.episodes)
     col = EpisodeCollector(
-        ctx, st, backend, episodes_per_batch=min(cfg.checkpoint_every, cfg.episodes),
+        ctx, st, backend, episodes_per_batch=min(100, cfg.checkpoint_every, cfg.episodes),
         chunk_steps=cfg.chunk_steps if backend == "numba" else 1, qf=qf, threads=threads, eps=eps,
     )  # fmt: skip
     bar = _progress(progress, cfg.episodes, int(st.ep.min()), f"{cfg.method} x{cfg.trials}")
@@ -375,6 +375,7 @@ def train(
     except ValueError:  # not in the main thread
         old_handler = None
     try:
+        last_ckpt = int(st.ep.min())
         for td in col:
             if first_chunk is None:
                 first_chunk = time.perf_counter() - t_train
@@ -382,7 +383,10 @@ def train(
             if bar is not None:
                 bar.update(hi - bar.n)
                 bar.set_postfix(team_steps=f"{td['team_steps'].float().mean():.0f}")
-            save_ckpt()
+            # Progress every 100 episodes; a checkpoint each time a checkpoint_every boundary is crossed.
+            if hi // cfg.checkpoint_every > last_ckpt // cfg.checkpoint_every:
+                save_ckpt()
+                last_ckpt = hi
             if stop_after is not None and hi >= stop_after and hi < cfg.episodes:
                 interrupted = True
                 break
