@@ -156,3 +156,24 @@ def test_render_ascii_and_rgb():
     assert img.ndim == 3 and img.shape[2] == 3 and img.dtype.name == "uint8"
     with pytest.raises(ValueError, match="mode"):
         env.render("svg")
+
+
+def test_an_agent_finishing_early_does_not_reset_its_world_in_a_rollout():
+    # Agent 1 takes the target above it at step 1; agent 0 keeps walking; the world resets only on the root done.
+    w = tiny_world(["....T", "A...T", "....A"], roi=[4, 1, 1, 2], base=[0, 0, 1, 2])
+    env = FormationEnv(w, batch_size=1, max_steps=6)
+
+    def policy(td):
+        td["agents", "action"] = torch.tensor([[RIGHT, UP]])
+        return td
+
+    r = env.rollout(10, policy=policy, break_when_any_done=False)
+    cells = r["next", "agents", "cell"][0]  # [T, K]
+    a_term = r["next", "agents", "terminated"][0, :, :, 0]
+    root_done = r["next", "done"][0, :, 0]
+    assert a_term[0].tolist() == [False, True] and not root_done[0]
+    # Agent 0 goes on moving right while agent 1 stays on its target, until truncation at step 6.
+    assert cells[:4, 0].tolist() == [w.state(1, 1), w.state(2, 1), w.state(3, 1), w.state(4, 1)]
+    assert (cells[:6, 1] == w.state(4, 1)).all()
+    assert root_done[:6].tolist() == [False] * 5 + [True]
+    assert r["next", "truncated"][0, 5, 0] and not r["next", "terminated"][0, 5, 0]
