@@ -236,9 +236,8 @@ def run_bench(
                         )
     cold = []
     if "numba" in backends.available("cpu") and not smoke:
-        for m in [
-            "sql"
-        ]:  # SQL-SIE pre-trains its ROI tables with the kernel before the clock starts
+        # SQL only: SQL-SIE's set-up pre-trains its ROI tables with the kernel before the clock starts.
+        for m in ("sql",):
             args = {
                 "kind": "point",
                 "backend": "numba",

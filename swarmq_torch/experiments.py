@@ -57,24 +57,15 @@ def write_run_outputs(res: TrainResult, out) -> dict:
 
 def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
     """Animate (``.gif``) or draw (``.png``) one greedy episode of a trained run."""
-    from .backends.state import new_state
     from .backends.torch_ref import step_once
     from .render import save_gif, save_png
-    from .train import _map_idx, _tables_for, make_context
+    from .train import greedy_setup
 
     res = load_run(run)
     cfg = res.config
     if not 0 <= trial < cfg.trials:
         raise ValueError(f"trial: must be in [0, {cfg.trials}), got {trial}")
-    worlds = trial_worlds(cfg)
-    tables = _tables_for(cfg, worlds, "cpu")
-    ctx = make_context(
-        cfg, tables, learn=False, episodes=1, seed=12345, eps=torch.zeros(1, dtype=torch.float64)
-    )
-    qroi = res.qroi if res.qroi is not None else torch.zeros(cfg.batch, 1, 1, 4)
-    st = new_state(
-        ctx, cfg.batch, res.q1.clone(), qroi.clone(), _map_idx(cfg), torch.arange(cfg.batch), "cpu"
-    )
+    ctx, st, worlds = greedy_setup(res, episodes=1, seed=12345)
     b = trial * cfg.worlds_per_trial
     traj = [st.pos[b].clone()]
     rec: list = []

@@ -247,16 +247,12 @@ def _lower_bounds(cfg: TrainConfig, worlds: list[World]) -> list[int]:
     return [lbs[i if cfg.map_per_trial else 0] for i in range(cfg.trials)]
 
 
-def evaluate(
-    result: TrainResult, episodes: int | None = None, seed: int | None = None, worlds=None
-) -> dict:
-    """Greedy evaluation (epsilon 0, no learning, no sharing) of the trained tables; returns the metric
-    tensors ``[B, episodes]``. Ties are still split at random (from an evaluation seed)."""
+def greedy_setup(result: TrainResult, episodes: int, seed: int, worlds=None):
+    """A CPU context and fresh run state that replay the trained tables greedily (epsilon 0, no
+    learning, no sharing) for ``episodes`` episodes; returns ``(ctx, state, worlds)``."""
     cfg = result.config
-    episodes = cfg.eval_episodes if episodes is None else episodes
     worlds = worlds or trial_worlds(cfg)
     tables = _tables_for(cfg, worlds, "cpu")
-    seed = int(mix32((cfg.seed ^ 0xE7A1) & 0xFFFFFFFF)) if seed is None else seed
     ctx = make_context(
         cfg,
         tables,
@@ -275,6 +271,18 @@ def evaluate(
         torch.arange(cfg.batch),
         "cpu",
     )
+    return ctx, st, worlds
+
+
+def evaluate(
+    result: TrainResult, episodes: int | None = None, seed: int | None = None, worlds=None
+) -> dict:
+    """Greedy evaluation (epsilon 0, no learning, no sharing) of the trained tables; returns the metric
+    tensors ``[B, episodes]``. Ties are still split at random (from an evaluation seed)."""
+    cfg = result.config
+    episodes = cfg.eval_episodes if episodes is None else episodes
+    seed = int(mix32((cfg.seed ^ 0xE7A1) & 0xFFFFFFFF)) if seed is None else seed
+    ctx, st, _ = greedy_setup(result, episodes, seed, worlds)
     backend = backends.resolve(cfg.backend, "cpu")
     while int(st.ep.min()) < episodes:
         backends.advance(ctx, st, backend, 1024 if backend == "numba" else 64, cfg.threads)

@@ -96,8 +96,9 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
     r = dynamics.step_rewards(ctx.scheme, out)
 
     upd = out.active & ~roi_mode
-    term = out.took | (out.entered_roi if ctx.decompose else torch.zeros_like(out.took))
-    tr = Transitions(st.pos, coords, action, r, out.pos, _coords(tb, out.pos), term, upd)
+    if record is not None or ctx.learn:
+        term = out.took | (out.entered_roi if ctx.decompose else torch.zeros_like(out.took))
+        tr = Transitions(st.pos, coords, action, r, out.pos, _coords(tb, out.pos), term, upd)
     if record is not None:
         record.append(tr)
     if ctx.learn:
