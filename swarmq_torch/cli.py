@@ -50,6 +50,18 @@ def _add_common(p, defaults_paper=True):
     )
 
 
+def _int_list(s):
+    try:
+        vals = [int(x) for x in s.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers such as 1,10,100, got {s!r}"
+        ) from None
+    if any(v < 1 for v in vals):
+        raise argparse.ArgumentTypeError(f"every number of worlds must be >= 1, got {s!r}")
+    return ",".join(map(str, vals))
+
+
 def _apply_sets(d: dict, sets: list[str]) -> dict:
     for item in sets:
         if "=" not in item:
@@ -231,7 +243,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer points, shorter measurements")
     b.add_argument("--exp1", action="store_true", help="also time a full default Experiment 1")
     b.add_argument("--device", help="cpu | cuda")
-    b.add_argument("--worlds", help="comma-separated list of B (default 1,10,100,1000)")
+    b.add_argument(
+        "--worlds", type=_int_list, help="comma-separated list of B (default 1,10,100,1000)"
+    )
     b.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
     b.set_defaults(func=cmd_bench)
     return p

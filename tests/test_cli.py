@@ -171,6 +171,8 @@ def test_world_command(tmp_path):
         (["train", "--set", "alpha=2", "--out", "x"], "alpha"),
         (["train", "--set", "nonsense=1", "--out", "x"], "config.nonsense"),
         (["train", "--agents", "30", "--episodes", "1", "--out", "x"], "formation"),
+        (["bench", "--worlds", "1,x", "--out", "x"], "--worlds"),
+        (["reproduce", "exp9", "--out", "x"], "invalid choice"),
     ],
 )
 def test_bad_arguments(tmp_path, args, msg):
