@@ -6,11 +6,13 @@ Only argument handling lives here; the work is in :mod:`.train`, :mod:`.experime
 from __future__ import annotations
 
 import argparse
-import json
+import copy
 import sys
 from pathlib import Path
 
+from .config import apply_overrides, flatten, parse_assignment
 from .methods import METHODS, TrainConfig, load_config
+from .runs import RESUME_FREE
 from .world import WorldConfig
 
 
@@ -27,7 +29,7 @@ def _int_ge(lo):
     return f
 
 
-def _add_common(p, defaults_paper=True):
+def _add_common(p):
     p.add_argument("--trials", type=_int_ge(1), help="independent trials (default 10)")
     p.add_argument("--episodes", type=_int_ge(1), help="episodes per trial (default 10000)")
     p.add_argument("--seed", type=_int_ge(0), help="run seed (default 0)")
@@ -62,72 +64,52 @@ def _int_list(s):
     return ",".join(map(str, vals))
 
 
-def _apply_sets(d: dict, sets: list[str]) -> dict:
-    for item in sets:
-        if "=" not in item:
-            raise ValueError(f"--set: expected KEY=VALUE, got {item!r}")
-        key, val = item.split("=", 1)
-        try:
-            v = json.loads(val)
-        except json.JSONDecodeError:
-            v = val
-        parts = key.split(".")
-        tgt = d
-        for p in parts[:-1]:
-            tgt = tgt.setdefault(p, {})
-        tgt[parts[-1]] = v
-    return d
+def _sets(args) -> list[tuple[str, object]]:
+    return [parse_assignment(item) for item in (getattr(args, "set", None) or [])]
 
 
-def build_config(args, **fixed) -> TrainConfig:
-    d: dict = {}
+def build_config(args, base: dict | None = None, **fixed) -> TrainConfig:
+    """The config of a command: ``base`` (a resumed run's config), then the ``--config`` file, the
+    explicit options, ``fixed`` (dotted keys) and the ``--set`` overrides, in that order."""
+    d: dict = copy.deepcopy(base) if base else {}
     if getattr(args, "config", None):
-        d.update(load_config(args.config))
+        apply_overrides(d, flatten(load_config(args.config)))
     for name in ("trials", "episodes", "seed", "device", "backend", "threads"):
         v = getattr(args, name, None)
         if v is not None:
             d[name] = v
-    d.update({k: v for k, v in fixed.items() if v is not None})
-    d = _apply_sets(d, getattr(args, "set", []) or [])
+    apply_overrides(d, {k: v for k, v in fixed.items() if v is not None})
+    apply_overrides(d, _sets(args))
     return TrainConfig.from_dict(d)
 
 
 def cmd_train(args) -> int:
+    from .runs import RunFolder, RunInterrupted
     from .train import train
 
-    fixed = {"method": args.method}
-    cfg_d = {}
-    if args.agents is not None:
-        cfg_d["agents"] = args.agents
-    cfg = build_config(args, **fixed)
-    if cfg_d:
-        wd = cfg.world.to_dict()
-        wd.update(cfg_d)
-        cfg.world = WorldConfig.from_dict(wd)
     out = Path(args.out)
-    if args.resume:
-        from .io import load_checkpoint
-
-        ck = load_checkpoint(out / "checkpoint.pt")
-        saved = TrainConfig.from_dict(ck["config"])
-        for k in ("backend", "device", "threads"):
-            if getattr(args, k, None) is not None:
-                setattr(saved, k, getattr(args, k))
-        cfg = saved
-    out.mkdir(parents=True, exist_ok=True)
-    cfg.save(out / "config.json")
+    if args.resume and args.force:
+        raise ValueError("--resume and --force: give one (continue the run, or start it over)")
+    # On resume the options are laid over the run's own config; check_resume refuses any change
+    # that is not allowed, naming each field.
+    base = RunFolder(out).checkpoint().config.to_dict() if args.resume else None
+    cfg = build_config(args, base, **{"method": args.method, "world.agents": args.agents})
     try:
-        res = train(cfg, out=out, resume=args.resume, progress=not args.quiet)
-    except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: checkpoint saved in {out / 'checkpoint.pt'}; continue with: swarmq train --resume --out {out}",
-            file=sys.stderr,
-        )
+        res = train(cfg, out=out, resume=args.resume, force=args.force, progress=not args.quiet)
+    except RunInterrupted as e:
+        if e.checkpoint is not None:
+            msg = (
+                f"interrupted: checkpoint saved in {e.checkpoint} (episode {e.episode}); "
+                f"continue with: swarmq train --resume --out {out}"
+            )
+        else:
+            msg = (
+                "interrupted before the first checkpoint: nothing to resume; "
+                f"start over with: swarmq train --force --out {out} ..."
+            )
+        print(f"\n{msg}", file=sys.stderr)
         return 130
-    from .experiments import write_run_outputs
-
-    summ = write_run_outputs(res, out)
-    print(format_summary(summ))
+    print(format_summary(res.summary()))
     print(f"wrote {out}/config.json, episodes.csv, summary.json, learning_curve.png, checkpoint.pt")
     return 0
 
@@ -163,13 +145,19 @@ def cmd_render(args) -> int:
 def cmd_world(args) -> int:
     from .world import make_world
 
-    d = _apply_sets(load_config(args.config) if args.config else {}, args.set)
-    w = make_world(WorldConfig.from_dict(d))
+    d = apply_overrides(load_config(args.config) if args.config else {}, _sets(args))
+    out = Path(args.out) if args.out else None
+    if out is not None and out.is_dir():
+        raise ValueError(f"out: {out} is a folder; give a file name such as {out / 'world.json'}")
+    w = make_world(WorldConfig.from_dict(d, prefix=""))
     print(w.to_ascii(mark_areas=True))
     print(f"lower bound (bottleneck assignment of BFS distances): {w.lower_bound()} steps")
-    if args.out:
-        w.save(args.out)
-        print(f"wrote {args.out}")
+    if out is not None:
+        try:
+            w.save(out)
+        except OSError as e:
+            raise ValueError(f"out: cannot write {out} ({e.strerror or e})") from None
+        print(f"wrote {out}")
     return 0
 
 
@@ -213,7 +201,16 @@ def make_parser() -> argparse.ArgumentParser:
     _add_common(t)
     t.add_argument("--out", required=True, help="run folder")
     t.add_argument(
-        "--resume", action="store_true", help="continue the run in --out from its checkpoint"
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its checkpoint (options may change only: "
+        + ", ".join(RESUME_FREE)
+        + ")",
+    )
+    t.add_argument(
+        "--force",
+        action="store_true",
+        help="start over in a non-empty --out (removes the earlier run's files)",
     )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
@@ -251,13 +248,29 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.strerror:
+        return f"{e.strerror}: {e.filename}" if e.filename else e.strerror
+    if isinstance(e, MemoryError):
+        return "out of memory (reduce trials, episodes or the map size)"
+    return " ".join(str(e).split()) or type(e).__name__
+
+
 def main(argv=None) -> int:
     p = make_parser()
     args = p.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"swarmq {args.cmd}: error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"\nswarmq {args.cmd}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, TypeError, OSError, MemoryError) as e:
+        print(f"swarmq {args.cmd}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        if "alloc" not in str(e).lower():
+            raise
+        print(f"swarmq {args.cmd}: error: out of memory ({_one_line(e)})", file=sys.stderr)
         return 2
 
 

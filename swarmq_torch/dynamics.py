@@ -23,10 +23,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .world import ACTION_DELTAS, N_ACTIONS, World, _check_choice, _err
+from .config import Choice, Float, checked, validate_fields
+from .config import check_choice as _check_choice
+from .world import ACTION_DELTAS, N_ACTIONS, World
 
 BONUS_MODES = ("none", "td", "add")
 ROI_BORDERS = ("free", "wall")
+#: Largest reward magnitude: a return over 1000 steps, or a Q-value r / (1 - gamma), stays far inside
+#: float32's range, so no table or return overflows to inf or NaN.
+REWARD_MAX = 1e6
 
 
 @dataclass
@@ -34,37 +39,25 @@ class RewardScheme:
     """Rewards as data. SQL uses ``target=10, roi=0, bonus='td'``; the sub-task-1 scheme of SQL-D and
     SQL-SIE uses ``target=0, roi=10, bonus='none'`` (Section V.C.1)."""
 
-    collision: float = -1.0
+    collision: float = checked(-1.0, Float(-REWARD_MAX, REWARD_MAX))
     """On a collision (off-grid, obstacle, ROI wall, or another agent when blocking)."""
-    target: float = 10.0
+    target: float = checked(10.0, Float(-REWARD_MAX, REWARD_MAX))
     """On taking a free target."""
-    roi: float = 0.0
+    roi: float = checked(0.0, Float(-REWARD_MAX, REWARD_MAX))
     """On entering the ROI from outside."""
-    team_success: float = 10.0
+    team_success: float = checked(10.0, Float(-REWARD_MAX, REWARD_MAX))
     """End-of-episode bonus r+ to every agent when all targets are taken."""
-    team_fail_on_target: float = -1.0
+    team_fail_on_target: float = checked(-1.0, Float(-REWARD_MAX, REWARD_MAX))
     """End-of-episode bonus to an agent on a target when some target is still free."""
-    team_fail_off_target: float = -2.0
+    team_fail_off_target: float = checked(-2.0, Float(-REWARD_MAX, REWARD_MAX))
     """End-of-episode bonus to an agent on no target when some target is still free."""
-    bonus: str = "td"
+    bonus: str = checked("td", Choice(choices=BONUS_MODES))
     """How the bonus reaches the Q-table: none | td (a terminal TD update of the agent's last
     state-action pair with the bonus as reward, bootstrapping from its final cell when that pair did
     not end it) | add (Q += alpha * bonus on that pair)."""
 
     def __post_init__(self) -> None:
-        _check_choice("rewards.bonus", self.bonus, BONUS_MODES)
-        for name in (
-            "collision",
-            "target",
-            "roi",
-            "team_success",
-            "team_fail_on_target",
-            "team_fail_off_target",
-        ):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or v != v:
-                raise _err(f"rewards.{name}", f"must be a number, got {v!r}")
-            setattr(self, name, float(v))
+        validate_fields(self)
 
 
 def sql_rewards(**kw) -> RewardScheme:

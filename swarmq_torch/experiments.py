@@ -14,9 +14,9 @@ from pathlib import Path
 import torch
 
 from .io import atomic_write_text
-from .methods import TrainConfig
+from .methods import METHODS, TrainConfig
 from .metrics import area_under_curve, mean_std, per_trial, welch_t
-from .train import TrainResult, evaluate, load_run, pretrain_roi, save_run, train, trial_worlds
+from .train import TrainResult, evaluate, load_run, pretrain_roi, train, trial_worlds
 
 #: The paper's numbers (Tables II and III, Section V.B, and the p-values of Section V.C.2).
 PAPER = {
@@ -31,28 +31,6 @@ PAPER = {
 def _log(quiet, *a):
     if not quiet:
         print(*a, flush=True)
-
-
-def write_run_outputs(res: TrainResult, out) -> dict:
-    """Everything ``swarmq train`` writes besides the checkpoint: config, episodes, summary, curve."""
-    summ = save_run(res, out)
-    try:
-        from .render import learning_curve
-
-        learning_curve(
-            Path(out) / "learning_curve.png",
-            {
-                res.config.method: res.metrics["team_steps"]
-                .reshape(res.config.trials, -1, res.config.episodes)
-                .double()
-                .mean(1)
-            },
-            title=f"{res.config.method}, K={res.q1.shape[1]}, {res.config.trials} trials (mean, min-max band)",
-            window_start=res.config.window_start(),
-        )
-    except ImportError:
-        pass
-    return summ
 
 
 def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
@@ -100,13 +78,9 @@ def _machine() -> str:
 
 
 def _cfg(base: TrainConfig, **kw) -> TrainConfig:
-    d = copy.deepcopy(base.to_dict())
-    world = d.pop("world")
-    wkw = kw.pop("world", {})
-    world.update(wkw)
-    d.update(kw)
-    d["world"] = world
-    return TrainConfig.from_dict(d)
+    """``base`` with fields replaced (``world={...}`` replaces world fields one by one)."""
+    world = {f"world.{k}": v for k, v in kw.pop("world", {}).items()}
+    return base.replace({**kw, **world})
 
 
 def _trial_curves(res: TrainResult) -> torch.Tensor:
@@ -461,7 +435,7 @@ def run_sensitivity(
     for name, what, kw in SENSITIVITY:
         kw = kw(base) if callable(kw) else kw
         for m in methods:
-            spec_decomp = m != "sql"
+            spec_decomp = METHODS[m].decompose
             if not spec_decomp and any(
                 k in kw for k in ("roi_explore", "roi_border", "reselect", "roi_assign")
             ):
@@ -632,4 +606,4 @@ def _p(t: dict) -> str:
     return "< 1e-300" if t["p"] == 0 else f"{t['p']:.3g}"
 
 
-__all__ = ["reproduce", "write_run_outputs", "render_run", "evaluate", "PAPER", "SENSITIVITY"]
+__all__ = ["reproduce", "render_run", "evaluate", "PAPER", "SENSITIVITY"]

@@ -8,8 +8,6 @@ from pathlib import Path
 
 import torch
 
-CHECKPOINT_FORMAT = "swarmq-checkpoint-v1"
-
 
 def _atomic(path, write) -> None:
     path = Path(path)
@@ -43,8 +41,9 @@ def atomic_torch_save(path, obj) -> None:
     _atomic(path, lambda f: torch.save(obj, f))
 
 
-def load_checkpoint(path) -> dict:
-    """Load one of our checkpoints without executing code from it (``weights_only=True``)."""
+def load_checkpoint(path, fmt: str = "swarmq-checkpoint-v2") -> dict:
+    """Load one of our checkpoints without executing code from it (``weights_only=True``) and check
+    its format tag; the content is validated by :func:`swarmq_torch.runs.read_checkpoint`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint: no such file {path}")
@@ -54,8 +53,12 @@ def load_checkpoint(path) -> dict:
         raise ValueError(
             f"checkpoint: {path} is not a swarmq checkpoint ({type(e).__name__}: {e})"
         ) from None
-    if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
+    tag = obj.get("format") if isinstance(obj, dict) else None
+    if isinstance(tag, str) and tag.startswith("swarmq-checkpoint-") and tag != fmt:
         raise ValueError(
-            f"checkpoint: {path} is not a swarmq checkpoint (format {CHECKPOINT_FORMAT!r} missing)"
+            f"checkpoint: {path} has format {tag!r}, this version reads {fmt!r} "
+            "(written by another swarmq version; start the run over with --force)"
         )
+    if tag != fmt:
+        raise ValueError(f"checkpoint: {path} is not a swarmq checkpoint (format {fmt!r} missing)")
     return obj

@@ -17,14 +17,31 @@ over the targets still free (Eq. 5) and choosing again when that target is taken
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from .dynamics import ROI_BORDERS, RewardScheme, sql_rewards, subtask1_rewards
-from .world import WorldConfig, _check_choice, _err, from_dict
+from .config import (
+    SEED_MAX,
+    Bool,
+    Check,
+    Choice,
+    Device,
+    Float,
+    Int,
+    Table,
+    apply_overrides,
+    checked,
+    from_dict,
+    load_file,
+    validate_fields,
+)
+from .config import err as _err
+from .dynamics import BONUS_MODES, ROI_BORDERS, RewardScheme, sql_rewards, subtask1_rewards
+from .world import WorldConfig
 
 
 @dataclass(frozen=True)
@@ -51,6 +68,24 @@ SAE_STRATEGIES = ("best", "average")
 ROI_ASSIGN = ("eq5", "reserve")
 
 
+@dataclasses.dataclass(frozen=True)
+class WorldTable(Check):
+    """The ``world`` field: a :class:`WorldConfig` or a dict of its fields."""
+
+    def describe(self) -> str:
+        return "a table of world fields"
+
+    def check(self, name, v):
+        if isinstance(v, WorldConfig):
+            return v
+        if isinstance(v, dict):
+            return WorldConfig.from_dict(v, name)
+        raise _err(name, f"expected {self.describe()}, got {v!r}")
+
+    def bad_values(self) -> list:
+        return [*super().bad_values(), 5, "x", [1]]
+
+
 @dataclass
 class TrainConfig:
     """One training run: a method on a world, ``trials`` independent repetitions batched together.
@@ -58,138 +93,94 @@ class TrainConfig:
     Defaults are the paper's Table I and Section V (16 agents, box formation, 50 x 50, 5 % obstacles).
     """
 
-    method: str = "sql-sie"
+    method: str = checked("sql-sie", Choice(choices=tuple(METHODS)))
     """sql | sql-sae | sql-d | sql-sie | sql-d-sae."""
-    trials: int = 10
+    trials: int = checked(10, Int(1))
     """Independent repetitions (worlds in one batch)."""
-    episodes: int = 10000
+    episodes: int = checked(10000, Int(1))
     """T, episodes per trial."""
-    max_steps: int = 1000
+    max_steps: int = checked(1000, Int(1))
     """phi, the step limit of an episode (Algorithm 1's ``while phi < phi_max`` read as 1000 steps)."""
-    seed: int = 0
-    """Run seed: keys the random stream of every world."""
-    alpha: float = 0.1
+    seed: int = checked(0, Int(0, SEED_MAX))
+    """Run seed, in [0, 2**32): keys the random stream of every world."""
+    alpha: float = checked(0.1, Float(0.0, 1.0, lo_open=True))
     """Learning rate, in (0, 1]."""
-    gamma: float = 0.9
+    gamma: float = checked(0.9, Float(0.0, 1.0))
     """Discount factor, in [0, 1]."""
-    eps0: float = 1.0
+    eps0: float = checked(1.0, Float(0.0, 1.0))
     """Initial epsilon."""
-    eps_decay: float = 0.001
+    eps_decay: float = checked(0.001, Float(0.0, 1.0, hi_open=True))
     """Per-episode relative decay: eps_t = max(eps_min, eps0 * (1 - eps_decay) ** t)."""
-    eps_min: float = 0.05
+    eps_min: float = checked(0.05, Float(0.0, 1.0))
     """Epsilon floor."""
-    q_init: float = 0.0
+    q_init: float = checked(0.0, Float(-1e6, 1e6))
     """Initial value of every Q entry (0: the paper's reading; > 0: optimistic)."""
-    tie_break: str = "random"
+    tie_break: str = checked("random", Choice(choices=TIE_BREAKS))
     """Greedy ties: random (uniform over the tied actions) | first (lowest action index)."""
-    share_period: int = 1
+    share_period: int = checked(1, Int(1))
     """P: share (SIE or SAE) after every P-th episode of a world."""
-    sae_worlds: int = 4
+    sae_worlds: int = checked(4, Int(1, 1024))
     """W, learning worlds per trial for the SAE methods."""
-    sae_strategy: str = "best"
+    sae_strategy: str = checked("best", Choice(choices=SAE_STRATEGIES))
     """SAE exchange: best (copy the tables of the world with the fewest team steps over the period) |
     average (element-wise mean)."""
-    rewards: dict | None = None
+    rewards: dict | None = checked(None, Table(optional=True))
     """Overrides of the method's reward scheme (keys of RewardScheme)."""
-    bonus: str | None = None
+    bonus: str | None = checked(None, Choice(optional=True, choices=BONUS_MODES))
     """Shortcut for rewards.bonus: none | td | add (default: td for SQL, none for decomposed methods)."""
-    roi_border: str | None = None
+    roi_border: str | None = checked(None, Choice(optional=True, choices=ROI_BORDERS))
     """free | wall (default: wall for decomposed methods, free for SQL): may an agent inside the ROI step out."""
-    roi_explore: bool = False
+    roi_explore: bool = checked(False, Bool())
     """Decomposed: explore (epsilon-greedy) inside the ROI instead of following Q^k* greedily."""
-    roi_learn: bool = False
+    roi_learn: bool = checked(False, Bool())
     """Decomposed: keep learning the ROI tables during sub-task 2."""
-    reselect: str = "on_taken"
+    reselect: str = checked("on_taken", Choice(choices=RESELECT))
     """Decomposed: choose k* (Eq. 5) on entry and again when k* is taken | every_step."""
-    roi_assign: str = "eq5"
+    roi_assign: str = checked("eq5", Choice(choices=ROI_ASSIGN))
     """Decomposed: eq5 (the paper's per-agent choice over free targets) | reserve (ours, coordinated:
     Eq. 5 over the free targets that no other agent in the ROI has chosen, falling back to eq5)."""
-    agent_blocking: bool = False
+    agent_blocking: bool = checked(False, Bool())
     """Agents block each other (the paper names no agent-agent collisions)."""
-    map_per_trial: bool = False
+    map_per_trial: bool = checked(False, Bool())
     """One obstacle map per trial (seed world.seed + trial) instead of one map for all."""
-    roi_episodes: int = 1000
+    roi_episodes: int = checked(1000, Int(1))
     """ROI pre-training episodes (Section V.B)."""
-    roi_max_steps: int = 100
+    roi_max_steps: int = checked(100, Int(1))
     """ROI pre-training step limit."""
-    roi_eps_decay: float = 0.005
+    roi_eps_decay: float = checked(0.005, Float(0.0, 1.0, hi_open=True))
     """ROI pre-training epsilon decay (0.5 %)."""
-    floor_episode: int = 3000
+    floor_episode: int = checked(3000, Int(0))
     """Summaries average the episodes from this one on (the paper's 'after episode 3000')."""
-    eval_episodes: int = 1
+    eval_episodes: int = checked(1, Int(1))
     """Greedy evaluation episodes after training (epsilon 0, no learning)."""
-    backend: str = "auto"
+    backend: str = checked("auto", Choice(choices=BACKENDS))
     """auto | torch | numba (auto: numba on CPU when installed, else torch)."""
-    device: str = "cpu"
+    device: str = checked("cpu", Device())
     """cpu | cuda[:i]."""
-    threads: int | None = None
-    """torch/numba threads (default: 1 for torch, all cores for numba)."""
-    chunk_steps: int = 4096
+    threads: int | None = checked(None, Int(1, optional=True))
+    """torch/numba threads (default: 1 for torch, all cores for numba); at most the machine's cores."""
+    chunk_steps: int = checked(4096, Int(1))
     """Steps per kernel call (does not change results)."""
-    checkpoint_every: int = 1000
+    checkpoint_every: int = checked(1000, Int(1))
     """Write a checkpoint every this many episodes (per world) when training with an out dir."""
-    world: WorldConfig = field(default_factory=WorldConfig)
+    world: WorldConfig = checked(check=WorldTable(), factory=WorldConfig)
     """The environment."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.world, dict):
-            self.world = WorldConfig.from_dict(self.world)
-        _check_choice("method", self.method, tuple(METHODS))
-        for name in (
-            "trials",
-            "episodes",
-            "max_steps",
-            "share_period",
-            "sae_worlds",
-            "roi_episodes",
-            "roi_max_steps",
-            "eval_episodes",
-            "chunk_steps",
-            "checkpoint_every",
-        ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise _err(name, f"must be an integer >= 1, got {v!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise _err("seed", f"must be an integer >= 0, got {self.seed!r}")
-        if not isinstance(self.floor_episode, int) or self.floor_episode < 0:
-            raise _err("floor_episode", f"must be an integer >= 0, got {self.floor_episode!r}")
+        validate_fields(self)
+        if self.map_per_trial and self.world.seed + self.trials - 1 > SEED_MAX:
+            raise _err(
+                "world.seed",
+                f"with map_per_trial the seeds world.seed + trial must stay below 2**32, got {self.world.seed}",
+            )
+        self.reward_scheme()  # validates the keys and values of rewards
 
-        def num(name, lo, hi, lo_open=False, hi_open=False):
-            v = getattr(self, name)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
-            if ok:
-                ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
-            if not ok:
-                lb = "(" if lo_open else "["
-                rb = ")" if hi_open else "]"
-                raise _err(name, f"must be in {lb}{lo}, {hi}{rb}, got {v!r}")
-            setattr(self, name, float(v))
-
-        num("alpha", 0.0, 1.0, lo_open=True)
-        num("gamma", 0.0, 1.0)
-        num("eps0", 0.0, 1.0)
-        num("eps_decay", 0.0, 1.0, hi_open=True)
-        num("roi_eps_decay", 0.0, 1.0, hi_open=True)
-        num("eps_min", 0.0, 1.0)
-        num("q_init", -1e6, 1e6)
-        _check_choice("tie_break", self.tie_break, TIE_BREAKS)
-        _check_choice("sae_strategy", self.sae_strategy, SAE_STRATEGIES)
-        _check_choice("reselect", self.reselect, RESELECT)
-        _check_choice("roi_assign", self.roi_assign, ROI_ASSIGN)
-        _check_choice("backend", self.backend, BACKENDS)
-        if self.roi_border is not None:
-            _check_choice("roi_border", self.roi_border, ROI_BORDERS)
-        if self.bonus is not None:
-            _check_choice("bonus", self.bonus, ("none", "td", "add"))
-        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
-            raise _err("threads", f"must be an integer >= 1, got {self.threads!r}")
-        if not isinstance(self.device, str) or not (
-            self.device == "cpu" or self.device.startswith("cuda")
-        ):
-            raise _err("device", f"got {self.device!r}, allowed values are 'cpu', 'cuda', 'cuda:N'")
-        if self.rewards is not None:
-            self.reward_scheme()  # validates keys and values
+    def replace(self, overrides: dict | None = None, **kw) -> TrainConfig:
+        """A copy with fields replaced; keys may be dotted (``{"world.width": 20}``). The one override
+        path of the CLI, the experiments and the sweeps."""
+        d = copy.deepcopy(self.to_dict())
+        apply_overrides(d, {**(overrides or {}), **kw})
+        return TrainConfig.from_dict(d)
 
     # ------------------------------------------------------------------ resolved views
     @property
@@ -207,15 +198,10 @@ class TrainConfig:
     def reward_scheme(self) -> RewardScheme:
         base = subtask1_rewards() if self.spec.decompose else sql_rewards()
         d = dataclasses.asdict(base)
-        if self.rewards:
-            names = list(d)
-            for k in self.rewards:
-                if k not in names:
-                    raise _err(f"rewards.{k}", f"unknown key; allowed keys are {', '.join(names)}")
-            d.update(self.rewards)
+        d.update(self.rewards or {})
         if self.bonus is not None:
             d["bonus"] = self.bonus
-        return RewardScheme(**d)
+        return from_dict(RewardScheme, d, "rewards")
 
     def resolved_roi_border(self) -> str:
         if self.roi_border is not None:
@@ -244,10 +230,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
-        d = dict(d)
-        if "world" in d:
-            d["world"] = WorldConfig.from_dict(d["world"])
-        return from_dict(cls, d, "config")
+        return from_dict(cls, d)
 
     def save(self, path) -> None:
         from .io import atomic_write_text
@@ -256,16 +239,19 @@ class TrainConfig:
 
 
 def load_config(path) -> dict:
-    """Read a JSON or TOML config file into a dict (validated by ``TrainConfig.from_dict``)."""
-    p = Path(path)
-    if not p.is_file():
-        raise _err("config", f"no such file: {p}")
-    text = p.read_text()
-    if p.suffix == ".toml":
-        import tomllib
-
-        return tomllib.loads(text)
-    return json.loads(text)
+    """Read a JSON or TOML config file into a dict (validated by ``TrainConfig.from_dict``). A relative
+    ``world.obstacle_map`` is taken from the config file's folder."""
+    d = load_file(path, "config")
+    if not isinstance(d, dict):
+        raise _err(
+            "config", f"{path} holds a {type(d).__name__}, expected a table of config fields"
+        )
+    world = d.get("world")
+    if isinstance(world, dict) and isinstance(world.get("obstacle_map"), str):
+        mp = Path(world["obstacle_map"]).expanduser()
+        if not mp.is_absolute():
+            world["obstacle_map"] = str(Path(path).resolve().parent / mp)
+    return d
 
 
 def epsilon_schedule(eps0: float, decay: float, eps_min: float, episodes: int):

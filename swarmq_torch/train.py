@@ -2,30 +2,47 @@
 
 from __future__ import annotations
 
-import csv
-import io
-import json
+import contextlib
 import os
 import resource
 import signal
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+import uuid
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from . import backends
 from .backends.state import Context, RunState, new_state
+from .config import ConfigError
+from .config import err as _err
 from .dynamics import RewardScheme, Tables, build_tables
-from .io import CHECKPOINT_FORMAT, atomic_torch_save, atomic_write_text, load_checkpoint
 from .methods import TrainConfig, epsilon_schedule
-from .metrics import SCALARS, mean_std, per_trial
+from .metrics import SCALARS
 from .rng import eps_thresholds, mix32
+from .runs import (
+    RunFolder,
+    RunInterrupted,
+    TrainResult,
+    check_resume,
+    load_run,
+    lower_bounds,
+    make_checkpoint,
+    metrics_from_state,
+    resize_episodes,
+    save_run,
+    worlds_hash,
+    write_outputs,
+)
 from .world import N_ACTIONS, World, make_world
 
-#: Config fields that may differ between a checkpoint and the run resuming it (they do not change results).
-RESUME_FREE = ("backend", "device", "threads", "chunk_steps", "checkpoint_every")
+#: Seed mixers that key the ROI pre-training and the greedy evaluation streams apart from training.
+ROI_SEED_SALT = 0x5A17
+EVAL_SEED_SALT = 0xE7A1
+#: Steps per backend call outside training (ROI pre-training, greedy evaluation): no effect on results.
+AUX_CHUNK = {"numba": 4096, "torch": 64}
+EVAL_CHUNK = {"numba": 1024, "torch": 64}
 
 
 def set_threads(n: int | None) -> int:
@@ -36,13 +53,61 @@ def set_threads(n: int | None) -> int:
 
 # --------------------------------------------------------------------------- worlds and contexts
 def trial_worlds(cfg: TrainConfig) -> list[World]:
-    """One world for all trials, or one per trial (seed ``world.seed + trial``)."""
-    if cfg.map_per_trial:
-        return [make_world(cfg.world, seed=cfg.world.seed + i) for i in range(cfg.trials)]
-    w = make_world(cfg.world)
-    if w.n_agents != cfg.world.agents and cfg.world._map_rows() is None:
-        raise ValueError(f"world.agents: {cfg.world.agents} but the world has {w.n_agents}")
-    return [w]
+    """One world for all trials, or one per trial (seed ``world.seed + trial``); errors name the
+    ``world.`` field. Decomposed methods need every target inside the ROI."""
+    try:
+        if cfg.map_per_trial:
+            ws = [make_world(cfg.world, seed=cfg.world.seed + i) for i in range(cfg.trials)]
+        else:
+            ws = [make_world(cfg.world)]
+    except ConfigError as e:
+        raise e.within("world") from None
+    if cfg.spec.decompose:
+        for w in ws:
+            for x, y in w.targets:
+                if not w.in_rect(w.roi, x, y):
+                    raise _err(
+                        "world.targets",
+                        f"target ({x}, {y}) lies outside the ROI {w.roi}; {cfg.method} decomposes "
+                        "the task at the ROI and needs every target inside it",
+                    )
+    return ws
+
+
+def resolve_threads(requested: int | None, backend: str) -> int:
+    """Threads for ``backend``: at most the machine's cores (default 1 for torch, all for numba)."""
+    cores = os.cpu_count() or 1
+    if requested is not None and requested > cores:
+        raise _err("threads", f"{requested} exceeds the {cores} cores of this machine")
+    if requested is not None:
+        return requested
+    return 1 if backend == "torch" else cores
+
+
+def check_memory(cfg: TrainConfig, worlds: list[World]) -> None:
+    """Refuse, naming the field, a run whose tensors cannot fit in this machine's memory (a huge
+    ``episodes`` or ``trials`` would otherwise fail deep inside an allocation)."""
+    w = worlds[0]
+    K, S, R, B = w.n_agents, w.n_states, w.n_roi_states, cfg.batch
+    per_episode = 5 * 8 + 1 + 4 * K  # the out_* tensors of one world and episode
+    parts = {
+        "episodes": B * cfg.episodes * per_episode,
+        "trials": B * K * (S + (R if cfg.spec.decompose else 0)) * N_ACTIONS * 4 + B * S,
+        "roi_episodes": (cfg.trials * K * cfg.roi_episodes * per_episode)
+        if cfg.spec.decompose
+        else 0,
+    }
+    # A checkpoint and the greedy evaluation copy the state once more.
+    need = 2 * sum(parts.values())
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > have:
+        name = max(parts, key=parts.get)
+        raise _err(
+            name,
+            f"this run needs about {need / 2**30:.1f} GiB of memory ({cfg.trials} trials x "
+            f"{cfg.episodes} episodes, {K} agents on {S} cells) but this machine has "
+            f"{have / 2**30:.1f} GiB",
+        )
 
 
 def make_context(
@@ -151,7 +216,7 @@ def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResu
         n_agents=1,
         episodes=T,
         max_steps=cfg.roi_max_steps,
-        seed=int(mix32((cfg.seed ^ 0x5A17) & 0xFFFFFFFF)),
+        seed=int(mix32((cfg.seed ^ ROI_SEED_SALT) & 0xFFFFFFFF)),
         group=1,
         alpha=cfg.alpha,
         gamma=cfg.gamma,
@@ -169,7 +234,7 @@ def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResu
     )
     backend = backends.resolve(cfg.backend, str(device))
     while int(st.ep.min()) < T:
-        backends.advance(ctx, st, backend, 4096 if backend == "numba" else 64, cfg.threads)
+        backends.advance(ctx, st, backend, AUX_CHUNK[backend], cfg.threads)
     qroi = st.q1[:, 0].reshape(cfg.trials, Kt, R, N_ACTIONS)
     steps = st.out_team.reshape(cfg.trials, Kt, T)
     return RoiResult(
@@ -178,54 +243,6 @@ def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResu
         seconds=time.perf_counter() - t0,
         agent_steps=int(st.out_agent_steps.sum()),
     )
-
-
-# --------------------------------------------------------------------------- results
-@dataclass
-class TrainResult:
-    """Metrics are ``[trials * W, episodes]`` tensors (W = SAE worlds per trial, else 1)."""
-
-    config: TrainConfig
-    metrics: dict
-    q1: torch.Tensor
-    qroi: torch.Tensor | None
-    roi_steps: torch.Tensor | None
-    lower_bound: list
-    timings: dict
-    agent_steps: int
-    evaluation: dict = field(default_factory=dict)
-
-    def summary(self) -> dict:
-        cfg = self.config
-        n, ws = cfg.trials, cfg.window_start()
-        m = self.metrics
-        out = {
-            "method": cfg.method,
-            "agents": int(self.q1.shape[1]),
-            "trials": n,
-            "episodes": cfg.episodes,
-            "window_start": ws,
-            "floor_reached_episode": cfg.floor_reached_episode(),
-            "wall_seconds": self.timings.get("total_seconds"),
-            "agent_steps": self.agent_steps,
-            "agent_steps_per_second": self.agent_steps
-            / max(self.timings.get("train_seconds", 0.0), 1e-9),
-            "team_steps_after": mean_std(per_trial(m["team_steps"], n, ws)),
-            "gap_after": mean_std(per_trial(m["gap"], n, ws)),
-            "first_step_after": mean_std(per_trial(m["first_step"], n, ws)),
-            "success_after": mean_std(per_trial(m["success"], n, ws)),
-            "collisions_after": mean_std(per_trial(m["collisions"], n, ws)),
-            "lower_bound": mean_std(torch.tensor(self.lower_bound, dtype=torch.float64)),
-            "timings": self.timings,
-        }
-        if self.evaluation:
-            ev = self.evaluation
-            out["greedy_team_steps"] = mean_std(per_trial(ev["team_steps"], n, 0))
-            out["greedy_success"] = mean_std(per_trial(ev["success"], n, 0))
-            lb = torch.tensor(self.lower_bound, dtype=torch.float64)
-            gts = per_trial(ev["team_steps"], n, 0)
-            out["optimality_gap"] = mean_std((gts - lb) / lb.clamp(min=1))
-        return out
 
 
 def _tables_for(cfg: TrainConfig, worlds, device):
@@ -242,16 +259,11 @@ def _map_idx(cfg: TrainConfig) -> list[int]:
     return [(b // W) if cfg.map_per_trial else 0 for b in range(cfg.batch)]
 
 
-def _lower_bounds(cfg: TrainConfig, worlds: list[World]) -> list[int]:
-    lbs = [w.lower_bound() for w in worlds]
-    return [lbs[i if cfg.map_per_trial else 0] for i in range(cfg.trials)]
-
-
 def greedy_setup(result: TrainResult, episodes: int, seed: int, worlds=None):
     """A CPU context and fresh run state that replay the trained tables greedily (epsilon 0, no
     learning, no sharing) for ``episodes`` episodes; returns ``(ctx, state, worlds)``."""
     cfg = result.config
-    worlds = worlds or trial_worlds(cfg)
+    worlds = worlds or result.worlds or trial_worlds(cfg)
     tables = _tables_for(cfg, worlds, "cpu")
     ctx = make_context(
         cfg,
@@ -281,26 +293,15 @@ def evaluate(
     tensors ``[B, episodes]``. Ties are still split at random (from an evaluation seed)."""
     cfg = result.config
     episodes = cfg.eval_episodes if episodes is None else episodes
-    seed = int(mix32((cfg.seed ^ 0xE7A1) & 0xFFFFFFFF)) if seed is None else seed
+    seed = int(mix32((cfg.seed ^ EVAL_SEED_SALT) & 0xFFFFFFFF)) if seed is None else seed
     ctx, st, _ = greedy_setup(result, episodes, seed, worlds)
     backend = backends.resolve(cfg.backend, "cpu")
     while int(st.ep.min()) < episodes:
-        backends.advance(ctx, st, backend, 1024 if backend == "numba" else 64, cfg.threads)
+        backends.advance(ctx, st, backend, EVAL_CHUNK[backend], cfg.threads)
     from .metrics import episode_metrics
 
     td = episode_metrics(st, 0, episodes)
     return {k: td[k] for k in SCALARS}
-
-
-def _check_resume(cfg: TrainConfig, saved: dict) -> None:
-    now = cfg.to_dict()
-    for k, v in saved.items():
-        if k in RESUME_FREE:
-            continue
-        if now.get(k) != v:
-            raise ValueError(
-                f"resume: config field {k!r} differs from the checkpoint ({v!r} there, {now.get(k)!r} now)"
-            )
 
 
 def train(
@@ -310,143 +311,201 @@ def train(
     progress: bool = False,
     stop_after: int | None = None,
     qf=None,
+    force: bool = False,
 ) -> TrainResult:
-    """Train ``cfg``; with ``out`` write checkpoints there (atomically, every ``checkpoint_every``
-    episodes) and resume from ``out/checkpoint.pt`` when ``resume``. ``stop_after`` stops (with a
-    checkpoint) once every world has done that many episodes: the test hook for interrupted runs.
-    Ctrl-C writes a checkpoint and re-raises ``KeyboardInterrupt``."""
-    t_start = time.perf_counter()
+    """Train ``cfg``. With ``out`` the run folder is locked, claimed and filled (``config.json``,
+    ``run.json``, ``checkpoint.pt`` every ``checkpoint_every`` episodes, and at the end
+    ``episodes.csv``, ``summary.json``, ``learning_curve.png``): a non-empty folder is refused unless
+    ``resume`` (continue its run, under an unchanged config but for ``runs.RESUME_FREE``) or ``force``
+    (start over). ``stop_after`` stops (with a checkpoint) once every world has done that many
+    episodes: the test hook for interrupted runs. Ctrl-C or SIGTERM writes a checkpoint and raises
+    :class:`~swarmq_torch.runs.RunInterrupted` (a ``KeyboardInterrupt``)."""
+    if resume and out is None:
+        raise _err("resume", "needs the run folder (out) to resume from")
     if cfg.device != "cpu" and not torch.cuda.is_available():
-        raise ValueError(f"device: {cfg.device!r} requested but CUDA is not available")
-    device = cfg.device
-    backend = backends.resolve(cfg.backend, device, tabular=qf is None)
-    threads = (
-        cfg.threads if cfg.threads is not None else (1 if backend == "torch" else os.cpu_count())
-    )
-    set_threads(1 if backend == "numba" else threads)
+        raise _err("device", f"{cfg.device!r} requested but CUDA is not available")
+    backend = backends.resolve(cfg.backend, cfg.device, tabular=qf is None)
+    threads = resolve_threads(cfg.threads, backend)
     worlds = trial_worlds(cfg)
-    tables = _tables_for(cfg, worlds, device)
-    K, S, B = tables.n_agents, tables.n_states, cfg.batch
-    ckpt_path = Path(out) / "checkpoint.pt" if out is not None else None
-    ctx = make_context(cfg, tables)
-    timings = {"roi_seconds": 0.0}
-    roi = None
-    if resume:
-        if ckpt_path is None or not ckpt_path.is_file():
-            raise FileNotFoundError(f"resume: no checkpoint at {ckpt_path}")
-        ck = load_checkpoint(ckpt_path)
-        _check_resume(cfg, ck["config"])
-        st = RunState.from_state_dict(ck["state"]).to(device)
-        roi_steps = ck.get("roi_steps")
-        timings = dict(json.loads(ck["timings"]))
-    else:
-        roi_steps = None
+    check_memory(cfg, worlds)
+    folder = RunFolder(out) if out is not None else None
+    with folder or contextlib.nullcontext(), _sigterm_as_interrupt():
+        run = _Run(cfg, worlds, backend, threads, folder, qf)
+        return run.execute(resume, force, progress, stop_after)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM behaves like Ctrl-C (a checkpoint, then ``RunInterrupted``) for the whole run, ROI
+    pre-training included."""
+
+    def handler(*_):
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not in the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+class _Run:
+    """One call of :func:`train`: the state, its checkpoints and the loop."""
+
+    def __init__(self, cfg, worlds, backend, threads, folder: RunFolder | None, qf):
+        self.cfg, self.worlds, self.backend, self.threads = cfg, worlds, backend, threads
+        self.folder, self.qf = folder, qf
+        self.t_start = time.perf_counter()
+        set_threads(1 if backend == "numba" else threads)
+        self.tables = _tables_for(cfg, worlds, cfg.device)
+        self.ctx = make_context(cfg, self.tables)
+        self.timings: dict = {"roi_seconds": 0.0}
+        self.st: RunState | None = None
+        self.roi_steps = None
+        self.run_id = uuid.uuid4().hex
+        self.saved_episode: int | None = None
+
+    def save(self) -> None:
+        if self.folder is None or self.st is None:
+            return
+        ck = make_checkpoint(
+            self.cfg, self.st, self.worlds, self.run_id, self.roi_steps, self.timings
+        )
+        self.folder.save_checkpoint(ck)
+        self.saved_episode = int(self.st.ep.min())
+
+    def start(self, resume: bool, force: bool) -> None:
+        cfg, device = self.cfg, self.cfg.device
+        if resume:
+            ck = self.folder.checkpoint()
+            check_resume(cfg, ck.config, int(ck.state.ep.max()))
+            if worlds_hash(self.worlds) != worlds_hash(ck.worlds):
+                raise _err(
+                    "world",
+                    "the maps this config builds differ from the ones the run was trained on "
+                    "(was the obstacle_map file edited?)",
+                )
+            st = ck.state
+            if cfg.episodes != ck.config.episodes:
+                st = resize_episodes(st, cfg.episodes)
+            self.st, self.roi_steps, self.run_id = st.to(device), ck.roi_steps, ck.run_id
+            self.timings = dict(ck.timings)
+            self.folder.write_info(self.run_id, "running", cfg)
+            cfg.save(self.folder.path / "config.json")
+            self.saved_episode = int(self.st.ep.min())
+            return
+        if self.folder is not None:
+            self.run_id = self.folder.start(cfg, force)
+        B, K, S = cfg.batch, self.tables.n_agents, self.tables.n_states
         if cfg.spec.decompose:
-            roi = pretrain_roi(cfg, worlds, device)
+            roi = pretrain_roi(cfg, self.worlds, device)
             qroi = roi.qroi.repeat_interleave(cfg.worlds_per_trial, dim=0)
-            roi_steps = roi.steps
-            timings["roi_seconds"] = roi.seconds
+            self.roi_steps = roi.steps
+            self.timings["roi_seconds"] = roi.seconds
         else:
             qroi = torch.zeros(B, 1, 1, N_ACTIONS, device=device)
         q1 = torch.full((B, K, S, N_ACTIONS), cfg.q_init, dtype=torch.float32, device=device)
-        st = new_state(ctx, B, q1, qroi, _map_idx(cfg), torch.arange(B), device)
+        self.st = new_state(self.ctx, B, q1, qroi, _map_idx(cfg), torch.arange(B), device)
+        self.save()  # from here on a killed run can resume
 
-    def save_ckpt():
-        if ckpt_path is None:
-            return
-        atomic_torch_save(
-            ckpt_path,
-            {
-                "format": CHECKPOINT_FORMAT,
-                "config": cfg.to_dict(),
-                "state": {k: v.cpu() for k, v in st.state_dict().items()},
-                "roi_steps": roi_steps,
-                "timings": json.dumps(timings),
-            },
+    def execute(self, resume, force, progress, stop_after) -> TrainResult:
+        cfg = self.cfg
+        t_train = None
+        try:
+            self.start(resume, force)
+            from .collector import EpisodeCollector
+
+            st = self.st
+            eps = epsilon_schedule(cfg.eps0, cfg.eps_decay, cfg.eps_min, cfg.episodes)
+            col = EpisodeCollector(
+                self.ctx, st, self.backend, episodes_per_batch=min(100, cfg.checkpoint_every, cfg.episodes),
+                chunk_steps=cfg.chunk_steps if self.backend == "numba" else 1, qf=self.qf,
+                threads=self.threads, eps=eps,
+            )  # fmt: skip
+            bar = _progress(progress, cfg.episodes, int(st.ep.min()), f"{cfg.method} x{cfg.trials}")
+            t_train = time.perf_counter()
+            steps_before = col.agent_steps()
+            interrupted, first_chunk = self._loop(col, bar, stop_after, t_train)
+        except KeyboardInterrupt:
+            if t_train is not None:
+                self._add_train_time(t_train)
+                self.save()
+            raise RunInterrupted(
+                self.folder.path / "checkpoint.pt" if self.saved_episode is not None else None,
+                self.saved_episode,
+            ) from None
+        self._add_train_time(t_train)
+        self.timings["first_chunk_seconds"] = first_chunk
+        self.timings["agent_steps_this_call"] = col.agent_steps() - steps_before
+        if interrupted:
+            self.save()
+        return self._finish(col, interrupted)
+
+    def _loop(self, col, bar, stop_after, t_train):
+        cfg, st = self.cfg, self.st
+        first_chunk = None
+        last_ckpt = int(st.ep.min())
+        try:
+            for td in col:
+                if first_chunk is None:
+                    first_chunk = time.perf_counter() - t_train
+                hi = int(td["episode"].max()) + 1 if td.numel() else int(st.ep.min())
+                if bar is not None:
+                    bar.update(hi - bar.n)
+                    bar.set_postfix(team_steps=f"{td['team_steps'].float().mean():.0f}")
+                # Progress every 100 episodes; a checkpoint each time a checkpoint_every boundary
+                # is crossed.
+                if hi // cfg.checkpoint_every > last_ckpt // cfg.checkpoint_every:
+                    self.save()
+                    last_ckpt = hi
+                if stop_after is not None and hi >= stop_after and hi < cfg.episodes:
+                    return True, first_chunk
+        finally:
+            if bar is not None:
+                bar.close()
+        return False, first_chunk
+
+    def _add_train_time(self, t_train: float) -> None:
+        self.timings["train_seconds"] = (
+            self.timings.get("train_seconds", 0.0) + time.perf_counter() - t_train
         )
 
-    from .collector import EpisodeCollector
-
-    eps = epsilon_schedule(cfg.eps0, cfg.eps_decay, cfg.eps_min, cfg.episodes)
-    col = EpisodeCollector(
-        ctx, st, backend, episodes_per_batch=min(100, cfg.checkpoint_every, cfg.episodes),
-        chunk_steps=cfg.chunk_steps if backend == "numba" else 1, qf=qf, threads=threads, eps=eps,
-    )  # fmt: skip
-    bar = _progress(progress, cfg.episodes, int(st.ep.min()), f"{cfg.method} x{cfg.trials}")
-    t_train = time.perf_counter()
-    steps_before = col.agent_steps()
-    first_chunk = None
-    interrupted = False
-    old_handler = signal.getsignal(signal.SIGTERM)
-    try:
-        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    except ValueError:  # not in the main thread
-        old_handler = None
-    try:
-        last_ckpt = int(st.ep.min())
-        for td in col:
-            if first_chunk is None:
-                first_chunk = time.perf_counter() - t_train
-            hi = int(td["episode"].max()) + 1 if td.numel() else int(st.ep.min())
-            if bar is not None:
-                bar.update(hi - bar.n)
-                bar.set_postfix(team_steps=f"{td['team_steps'].float().mean():.0f}")
-            # Progress every 100 episodes; a checkpoint each time a checkpoint_every boundary is crossed.
-            if hi // cfg.checkpoint_every > last_ckpt // cfg.checkpoint_every:
-                save_ckpt()
-                last_ckpt = hi
-            if stop_after is not None and hi >= stop_after and hi < cfg.episodes:
-                interrupted = True
-                break
-    except KeyboardInterrupt:
-        timings["train_seconds"] = timings.get("train_seconds", 0.0) + time.perf_counter() - t_train
-        save_ckpt()
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
-    timings["train_seconds"] = timings.get("train_seconds", 0.0) + time.perf_counter() - t_train
-    timings["first_chunk_seconds"] = first_chunk
-    timings["agent_steps_this_call"] = col.agent_steps() - steps_before
-    if interrupted:
-        save_ckpt()
-    metrics = _metrics_from_state(st)
-    res = TrainResult(
-        config=cfg,
-        metrics=metrics,
-        q1=st.q1.cpu(),
-        qroi=st.qroi.cpu() if cfg.spec.decompose else None,
-        roi_steps=roi_steps,
-        lower_bound=_lower_bounds(cfg, worlds),
-        timings=timings,
-        agent_steps=col.agent_steps(),
-    )
-    if not interrupted and qf is None:
-        t_eval = time.perf_counter()
-        res.evaluation = evaluate(res, worlds=worlds)
-        timings["eval_seconds"] = time.perf_counter() - t_eval
-    timings["total_seconds"] = (
-        timings.get("roi_seconds", 0.0)
-        + timings["train_seconds"]
-        + timings.get("eval_seconds", 0.0)
-    )
-    timings["wall_seconds_this_call"] = time.perf_counter() - t_start
-    timings["backend"] = backend
-    timings["threads"] = threads
-    if ckpt_path is not None:
-        save_ckpt()
-    return res
-
-
-def _metrics_from_state(st: RunState) -> dict:
-    from .metrics import episode_metrics
-
-    T = st.out_team.shape[1]
-    done = int(st.ep.min())
-    td = episode_metrics(st, 0, max(done, 0) if done < T else T)
-    return {k: td[k] for k in (*SCALARS, "return")}
+    def _finish(self, col, interrupted: bool) -> TrainResult:
+        cfg, st, timings = self.cfg, self.st, self.timings
+        res = TrainResult(
+            config=cfg,
+            metrics=metrics_from_state(st),
+            q1=st.q1.cpu(),
+            qroi=st.qroi.cpu() if cfg.spec.decompose else None,
+            roi_steps=self.roi_steps,
+            lower_bound=lower_bounds(cfg, self.worlds),
+            timings=timings,
+            agent_steps=col.agent_steps(),
+            worlds=self.worlds,
+            run_id=self.run_id,
+        )
+        if not interrupted and self.qf is None:
+            t_eval = time.perf_counter()
+            res.evaluation = evaluate(res, worlds=self.worlds)
+            timings["eval_seconds"] = time.perf_counter() - t_eval
+        timings["total_seconds"] = (
+            timings.get("roi_seconds", 0.0)
+            + timings["train_seconds"]
+            + timings.get("eval_seconds", 0.0)
+        )
+        timings["wall_seconds_this_call"] = time.perf_counter() - self.t_start
+        timings["backend"] = self.backend
+        timings["threads"] = self.threads
+        if self.folder is not None:
+            self.save()
+            if not interrupted:
+                write_outputs(res, self.folder.path)
+                self.folder.write_info(self.run_id, "finished", cfg)
+        return res
 
 
 def _progress(on: bool, total: int, initial: int, desc: str):
@@ -463,69 +522,12 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-# --------------------------------------------------------------------------- run folders
-def save_run(res: TrainResult, out) -> dict:
-    """Write ``config.json``, ``episodes.csv``, ``summary.json`` (and ``roi_steps.csv``) into ``out``;
-    returns the summary."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    res.config.save(out / "config.json")
-    m = res.metrics
-    B, T = m["team_steps"].shape
-    W = res.config.worlds_per_trial
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(
-        [
-            "trial",
-            "world",
-            "episode",
-            "team_steps",
-            "first_step",
-            "gap",
-            "success",
-            "on_targets",
-            "collisions",
-            "agent_steps",
-            "mean_return",
-        ]
-    )
-    cols = [m[k].tolist() for k in SCALARS]
-    mr = m["return"].double().mean(-1).tolist()
-    for b in range(B):
-        for e in range(T):
-            w.writerow([b // W, b % W, e, *(int(c[b][e]) for c in cols), f"{mr[b][e]:.4f}"])
-    atomic_write_text(out / "episodes.csv", buf.getvalue())
-    summ = res.summary()
-    atomic_write_text(out / "summary.json", json.dumps(summ, indent=2))
-    if res.roi_steps is not None:
-        rs = res.roi_steps
-        buf = io.StringIO()
-        w = csv.writer(buf)
-        w.writerow(["trial", "target", "episode", "steps"])
-        for i in range(rs.shape[0]):
-            for j in range(rs.shape[1]):
-                for e in range(rs.shape[2]):
-                    w.writerow([i, j, e, int(rs[i, j, e])])
-        atomic_write_text(out / "roi_steps.csv", buf.getvalue())
-    return summ
-
-
-def load_run(out) -> TrainResult:
-    """Rebuild a :class:`TrainResult` from a run folder (its checkpoint and config)."""
-    out = Path(out)
-    ck = load_checkpoint(out / "checkpoint.pt")
-    cfg = TrainConfig.from_dict(ck["config"])
-    st = RunState.from_state_dict(ck["state"])
-    worlds = trial_worlds(cfg)
-    res = TrainResult(
-        config=cfg,
-        metrics=_metrics_from_state(st),
-        q1=st.q1,
-        qroi=st.qroi if cfg.spec.decompose else None,
-        roi_steps=ck.get("roi_steps"),
-        lower_bound=_lower_bounds(cfg, worlds),
-        timings=json.loads(ck["timings"]),
-        agent_steps=int(st.out_agent_steps.sum()) + int(st.ep_agent_steps.sum()),
-    )
-    return res
+__all__ = [
+    "TrainResult",
+    "evaluate",
+    "load_run",
+    "pretrain_roi",
+    "save_run",
+    "train",
+    "trial_worlds",
+]

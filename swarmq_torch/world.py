@@ -26,12 +26,27 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from .bounds import bfs, bottleneck_assignment  # noqa: F401 - part of this module's API
+from .config import (
+    SEED_MAX,
+    Choice,
+    FilePath,
+    Float,
+    Int,
+    Points,
+    RectCheck,
+    Rows,
+    checked,
+    from_dict,
+    validate_fields,
+)
+from .config import err as _err
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 ACTION_NAMES = ("up", "down", "left", "right")
@@ -44,99 +59,54 @@ FORMATIONS = ("box", "line", "wedge", "ring", "explicit")
 Rect = tuple[int, int, int, int]
 
 
-def _err(field_name: str, msg: str) -> ValueError:
-    return ValueError(f"{field_name}: {msg}")
-
-
-def _check_choice(field_name: str, value, allowed) -> None:
-    if value not in allowed:
-        raise _err(field_name, f"got {value!r}, allowed values are {', '.join(map(repr, allowed))}")
-
-
-def _as_points(field_name: str, pts) -> list[tuple[int, int]] | None:
-    if pts is None:
-        return None
-    out = []
-    try:
-        for p in pts:
-            x, y = p
-            if int(x) != x or int(y) != y:
-                raise TypeError
-            out.append((int(x), int(y)))
-    except (TypeError, ValueError):
-        raise _err(field_name, f"expected a list of [x, y] integer pairs, got {pts!r}") from None
-    return out
-
-
-def _as_rect(field_name: str, r) -> Rect | None:
-    if r is None:
-        return None
-    try:
-        x0, y0, w, h = (int(v) for v in r)
-    except (TypeError, ValueError):
-        raise _err(field_name, f"expected [x0, y0, w, h], got {r!r}") from None
-    return (x0, y0, w, h)
+#: Largest grid side; a larger map is refused before any memory is allocated for it.
+MAX_SIDE = 4096
 
 
 @dataclass
 class WorldConfig:
     """Everything that defines one environment. Defaults are the paper's Section V.A setting."""
 
-    width: int = 50
+    width: int = checked(50, Int(2, MAX_SIDE))
     """M1, the number of columns (x extent)."""
-    height: int = 50
+    height: int = checked(50, Int(2, MAX_SIDE))
     """M2, the number of rows (y extent)."""
-    agents: int = 16
+    agents: int = checked(16, Int(1, MAX_SIDE))
     """K, the number of agents (and targets). Ignored (taken from the map) when an ASCII map has A/T cells."""
-    formation: str = "box"
+    formation: str = checked("box", Choice(choices=FORMATIONS))
     """Target template inside the ROI: box | line | wedge | ring | explicit (use ``targets``)."""
-    spacing: int = 2
+    spacing: int = checked(2, Int(1, MAX_SIDE))
     """Lattice spacing of the box and line templates (cells between neighbouring targets)."""
-    targets: list | None = None
+    targets: list | None = checked(None, Points(optional=True))
     """Explicit target cells [[x, y], ...] (formation='explicit')."""
-    starts: list | None = None
+    starts: list | None = checked(None, Points(optional=True))
     """Explicit start cells [[x, y], ...]; default: the box lattice anchored at the base's bottom-left."""
-    start_spacing: int = 2
+    start_spacing: int = checked(2, Int(1, MAX_SIDE))
     """Lattice spacing of the default start layout."""
-    roi_size: int = 8
+    roi_size: int = checked(8, Int(1, MAX_SIDE))
     """Side of the square ROI at the top-right corner (used when ``roi`` is not given)."""
-    base_size: int = 8
+    base_size: int = checked(8, Int(1, MAX_SIDE))
     """Side of the square base area at the bottom-left corner (used when ``base`` is not given)."""
-    roi: list | None = None
+    roi: list | None = checked(None, RectCheck(optional=True))
     """Explicit ROI rectangle [x0, y0, w, h]."""
-    base: list | None = None
+    base: list | None = checked(None, RectCheck(optional=True))
     """Explicit base rectangle [x0, y0, w, h]."""
-    obstacle_density: float = 0.05
+    obstacle_density: float = checked(0.05, Float(0.0, 1.0, hi_open=True))
     """Fraction of the whole grid covered by obstacles, round(density * M1 * M2) cells, drawn uniformly
     on cells outside the base and the ROI."""
-    obstacle_map: str | None = None
-    """Path of an ASCII map file (see the module docstring); replaces the random obstacles."""
-    ascii_map: list | None = None
+    obstacle_map: str | None = checked(None, FilePath(optional=True))
+    """Path of an ASCII map file (see the module docstring); replaces the random obstacles. Stored as an
+    absolute path (a relative one is taken from the current folder, or from the config file's folder
+    when it comes from a config file)."""
+    ascii_map: list | None = checked(None, Rows(optional=True))
     """The same as ``obstacle_map`` but inline, one string per row (top row first)."""
-    seed: int = 0
-    """Seed of the obstacle draw."""
-    max_tries: int = 1000
+    seed: int = checked(0, Int(0, SEED_MAX))
+    """Seed of the obstacle draw, in [0, 2**32)."""
+    max_tries: int = checked(1000, Int(1, 10**6))
     """Redraws allowed until every target is reachable from every start."""
 
     def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 2:
-                raise _err(name, f"must be an integer >= 2, got {v!r}")
-        _check_choice("formation", self.formation, FORMATIONS)
-        for name in ("spacing", "start_spacing", "roi_size", "base_size", "max_tries"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise _err(name, f"must be an integer >= 1, got {v!r}")
-        if not isinstance(self.agents, int) or self.agents < 1:
-            raise _err("agents", f"must be an integer >= 1, got {self.agents!r}")
-        d = self.obstacle_density
-        if not isinstance(d, (int, float)) or not (0.0 <= d < 1.0):
-            raise _err("obstacle_density", f"must be in [0, 1), got {d!r}")
-        self.targets = _as_points("targets", self.targets)
-        self.starts = _as_points("starts", self.starts)
-        self.roi = _as_rect("roi", self.roi)
-        self.base = _as_rect("base", self.base)
+        validate_fields(self)
         if self.formation == "explicit" and self.targets is None and self._map_rows() is None:
             raise _err("targets", "formation='explicit' needs a list of target cells")
         if self.obstacle_map is not None and self.ascii_map is not None:
@@ -151,26 +121,19 @@ class WorldConfig:
             p = Path(self.obstacle_map)
             if not p.is_file():
                 raise _err("obstacle_map", f"no such file: {p}")
-            return [ln.rstrip("\n") for ln in p.read_text().splitlines() if ln.strip()]
+            try:
+                text = p.read_text()
+            except (OSError, UnicodeDecodeError) as e:
+                raise _err("obstacle_map", f"cannot read {p}: {e}") from None
+            return [ln.rstrip("\n") for ln in text.splitlines() if ln.strip()]
         return None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> WorldConfig:
-        return from_dict(cls, d, "world")
-
-
-def from_dict(cls, d: dict, prefix: str):
-    """Build dataclass ``cls`` from a dict, rejecting unknown keys with the allowed ones listed."""
-    if not isinstance(d, dict):
-        raise _err(prefix, f"expected a table/dict, got {type(d).__name__}")
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = [k for k in d if k not in names]
-    if unknown:
-        raise _err(f"{prefix}.{unknown[0]}", f"unknown key; allowed keys are {', '.join(names)}")
-    return cls(**d)
+    def from_dict(cls, d: dict, prefix: str = "world") -> WorldConfig:
+        return from_dict(cls, d, prefix)
 
 
 @dataclass(frozen=True, eq=False)
@@ -243,9 +206,18 @@ class World:
         return out
 
     def lower_bound(self) -> int:
-        """The smallest possible team steps (Eq. 1): the bottleneck assignment of agents to targets on
-        BFS distances, ignoring agent interactions (agents may share cells)."""
-        return bottleneck_assignment(self.distance_matrix())[0]
+        """A lower bound on the team steps (Eq. 1) of any policy: the bottleneck assignment of agents
+        to targets on BFS distances, where a target under its agent's start still costs one step
+        (targets are taken by a move, never at reset).
+
+        It relaxes the rules (agents ignore each other and any agent may take any target along its
+        shortest path), so it is exact when some optimal assignment's shortest paths cross no other
+        free target and no two agents need one cell at one time; it is loose when a path must cross
+        another free target (the crossing agent would take it and stop), e.g. ``['.T', '.T', 'AA']``
+        (bound 2, optimum 3), and, with ``agent_blocking``, when agents queue. ``bounds.exact_optimum``
+        gives the true optimum of small maps by search."""
+        d = self.distance_matrix()
+        return bottleneck_assignment(np.where(d == 0, 1, d))[0]
 
     # ----------------------------------------------------------------- text and files
     def to_ascii(self, mark_areas: bool = False, agents=None) -> str:
@@ -327,79 +299,6 @@ class World:
         return torch.as_tensor(self.obstacles, device=device)
 
 
-# --------------------------------------------------------------------------- algorithms
-def bfs(obstacles: np.ndarray, src: tuple[int, int]) -> np.ndarray:
-    """BFS distances on the 4-neighbour grid; obstacle cells are never entered."""
-    W, H = obstacles.shape
-    dist = np.full((W, H), -1, dtype=np.int64)
-    sx, sy = src
-    if obstacles[sx, sy]:
-        return dist
-    dist[sx, sy] = 0
-    q = deque([(sx, sy)])
-    while q:
-        x, y = q.popleft()
-        for dx, dy in ACTION_DELTAS:
-            nx, ny = x + dx, y + dy
-            if 0 <= nx < W and 0 <= ny < H and not obstacles[nx, ny] and dist[nx, ny] < 0:
-                dist[nx, ny] = dist[x, y] + 1
-                q.append((nx, ny))
-    return dist
-
-
-def _max_matching(ok: np.ndarray) -> list[int]:
-    """Augmenting-path bipartite matching on the boolean ``[rows, cols]`` matrix ``ok``; returns
-    ``match[col] = row`` (-1 unmatched)."""
-    n_a, n_t = ok.shape
-    match_t = [-1] * n_t
-
-    def augment(a, seen):
-        for t in np.nonzero(ok[a])[0]:
-            if not seen[t]:
-                seen[t] = True
-                if match_t[t] < 0 or augment(match_t[t], seen):
-                    match_t[t] = a
-                    return True
-        return False
-
-    for a in range(n_a):
-        augment(a, [False] * n_t)
-    return match_t
-
-
-def _has_perfect_matching(ok: np.ndarray) -> bool:
-    return sum(m >= 0 for m in _max_matching(ok)) == ok.shape[0]
-
-
-def bottleneck_assignment(dist: np.ndarray) -> tuple[int, np.ndarray]:
-    """Minimise the largest cost of a perfect assignment of rows to columns.
-
-    Returns ``(bottleneck, assignment)`` with ``assignment[row] = column``. Negative entries are
-    forbidden pairs. Binary search over the distinct costs, each tested with an augmenting-path matching.
-    """
-    dist = np.asarray(dist)
-    vals = np.unique(dist[dist >= 0])
-    if dist.shape[0] > dist.shape[1] or vals.size == 0:
-        raise ValueError("bottleneck_assignment: no perfect assignment exists")
-    lo, hi = 0, vals.size - 1
-    if not _has_perfect_matching((dist >= 0) & (dist <= vals[hi])):
-        raise ValueError("bottleneck_assignment: no perfect assignment exists")
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if _has_perfect_matching((dist >= 0) & (dist <= vals[mid])):
-            hi = mid
-        else:
-            lo = mid + 1
-    ok = (dist >= 0) & (dist <= vals[lo])
-    match_t = _max_matching(ok)
-    n_a = ok.shape[0]
-    assign = np.full(n_a, -1, dtype=np.int64)
-    for t, a in enumerate(match_t):
-        if a >= 0:
-            assign[a] = t
-    return int(vals[lo]), assign
-
-
 # --------------------------------------------------------------------------- templates
 def _lattice(n: int, spacing: int, anchor: tuple[int, int], sign: int) -> list[tuple[int, int]]:
     """``n`` points of a ceil(sqrt(n))-wide lattice from ``anchor``; ``sign`` -1 grows left/down."""
@@ -455,6 +354,8 @@ def parse_ascii(rows: list[str]):
     W = len(rows[0])
     if W < 2 or any(len(r) != W for r in rows):
         raise _err("obstacle_map", "every row must have the same length (>= 2)")
+    if W > MAX_SIDE or H > MAX_SIDE:
+        raise _err("obstacle_map", f"a map is at most {MAX_SIDE} x {MAX_SIDE} cells, got {W} x {H}")
     obst = np.zeros((W, H), dtype=bool)
     starts, targets = [], []
     for r, line in enumerate(rows):
@@ -541,6 +442,12 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
             if not (x0 <= x < x0 + rw and y0 <= y < y0 + rh):
                 raise _err(field_name, f"{what} ({x}, {y}) does not fit in {rect}")
 
+    if map_targets and not map_starts:
+        raise _err(
+            "obstacle_map",
+            f"the map marks {len(map_targets)} targets (T) but no starts (A): mark the starts with A "
+            "(or * for a start on a target), or remove the T cells to use the formation's targets",
+        )
     if map_starts:
         if len(map_starts) != len(map_targets):
             raise _err(

@@ -169,7 +169,7 @@ def test_world_command(tmp_path):
         (["train", "--method", "sql-x", "--out", "x"], "invalid choice"),
         (["train", "--episodes", "0", "--out", "x"], "must be >= 1"),
         (["train", "--set", "alpha=2", "--out", "x"], "alpha"),
-        (["train", "--set", "nonsense=1", "--out", "x"], "config.nonsense"),
+        (["train", "--set", "nonsense=1", "--out", "x"], "nonsense: unknown key"),
         (["train", "--agents", "30", "--episodes", "1", "--out", "x"], "formation"),
         (["bench", "--worlds", "1,x", "--out", "x"], "--worlds"),
         (["reproduce", "exp9", "--out", "x"], "invalid choice"),
@@ -207,16 +207,19 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path):
     deadline = time.time() + 120
     while not (out / "config.json").is_file() and time.time() < deadline:
         time.sleep(0.2)
-    time.sleep(4.0)  # let it train a while
+    time.sleep(2.0)  # let it train past its first checkpoint
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
     assert "checkpoint saved" in err
-    from swarmq_torch.io import load_checkpoint
+    from swarmq_torch.runs import read_checkpoint
 
-    ck = load_checkpoint(out / "checkpoint.pt")
-    done = int(ck["state"]["ep"].min())
+    done = int(read_checkpoint(out / "checkpoint.pt").state.ep.min())
     assert 0 < done < 100000
+    # Resume and finish: the saved episodes are kept and the run completes (episodes may change).
+    p = swarmq("train", "--resume", "--quiet", "--episodes", str(done + 20), "--out", str(out))
+    s = json.loads((out / "summary.json").read_text())
+    assert s["episodes"] == done + 20 and "team steps after episode" in p.stdout
 
 
 def test_toml_config_file(tmp_path):
@@ -233,3 +236,132 @@ def test_toml_config_file(tmp_path):
     bad.write_text("[world]\nwidht = 12\n")
     p = swarmq("train", "--config", str(bad), "--out", str(out), check=False)
     assert p.returncode == 2 and "world.widht" in p.stderr
+
+
+# --------------------------------------------------------------------------- bad input, in process
+SMALL_RUN = ["--trials", "2", "--episodes", "20", "--quiet", *SMALLW, "--set", "world.agents=4"]
+
+
+def run_main(capsys, *args):
+    from swarmq_torch.cli import main
+
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    return rc, out, err
+
+
+@pytest.fixture
+def finished_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc, _, err = run_main(capsys, "train", "--method", "sql-d", *SMALL_RUN, "--out", out)
+    assert rc == 0, err
+    return out
+
+
+@pytest.mark.parametrize(
+    "extra,field",
+    [
+        (["--method", "sql-sie"], "method"),
+        (["--set", "alpha=0.5"], "alpha"),
+        (["--agents", "2"], "world.agents"),
+        (["--seed", "7"], "seed"),
+        (["--trials", "5"], "trials"),
+        (["--config", "OTHER"], "gamma"),
+    ],
+)
+def test_cli_resume_refuses_changed_options(finished_run, tmp_path, capsys, extra, field):
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"gamma": 0.5}))
+    extra = [str(other) if a == "OTHER" else a for a in extra]
+    before = (finished_run / "summary.json").read_text()
+    rc, _, err = run_main(capsys, "train", "--resume", "--quiet", *extra, "--out", finished_run)
+    assert rc == 2 and "resume: these fields differ" in err and f"{field} (" in err
+    assert (finished_run / "summary.json").read_text() == before  # the run is untouched
+
+
+def test_cli_resume_may_extend_episodes(finished_run, capsys):
+    rc, out, err = run_main(
+        capsys, "train", "--resume", "--quiet", "--episodes", "30", "--out", finished_run
+    )
+    assert rc == 0, err
+    assert json.loads((finished_run / "summary.json").read_text())["episodes"] == 30
+    assert len((finished_run / "episodes.csv").read_text().splitlines()) == 1 + 2 * 30
+
+
+def test_cli_refuses_a_non_empty_folder_and_force_starts_over(finished_run, capsys):
+    rc, _, err = run_main(capsys, "train", "--method", "sql", *SMALL_RUN, "--out", finished_run)
+    assert rc == 2 and "not empty: it holds a finished run" in err and "--force" in err
+    rc, _, err = run_main(
+        capsys, "train", "--method", "sql", *SMALL_RUN, "--force", "--out", finished_run
+    )
+    assert rc == 0, err
+    assert not (finished_run / "roi_steps.csv").exists()
+
+
+@pytest.mark.parametrize(
+    "args,msg",
+    [
+        (["train", "--threads", "100000", "--backend", "torch", "--out", "OUT"], "threads: 100000"),
+        (["train", *SMALL_RUN, "--out", "FILE"], "out: "),
+        (["train", *SMALL_RUN, "--out", "FILE/sub"], "out: "),
+        (["train", "--config", "LIST", "--out", "OUT"], "holds a list"),
+        (["train", "--config", "BROKEN", "--out", "OUT"], "broken.json is not valid JSON: "),
+        (["train", "--set", "world=5", "--set", "world.width=3", "--out", "OUT"], "world: is 5"),
+        (["train", "--set", "world.seed=1.5", "--out", "OUT"], "world.seed: must be an integer"),
+        (["train", "--set", 'world.seed="x"', "--out", "OUT"], "world.seed: must be an integer"),
+        (["train", "--set", "world.ascii_map=5", "--out", "OUT"], "world.ascii_map: expected"),
+        (["train", "--set", 'agent_blocking="false"', "--out", "OUT"], "agent_blocking: must be"),
+        (
+            ["train", "--set", 'rewards={"collision": -Infinity}', "--out", "OUT"],
+            "rewards.collision",
+        ),
+        (["train", "--set", "rewards.target=1e39", "--out", "OUT"], "rewards.target"),
+        (
+            ["train", "--seed", str(2**32), "--out", "OUT"],
+            "seed: must be an integer in [0, 4294967295]",
+        ),
+        (
+            ["train", "--trials", "1000", "--episodes", str(2**31 - 1), "--out", "OUT"],
+            "episodes: this run needs",
+        ),
+        (["train", "--resume", "--force", "--out", "OUT"], "--resume and --force"),
+        (["train", "--resume", "--out", "OUT"], "no checkpoint in"),
+        (["world", "--out", "DIR"], "is a folder"),
+        (["render", "--run", "OUT", "--out", "x.gif"], "no such folder"),
+    ],
+)
+def test_cli_bad_input_is_one_line_with_exit_2(tmp_path, capsys, args, msg):
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    (tmp_path / "broken.json").write_text('{"alpha": }')
+    subs = {
+        "OUT": tmp_path / "out",
+        "FILE": tmp_path / "file",
+        "FILE/sub": tmp_path / "file" / "sub",
+        "LIST": tmp_path / "list.json",
+        "BROKEN": tmp_path / "broken.json",
+        "DIR": tmp_path,
+    }
+    rc, _, err = run_main(capsys, *[subs.get(a, a) for a in args])
+    assert rc == 2 and msg in err, err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_ctrl_c_during_roi_pretraining_says_nothing_was_saved(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "swarmq_torch.cli", "train", "--method", "sql-d", "--trials", "1"]
+    args += ["--set", "roi_episodes=200000", "--quiet", "--out", str(out)]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "config.json").is_file() and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "before the first checkpoint" in err and "checkpoint saved" not in err
+    assert not (out / "checkpoint.pt").exists()

@@ -153,7 +153,7 @@ def test_bad_train_configs_name_the_field(kw, field):
 
 
 def test_unknown_config_key():
-    with pytest.raises(ValueError, match="config.learning_rate"):
+    with pytest.raises(ValueError, match="^learning_rate: unknown key"):
         TrainConfig.from_dict({"learning_rate": 0.1})
 
 

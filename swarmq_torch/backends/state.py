@@ -12,17 +12,6 @@ import torch
 
 from ..dynamics import RewardScheme, Tables
 
-#: Per-episode metric outputs, ``[B, T]`` (``out_return`` is ``[B, T, K]``).
-OUTPUTS = (
-    "out_team",
-    "out_first",
-    "out_success",
-    "out_on_targets",
-    "out_collisions",
-    "out_agent_steps",
-    "out_return",
-)
-
 
 @dataclass
 class Context:
@@ -111,6 +100,30 @@ class RunState:
 
     def to(self, device) -> RunState:
         return RunState(**{k: v.to(device) for k, v in self.state_dict().items()})
+
+
+def state_spec(B: int, K: int, S: int, A: int, Kt: int, R: int, T: int) -> dict:
+    """``{name: (shape, dtype)}`` of every :class:`RunState` tensor (``Kt = R = 1`` without ROI
+    tables): what a checkpoint's state must match before it reaches a backend."""
+    i64, b8, f32 = torch.int64, torch.bool, torch.float32
+    spec = {
+        "q1": ((B, K, S, A), f32),
+        "dirty": ((B, S), b8),
+        "qroi": ((B, Kt, R, A), f32),
+        "out_return": ((B, T, K), f32),
+        "out_success": ((B, T), b8),
+        "ret": ((B, K), f32),
+    }
+    for name in ("finished", "taken", "last_term"):
+        spec[name] = ((B, K), b8)
+    for name in ("pos", "chosen", "last_s", "last_a", "finish_step", "coll"):
+        spec[name] = ((B, K), i64)
+    for name in ("step", "ep", "ep_agent_steps", "period_score", "map_idx", "world_id"):
+        spec[name] = ((B,), i64)
+    spec["waiting"] = ((B,), b8)
+    for name in ("out_team", "out_first", "out_on_targets", "out_collisions", "out_agent_steps"):
+        spec[name] = ((B, T), i64)
+    return spec
 
 
 def new_state(
