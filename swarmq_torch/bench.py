@@ -156,6 +156,46 @@ def measure_baseline(method: str, B: int, seconds: float) -> dict:
     return r
 
 
+def measure_env(obs: str, B: int, seconds: float) -> dict:
+    """``FormationEnv`` on the paper's map: env steps per second with random actions, and the part of a
+    step spent building the observation (the same observation call alone)."""
+    import torch
+
+    from .env import FormationEnv
+    from .world import WorldConfig
+
+    torch.set_num_threads(1)
+    env = FormationEnv(WorldConfig(), batch_size=B, obs=obs, max_steps=10**6)
+    td = env.reset()
+    K = env.n_agents
+    g = torch.Generator().manual_seed(0)
+
+    def rate(fn) -> float:
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            fn()
+            n += 1
+        return n / (time.perf_counter() - t0)
+
+    def one_step():
+        td.set(("agents", "action"), torch.randint(0, 4, (B, K), generator=g))
+        env._step(td)
+
+    steps = rate(one_step)
+    obs_rate = rate(lambda: env.observer(env.map_idx, env.pos, env.taken, env.steps))
+    return {
+        "obs": obs,
+        "worlds": B,
+        "agents": K,
+        "features": env.observer.size,
+        "env_steps_per_s": steps,
+        "agent_steps_per_s": steps * B * K,
+        "observation_ms": 1e3 / obs_rate,
+        "step_ms": 1e3 / steps,
+        "observation_share": steps / obs_rate,
+    }
+
+
 def _sub(args: dict, cold_cache: bool = False) -> dict:
     import tempfile
 
@@ -253,10 +293,23 @@ def run_bench(
                 f"numba {m}: first step with an empty kernel cache {r['first_step_s']:.1f} s",
                 flush=True,
             )
+    env_rows = []
+    from .observations import OBS_KINDS
+
+    for obs in ("coords",) if smoke else OBS_KINDS:
+        for B in [1] if smoke else [1, 100]:
+            r = _sub({"kind": "env", "obs": obs, "worlds": B, "seconds": 0.2 if smoke else secs})
+            env_rows.append(r)
+            print(
+                f"env obs={obs:6s} B={B:4d}: {r['agent_steps_per_s']:12,.0f} agent-steps/s, "
+                f"observation {r['observation_ms']:.2f} ms of a {r['step_ms']:.2f} ms step",
+                flush=True,
+            )
     result = {
         "machine": _machine(),
         "quick": quick,
         "rows": rows,
+        "env": env_rows,
         "cold_start": cold,
         "baseline": [base[k] for k in base],
         "cuda": torch.cuda.is_available(),
@@ -313,6 +366,20 @@ def bench_md(r: dict) -> str:
         lines.append(
             f"| {x['backend']} | {x['method']} | {x['worlds']} | {x['threads']} | {x['agent_steps_per_s']:,.0f} | {x['baseline_agent_steps_per_s']:,.0f} | {x['ratio']:,.1f} | {x['first_step_s']:.2f} | {x['peak_rss_mb']:.0f} | {x['peak_rss_above_imports_mb']:.0f} | {x['q_table_mb']:.1f} | {x['memory_target_mb']:.0f} |"
         )
+    if r.get("env"):
+        lines += [
+            "",
+            "FormationEnv on the paper's map (K = 16), random actions, 1 torch thread: the whole step, and "
+            "the observation alone (built inside the step).",
+            "",
+            "| obs | worlds | features | agent-steps/s | step (ms) | observation (ms) | share of the step |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {e['obs']} | {e['worlds']} | {e['features']} | {e['agent_steps_per_s']:,.0f} | "
+            f"{e['step_ms']:.2f} | {e['observation_ms']:.2f} | {100 * e['observation_share']:.0f} % |"
+            for e in r["env"]
+        ]
     if r.get("cold_start"):
         lines += [
             "",
@@ -341,6 +408,8 @@ if __name__ == "__main__":
     a = json.loads(sys.argv[1])
     if a["kind"] == "baseline":
         res = measure_baseline(a["method"], a["worlds"], a["seconds"])
+    elif a["kind"] == "env":
+        res = measure_env(a["obs"], a["worlds"], a["seconds"])
     else:
         res = measure_point(
             a["backend"],

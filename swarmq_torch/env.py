@@ -1,9 +1,13 @@
-"""``FormationEnv``: the formation world as a batched TorchRL environment over :mod:`.dynamics`.
+"""``FormationEnv``: the formation world as a batched TorchRL multi-agent environment over :mod:`.dynamics`.
 
-``B`` independent worlds (``batch_size=[B]``; they may hold different maps of one shape) of ``K`` agents.
-The specs (printed by ``print(env.full_observation_spec)`` and friends)::
+``B`` independent worlds (``batch_size=B``, ``[B]`` or ``torch.Size([B])``; they may hold different maps of
+one shape) of ``K`` agents, in one group ``"agents"`` (``env.group_map == {"agents": ["agent_0", ...]}``).
+The specs (``print(env.full_observation_spec)`` and friends)::
 
-    observation  ("agents", "cell")         Categorical(S)  [B, K]      s = x * M2 + y
+    observation  ("agents", "observation")  float           [B, K, F]   the ``obs`` kind (observations.py)
+                 ("agents", "view")         float           [B, K, C, 2r+1, 2r+1]  (obs="local" only)
+                 ("agents", "vector")       float           [B, K, 5]   (obs="local" only)
+                 ("agents", "cell")         Categorical(S)  [B, K]      s = x * M2 + y
                  ("agents", "coords")       Bounded [0, 1]  [B, K, 2]   (x / (M1-1), y / (M2-1))
                  ("agents", "took_target")  Binary          [B, K, 1]   took a target this step
                  ("agents", "entered_roi")  Binary          [B, K, 1]   entered the ROI this step
@@ -12,16 +16,26 @@ The specs (printed by ``print(env.full_observation_spec)`` and friends)::
                  "step_index"               Unbounded int   [B, 1]      steps done this episode
     action       ("agents", "action")       Categorical(4)  [B, K]      0 up, 1 down, 2 left, 3 right
     reward       ("agents", "reward")       Unbounded       [B, K, 1]   the scheme's step reward
-    done         ("agents", "terminated")   bool            [B, K, 1]   the agent is on a target
-                 ("agents", "truncated")    bool            [B, K, 1]   step limit, agent not on a target
-                 ("agents", "done")         bool            [B, K, 1]   terminated | truncated
-                 "terminated"               bool            [B, 1]      every target taken
+                 ("agents", "terminated")   Binary          [B, K, 1]   the agent is on a target
+                 ("agents", "truncated")    Binary          [B, K, 1]   step limit, agent not on a target
+                 ("agents", "done")         Binary          [B, K, 1]   terminated | truncated
+    done         "terminated"               bool            [B, 1]      every target taken
                  "truncated"                bool            [B, 1]      step limit, not terminated
                  "done"                     bool            [B, 1]      terminated | truncated
 
-A world whose episode is over stays still until it is reset; partial resets take the root ``"_reset"``
-mask ``[B, 1]`` (an ``("agents", "_reset")`` mask resets the worlds of the masked agents). The team
-bonus is reported, not added to the reward: learners choose how to apply it (see ``RewardScheme.bonus``).
+A world whose episode is over stays still until it is reset. Resets follow the root ``done`` only (an
+agent on its target waits for its world), so the per-agent flags are observations, as in VMAS, and the
+env has one reset key, ``"_reset"`` ``[B, 1]``, which transforms such as ``TensorDictPrimer`` and
+``RewardSum`` infer; an ``("agents", "_reset")`` mask is still accepted and resets the worlds of the
+masked agents. Losses read the per-agent flags by key (``DQNLoss.set_keys(done=("agents", "done"),
+terminated=("agents", "terminated"))``). The team bonus is reported, not added to
+the reward: learners choose how to apply it (see ``RewardScheme.bonus``). The state (cells, flags,
+counters) is held as tensors that follow ``env.to(device)``.
+
+Rendering: ``render_mode="rgb_array"`` makes ``env.render()`` return every world's picture as one
+``uint8`` tensor ``[B, 8 * M2, 8 * M1, 3]`` (top row first), so ``PixelRenderTransform`` and
+``VideoRecorder`` record all worlds; ``"ansi"`` (the default) returns world ``world``'s ASCII map with
+agents as digits (``k mod 10``); ``"human"`` prints every world's map.
 """
 
 from __future__ import annotations
@@ -33,48 +47,95 @@ from torchrl.envs import EnvBase
 
 from . import dynamics
 from .dynamics import RewardScheme, build_tables
+from .observations import Observer
 from .world import N_ACTIONS, World, WorldConfig, make_world
+
+RENDER_MODES = ("ansi", "rgb_array", "human")
+#: Pixel colours of ``render("rgb_array")``.
+COLOURS = {
+    "free": (255, 255, 255),
+    "obstacle": (40, 40, 40),
+    "base": (214, 228, 250),
+    "roi": (212, 240, 212),
+    "free_target": (230, 80, 80),
+    "taken_target": (150, 150, 150),
+    "agent": (30, 90, 220),
+}
+CELL_PX = 8
+
+
+def _batch_dim(batch_size) -> int:
+    """``B`` from an int, ``[B]`` or ``torch.Size([B])``."""
+    b = batch_size
+    if isinstance(b, (list, tuple, torch.Size)) and len(b) == 1:
+        b = b[0]
+    if isinstance(b, bool) or not isinstance(b, int) or b < 1:
+        raise ValueError(
+            f"batch_size: expected B >= 1 as an int, [B] or torch.Size([B]), got {batch_size!r}"
+        )
+    return b
+
+
+def _check_device(device) -> torch.device:
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device: got {device!r}, expected 'cpu' or 'cuda[:N]'") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {device!r} requested but CUDA is not available on this machine")
+    return dev
 
 
 class FormationEnv(EnvBase):
     """Batched formation env. Give a ``World``, a list of ``World`` (one per batch entry, or one for all),
-    or a ``WorldConfig``; ``rewards`` defaults to SQL's scheme."""
+    or a ``WorldConfig``; ``rewards`` defaults to SQL's scheme; ``obs`` is ``local`` (default),
+    ``coords`` or ``cell`` (see :mod:`swarmq_torch.observations`)."""
 
     batch_locked = True
 
     def __init__(
         self,
         world: World | list[World] | WorldConfig | None = None,
-        batch_size: int = 1,
+        batch_size=1,
         rewards: RewardScheme | None = None,
         max_steps: int = 1000,
         roi_border: str = "free",
         agent_blocking: bool = False,
         device="cpu",
         seed: int | None = None,
+        obs: str = "local",
+        view_radius: int = 5,
+        render_mode: str = "ansi",
     ):
         if world is None:
             world = WorldConfig()
         if isinstance(world, WorldConfig):
             world = make_world(world)
         worlds = [world] if isinstance(world, World) else list(world)
-        if not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size: must be an integer >= 1, got {batch_size!r}")
-        if len(worlds) not in (1, batch_size):
-            raise ValueError(
-                f"world: give one world or batch_size={batch_size} worlds, got {len(worlds)}"
-            )
-        if not isinstance(max_steps, int) or max_steps < 1:
+        B = _batch_dim(batch_size)
+        if len(worlds) not in (1, B):
+            raise ValueError(f"world: give one world or batch_size={B} worlds, got {len(worlds)}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps: must be an integer >= 1, got {max_steps!r}")
-        super().__init__(device=device, batch_size=torch.Size([batch_size]))
+        if render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"render_mode: got {render_mode!r}, allowed values are {', '.join(map(repr, RENDER_MODES))}"
+            )
+        dev = _check_device(device)
+        super().__init__(device=dev, batch_size=torch.Size([B]))
         self.worlds = worlds
         self.scheme = rewards or dynamics.sql_rewards()
         self.max_steps = max_steps
+        self.render_mode = render_mode
         self.tables = build_tables(
             worlds, roi_border=roi_border, agent_blocking=agent_blocking, device=self.device
         )
-        B, K = batch_size, self.tables.n_agents
+        K = self.tables.n_agents
         self.n_agents = K
+        self.agent_names = [f"agent_{k}" for k in range(K)]
+        self.group_map = {"agents": list(self.agent_names)}
+        self.observer = Observer(obs, self.tables, max_steps, view_radius)
+        self._static_masks()
         self.map_idx = (
             torch.arange(B, device=self.device)
             if len(worlds) > 1
@@ -90,47 +151,70 @@ class FormationEnv(EnvBase):
         self.rng = torch.Generator(device="cpu")
         self._set_seed(0 if seed is None else seed)
 
+    STATE = ("pos", "finished", "taken", "steps", "over", "map_idx")
+
+    def _static_masks(self) -> None:
+        """``[M, S]`` obstacle and base masks of the maps, on the env's device."""
+        W, H = self.tables.width, self.tables.height
+        xs, ys = torch.meshgrid(torch.arange(W), torch.arange(H), indexing="ij")
+        obst = torch.stack([torch.as_tensor(w.obstacles) for w in self.worlds])
+        base = torch.stack([torch.as_tensor(w.in_rect(w.base, xs, ys)) for w in self.worlds])
+        self.obstacle_mask = obst.reshape(len(self.worlds), -1).to(self.device)
+        self.base_mask = base.reshape(len(self.worlds), -1).to(self.device)
+        self.observer.set_obstacles(obst)
+
+    def to(self, device) -> FormationEnv:
+        dev = _check_device(device)
+        super().to(dev)
+        self.tables = self.tables.to(dev)
+        self.observer.to(self.tables)
+        self._static_masks()
+        for name in self.STATE:
+            setattr(self, name, getattr(self, name).to(dev))
+        return self
+
     # ------------------------------------------------------------------ specs
     def _make_spec(self) -> None:
+        """Every spec, built once unbatched (``[K, ...]``) and expanded to ``[B, K, ...]``."""
         B, K, S = self.batch_size[0], self.n_agents, self.tables.n_states
+        b1 = lambda *s: Binary(n=s[-1], shape=s, dtype=torch.bool)  # noqa: E731
+        agents = Composite(
+            cell=Categorical(n=S, shape=(K,), dtype=torch.int64),
+            coords=Bounded(low=0.0, high=1.0, shape=(K, 2), dtype=torch.float32),
+            took_target=b1(K, 1),
+            entered_roi=b1(K, 1),
+            team_bonus=Unbounded(shape=(K, 1), dtype=torch.float32),
+            # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
+            # the env has one reset key, "_reset", that transforms infer.
+            terminated=b1(K, 1),
+            truncated=b1(K, 1),
+            done=b1(K, 1),
+            **self.observer.specs(),
+            shape=(K,),
+        )
+        obs = Composite(
+            agents=agents,
+            taken=b1(K),
+            step_index=Unbounded(shape=(1,), dtype=torch.int64),
+            shape=(),
+        )
+        act = Composite(
+            agents=Composite(
+                action=Categorical(n=N_ACTIONS, shape=(K,), dtype=torch.int64), shape=(K,)
+            ),
+            shape=(),
+        )
+        rew = Composite(
+            agents=Composite(reward=Unbounded(shape=(K, 1), dtype=torch.float32), shape=(K,)),
+            shape=(),
+        )
+        d = lambda *s: Categorical(n=2, shape=s, dtype=torch.bool)  # noqa: E731
+        done = Composite(done=d(1), terminated=d(1), truncated=d(1), shape=())
         dev = self.device
-        b1 = lambda *s: Binary(n=s[-1], shape=s, dtype=torch.bool, device=dev)  # noqa: E731
-        self.observation_spec = Composite(
-            agents=Composite(
-                cell=Categorical(n=S, shape=(B, K), dtype=torch.int64, device=dev),
-                coords=Bounded(low=0.0, high=1.0, shape=(B, K, 2), dtype=torch.float32, device=dev),
-                took_target=b1(B, K, 1),
-                entered_roi=b1(B, K, 1),
-                team_bonus=Unbounded(shape=(B, K, 1), dtype=torch.float32, device=dev),
-                shape=(B, K),
-            ),
-            taken=b1(B, K),
-            step_index=Unbounded(shape=(B, 1), dtype=torch.int64, device=dev),
-            shape=(B,),
-        )
-        self.action_spec = Composite(
-            agents=Composite(
-                action=Categorical(n=N_ACTIONS, shape=(B, K), dtype=torch.int64, device=dev),
-                shape=(B, K),
-            ),
-            shape=(B,),
-        )
-        self.reward_spec = Composite(
-            agents=Composite(
-                reward=Unbounded(shape=(B, K, 1), dtype=torch.float32, device=dev), shape=(B, K)
-            ),
-            shape=(B,),
-        )
-        d = lambda *s: Categorical(n=2, shape=s, dtype=torch.bool, device=dev)  # noqa: E731
-        self.done_spec = Composite(
-            done=d(B, 1),
-            terminated=d(B, 1),
-            truncated=d(B, 1),
-            agents=Composite(
-                done=d(B, K, 1), terminated=d(B, K, 1), truncated=d(B, K, 1), shape=(B, K)
-            ),
-            shape=(B,),
-        )
+        self.observation_spec = obs.expand(B).to(dev)
+        self.action_spec = act.expand(B).to(dev)
+        self.reward_spec = rew.expand(B).to(dev)
+        self.done_spec = done.expand(B).to(dev)
 
     def _set_seed(self, seed: int | None):
         self.rng.manual_seed(int(seed) if seed is not None else 0)
@@ -159,6 +243,7 @@ class FormationEnv(EnvBase):
         a_term = self.finished[..., None]
         a_trunc = trunc_w[:, None, :].expand(B, K, 1) & ~a_term
         agents = {
+            **self.observer(self.map_idx, self.pos, self.taken, self.steps),
             "cell": self.pos.clone(),
             "coords": self.coords(self.pos),
             "took_target": took[..., None],
@@ -253,18 +338,54 @@ class FormationEnv(EnvBase):
         return self._obs(out.took, out.entered_roi, bonus, r)
 
     # ------------------------------------------------------------------ rendering
-    def render(self, mode: str = "ascii", world: int = 0, trajectories: bool = False):
-        """``ascii``: the map with agents as digits (k mod 10); ``rgb``: an ``[H, W, 3]`` uint8 picture."""
-        w = self.worlds[int(self.map_idx[world])]
-        H = self.tables.height
-        xy = [(int(s) // H, int(s) % H) for s in self.pos[world]]
-        if mode == "ascii":
-            return w.to_ascii(mark_areas=True, agents=xy)
+    def render(self, mode: str | None = None, world: int = 0, trajectories: bool = False):
+        """``rgb_array``: every world as a ``uint8`` tensor ``[B, 8 * M2, 8 * M1, 3]``; ``ansi`` (or
+        ``ascii``): world ``world``'s map with agents as digits (k mod 10); ``human``: print every world;
+        ``rgb``: a matplotlib picture ``[H, W, 3]`` of world ``world`` (with ``trajectories``)."""
+        mode = self.render_mode if mode is None else mode
+        if mode == "rgb_array":
+            return self.pixels()
+        if mode == "human":
+            for b in range(self.batch_size[0]):
+                print(f"world {b}, step {int(self.steps[b])}:\n{self._ascii(b)}\n")
+            return None
+        if mode in ("ansi", "ascii"):
+            return self._ascii(world)
         if mode == "rgb":
             from .render import world_rgb
 
+            w, xy = self.worlds[int(self.map_idx[world])], self._xy(world)
             traj = None
             if trajectories and self.trajectory:
                 traj = torch.stack([t[world] for t in self.trajectory]).cpu()
             return world_rgb(w, agents=xy, trajectories=traj)
-        raise ValueError(f"mode: got {mode!r}, allowed values are 'ascii', 'rgb'")
+        raise ValueError(
+            f"mode: got {mode!r}, allowed values are 'rgb_array', 'ansi', 'human', 'ascii', 'rgb'"
+        )
+
+    def _xy(self, b: int) -> list:
+        H = self.tables.height
+        return [(int(s) // H, int(s) % H) for s in self.pos[b]]
+
+    def _ascii(self, b: int) -> str:
+        return self.worlds[int(self.map_idx[b])].to_ascii(mark_areas=True, agents=self._xy(b))
+
+    def pixels(self, cell_px: int = CELL_PX) -> torch.Tensor:
+        """``[B, cell_px * M2, cell_px * M1, 3]`` uint8 pictures of every world, top row first."""
+        B, K = self.pos.shape
+        W, H, S = self.tables.width, self.tables.height, self.tables.n_states
+        col = {
+            k: torch.tensor(v, dtype=torch.uint8, device=self.device) for k, v in COLOURS.items()
+        }
+        m = self.map_idx
+        img = col["free"].expand(B, S, 3).clone()
+        img[self.base_mask[m]] = col["base"]
+        img[self.tables.in_roi[m]] = col["roi"]
+        img[self.obstacle_mask[m]] = col["obstacle"]
+        rows = torch.arange(B, device=self.device)[:, None].expand(B, K)
+        tg = self.tables.targets[m]
+        img[rows[~self.taken], tg[~self.taken]] = col["free_target"]
+        img[rows[self.taken], tg[self.taken]] = col["taken_target"]
+        img[rows, self.pos] = col["agent"]
+        img = img.reshape(B, W, H, 3).transpose(1, 2).flip(1)  # [B, H, W, 3], top row first
+        return img.repeat_interleave(cell_px, 1).repeat_interleave(cell_px, 2).contiguous()

@@ -83,10 +83,13 @@ class WorldConfig:
     """Explicit start cells [[x, y], ...]; default: the box lattice anchored at the base's bottom-left."""
     start_spacing: int = checked(2, Int(1, MAX_SIDE))
     """Lattice spacing of the default start layout."""
-    roi_size: int = checked(8, Int(1, MAX_SIDE))
-    """Side of the square ROI at the top-right corner (used when ``roi`` is not given)."""
-    base_size: int = checked(8, Int(1, MAX_SIDE))
-    """Side of the square base area at the bottom-left corner (used when ``base`` is not given)."""
+    roi_size: int | None = checked(None, Int(1, MAX_SIDE, optional=True))
+    """Side of the square ROI at the top-right corner (used when ``roi`` is not given); default
+    ``min(8, min(M1, M2) // 2)``: the paper's 8 on its 50 x 50 grid, and an ROI that never overlaps
+    the base on small grids."""
+    base_size: int | None = checked(None, Int(1, MAX_SIDE, optional=True))
+    """Side of the square base area at the bottom-left corner (used when ``base`` is not given);
+    default as ``roi_size``."""
     roi: list | None = checked(None, RectCheck(optional=True))
     """Explicit ROI rectangle [x0, y0, w, h]."""
     base: list | None = checked(None, RectCheck(optional=True))
@@ -414,6 +417,11 @@ def validate_world(w: World) -> None:
                 )
 
 
+def default_area_side(W: int, H: int) -> int:
+    """The default side of the ROI and of the base: 8 (the paper's) where it fits twice."""
+    return max(1, min(8, min(W, H) // 2))
+
+
 def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
     """Build the world of ``cfg`` (``seed`` overrides ``cfg.seed``). Raises ``ValueError`` naming the
     offending field on a bad configuration."""
@@ -426,8 +434,10 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
     else:
         W, H = cfg.width, cfg.height
         obst_fixed = None
-    roi = cfg.roi or (W - cfg.roi_size, H - cfg.roi_size, cfg.roi_size, cfg.roi_size)
-    base = cfg.base or (0, 0, cfg.base_size, cfg.base_size)
+    rs = cfg.roi_size if cfg.roi_size is not None else default_area_side(W, H)
+    bs = cfg.base_size if cfg.base_size is not None else default_area_side(W, H)
+    roi = cfg.roi or (W - rs, H - rs, rs, rs)
+    base = cfg.base or (0, 0, bs, bs)
     for name, rect in (("base", base), ("roi", roi)):
         x0, y0, rw, rh = rect
         if rw < 1 or rh < 1 or x0 < 0 or y0 < 0 or x0 + rw > W or y0 + rh > H:
@@ -462,7 +472,8 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
                 roi,
                 targets,
                 "formation",
-                f"the {cfg.formation} formation of {K} agents (spacing {cfg.spacing}) has a target",
+                f"the {cfg.formation} formation of {K} agents (spacing {cfg.spacing}) does not fit "
+                "the ROI (set a larger roi_size or roi, a smaller spacing, or fewer agents): target",
             )
         if len(targets) != K:
             raise _err("targets", f"{len(targets)} targets for agents={K}")

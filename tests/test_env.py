@@ -24,8 +24,9 @@ def test_spec_shapes():
     env = small_env(2)
     K = 4
     assert env.action_spec["agents", "action"].shape == (2, K)
-    assert env.full_done_spec["agents", "terminated"].shape == (2, K, 1)
+    assert env.observation_spec["agents", "terminated"].shape == (2, K, 1)
     assert env.full_done_spec["terminated"].shape == (2, 1)
+    assert env.done_keys == ["done", "terminated", "truncated"] and env.reset_keys == ["_reset"]
     assert env.full_reward_spec["agents", "reward"].shape == (2, K, 1)
     assert env.observation_spec["agents", "coords"].shape == (2, K, 2)
 

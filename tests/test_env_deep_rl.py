@@ -1,0 +1,244 @@
+"""FormationEnv for deep RL: observations, TorchRL conventions, rendering, devices, adapters, the recipe."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, RewardSum, TensorDictPrimer, TransformedEnv, check_env_specs
+from torchrl.modules import MLP, QValueModule
+from torchrl.record import PixelRenderTransform
+
+from conftest import SMALL, tiny_world
+from swarmq_torch.env import CELL_PX, COLOURS, FormationEnv
+from swarmq_torch.observations import LOCAL_CHANNELS, OBS_KINDS
+from swarmq_torch.world import WorldConfig, make_world
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small(**kw):
+    return WorldConfig(**{**SMALL, **kw})
+
+
+@pytest.mark.parametrize("obs", OBS_KINDS)
+@pytest.mark.parametrize("B,maps", [(1, 1), (3, 1), (3, 3)])
+def test_check_env_specs_for_every_observation(obs, B, maps):
+    worlds = [make_world(small(seed=s)) for s in range(maps)]
+    env = FormationEnv(worlds, batch_size=B, obs=obs, max_steps=30)
+    check_env_specs(env)
+    td = env.rollout(35, break_when_any_done=False)
+    o = td["next", "agents", "observation"]
+    assert (
+        o.dtype == torch.float32 and o.shape[:3] == (B, 35, 4) and o.shape[-1] == env.observer.size
+    )
+
+
+# --------------------------------------------------------------------------- the local view
+HAND = ["..T..", ".#...", "..A..", "A...T"]  # 5 x 4, top row first
+
+
+def expected_view(world, pos, taken, r):
+    """The documented local view, cell by cell, in plain Python."""
+    H, K = world.height, len(pos)
+    cells = [(int(s) // H, int(s) % H) for s in pos]
+    targets = [tuple(map(int, t)) for t in world.targets]
+    side = 2 * r + 1
+    out = np.zeros((K, len(LOCAL_CHANNELS), side, side), dtype=np.float32)
+    for k, (x, y) in enumerate(cells):
+        for u in range(side):
+            for v in range(side):
+                cx, cy = x + u - r, y + v - r
+                inside = 0 <= cx < world.width and 0 <= cy < H
+                out[k, 0, u, v] = 1.0 if not inside else float(world.obstacles[cx, cy])
+                out[k, 1, u, v] = sum(1 for i, c in enumerate(cells) if i != k and c == (cx, cy))
+                for j, t in enumerate(targets):
+                    if t == (cx, cy):
+                        out[k, 3 if taken[j] else 2, u, v] = 1.0
+                out[k, 4, u, v] = float(inside and world.in_rect(world.roi, cx, cy))
+    return out
+
+
+def test_the_local_view_by_hand():
+    w = tiny_world(HAND, roi=[4, 0, 1, 1], base=[0, 0, 1, 1])
+    env = FormationEnv(w, obs="local", view_radius=2, max_steps=10)
+    td = env.reset()
+    view = td["agents", "view"][0]  # [K, C, 5, 5]; agent 0 at (0, 0), agent 1 at (2, 1)
+    assert view.shape == (2, 5, 5, 5)
+    assert view[0, 0, :, :2].eq(1).all() and view[0, 0, :2, :].eq(1).all()  # outside the grid
+    assert view[0, 0, 3, 4] == 1  # the obstacle at (1, 2)
+    assert view[0, 1, 4, 3] == 1 and view[0, 1].sum() == 1  # agent 1, and not itself
+    assert view[1, 0, :, 0].eq(1).all()  # below the bottom row
+    assert view[1, 2, 2, 4] == 1 and view[1, 2, 4, 1] == 1  # the free targets (2, 3), (4, 0)
+    assert view[1, 4, 4, 1] == 1 and view[1, 4].sum() == 1  # the one-cell ROI at (4, 0)
+    vec = td["agents", "vector"][0, 1]
+    assert torch.allclose(vec, torch.tensor([2 / 5, -1 / 4, 0.0, 2 / 4, 0.0]))
+    flat = td["agents", "observation"][0]
+    assert torch.equal(flat, torch.cat([view.flatten(1), td["agents", "vector"][0]], -1))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_local_view_cell_by_cell_on_random_worlds(seed):
+    w = make_world(small(seed=seed, obstacle_density=0.15))
+    env = FormationEnv(w, batch_size=2, obs="local", view_radius=3, max_steps=50)
+    env.set_seed(seed)
+    td = env.reset()
+    for _ in range(12):
+        td = env.step(env.rand_action(td))["next"]
+        for b in range(2):
+            want = expected_view(w, env.pos[b].tolist(), env.taken[b].tolist(), 3)
+            assert np.array_equal(td["agents", "view"][b].numpy(), want)
+
+
+def test_coords_and_cell_observations():
+    w = tiny_world(HAND, roi=[4, 0, 1, 1], base=[0, 0, 1, 1])
+    env = FormationEnv(w, obs="coords", max_steps=10)
+    o = env.reset()["agents", "observation"][0]
+    assert torch.allclose(o[1], torch.tensor([2 / 4, 1 / 3, 0.0, 0, 1, 1, 1]))  # x, y, t, id, free
+    cell = FormationEnv(w, obs="cell", max_steps=10).reset()
+    assert torch.equal(cell["agents", "observation"][0].argmax(-1), cell["agents", "cell"][0])
+
+
+# --------------------------------------------------------------------------- conventions
+@pytest.mark.parametrize("bs", [3, [3], (3,), torch.Size([3])])
+def test_batch_size_forms(bs):
+    assert FormationEnv(small(), batch_size=bs).batch_size == torch.Size([3])
+
+
+@pytest.mark.parametrize("bs", [0, [2, 3], "2", True, 1.5, []])
+def test_bad_batch_sizes_name_the_argument(bs):
+    with pytest.raises(ValueError, match="^batch_size: "):
+        FormationEnv(small(), batch_size=bs)
+
+
+def test_group_map_and_agent_names():
+    env = FormationEnv(small())
+    assert env.group_map == {"agents": ["agent_0", "agent_1", "agent_2", "agent_3"]}
+
+
+def test_render_modes_and_pixels(capsys):
+    env = FormationEnv(small(), batch_size=2, render_mode="rgb_array")
+    env.reset()
+    px = env.render()
+    assert px.dtype == torch.uint8 and px.shape == (2, 12 * CELL_PX, 12 * CELL_PX, 3)
+    x, y = (int(v) for v in env.worlds[0].starts[0])
+    row, col = (11 - y) * CELL_PX, x * CELL_PX  # top row first
+    assert px[0, row, col].tolist() == list(COLOURS["agent"])
+    tx, ty = (int(v) for v in env.worlds[0].targets[0])
+    assert px[1, (11 - ty) * CELL_PX, tx * CELL_PX].tolist() == list(COLOURS["free_target"])
+    assert isinstance(env.render("ansi"), str) and env.render("ansi").count("\n") == 11
+    assert env.render("human") is None and capsys.readouterr().out.count("world ") == 2
+    with pytest.raises(ValueError, match="^mode: "):
+        env.render("svg")
+    with pytest.raises(ValueError, match="^render_mode: "):
+        FormationEnv(small(), render_mode="svg")
+
+
+def test_primer_pixels_and_reward_sum_infer_the_one_reset_key():
+    base = FormationEnv(small(), batch_size=3, render_mode="rgb_array", max_steps=20)
+    assert base.reset_keys == ["_reset"]
+    env = TransformedEnv(
+        base,
+        Compose(
+            TensorDictPrimer(hidden=Unbounded(shape=(8,)), expand_specs=True),
+            RewardSum(in_keys=[("agents", "reward")], out_keys=[("agents", "episode_reward")]),
+            PixelRenderTransform(),
+        ),
+    )
+    check_env_specs(env)
+    td = env.rollout(25, break_when_any_done=False)
+    assert td["pixels"].shape == (3, 25, 12 * CELL_PX, 12 * CELL_PX, 3)
+    assert td["hidden"].shape == (3, 25, 8)
+    assert td["next", "agents", "episode_reward"].shape == (3, 25, 4, 1)
+
+
+@pytest.mark.parametrize("which", ["composite", "leaf"])
+def test_qvalue_module_recipes(which):
+    env = FormationEnv(small(), batch_size=2, obs="coords")
+    spec = env.full_action_spec_unbatched
+    if which == "leaf":
+        spec = spec["agents", "action"][0]  # one agent's Categorical(4)
+    net = TensorDictModule(
+        MLP(in_features=env.observer.size, out_features=4, num_cells=[16]),
+        in_keys=[("agents", "observation")],
+        out_keys=[("agents", "action_value")],
+    )
+    q = QValueModule(
+        spec=spec,
+        action_value_key=("agents", "action_value"),
+        out_keys=[
+            ("agents", "action"),
+            ("agents", "action_value"),
+            ("agents", "chosen_action_value"),
+        ],
+    )
+    td = env.rollout(5, TensorDictSequential(net, q))
+    assert td["agents", "action"].shape == (2, 5, 4)
+
+
+def test_small_grids_get_fitting_defaults():
+    w = make_world(WorldConfig(width=10, height=10, agents=4))
+    assert w.base == (0, 0, 5, 5) and w.roi == (5, 5, 5, 5)
+    assert make_world(WorldConfig()).roi == (42, 42, 8, 8)  # the paper's, unchanged
+    with pytest.raises(ValueError, match="roi_size"):
+        make_world(WorldConfig(width=10, height=10, agents=16))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")
+def test_cuda_without_cuda_names_the_device():
+    with pytest.raises(ValueError, match="^device: 'cuda' requested but CUDA is not available"):
+        FormationEnv(small(), device="cuda")
+
+
+def test_env_to_keeps_its_state_together():
+    env = FormationEnv(small(), batch_size=2)
+    env.rollout(3)
+    assert env.to("cpu") is env and all(getattr(env, n).device.type == "cpu" for n in env.STATE)
+
+
+@pytest.mark.gpu
+def test_env_to_cuda_moves_its_state():
+    env = FormationEnv(small(), batch_size=2).to("cuda")
+    td = env.rollout(5)
+    assert td.device.type == "cuda" and all(getattr(env, n).is_cuda for n in env.STATE)
+
+
+# --------------------------------------------------------------------------- adapters and recipes
+@pytest.mark.parametrize("obs", OBS_KINDS)
+def test_pettingzoo_parallel_api(obs):
+    from pettingzoo.test import parallel_api_test
+
+    from swarmq_torch.pettingzoo import FormationParallelEnv
+
+    env = FormationParallelEnv(WorldConfig(width=10, height=10, agents=4), obs=obs, max_steps=40)
+    parallel_api_test(env, num_cycles=200)
+    obs0, _ = env.reset(seed=1)
+    assert set(obs0) == set(env.possible_agents) and env.state().shape == (8,)
+
+
+def test_the_torchrl_recipe_runs(tmp_path):
+    out = tmp_path / "dqn.json"
+    cmd = [sys.executable, str(ROOT / "scripts" / "torchrl_dqn.py"), "--frames", "1600"]
+    cmd += ["--eps-frames", "800", "--out", str(out)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert 0.0 <= r["success_rate"] <= 1.0 and r["team_steps"] <= r["args"]["max_steps"]
+
+
+@pytest.mark.slow
+def test_the_torchrl_recipe_learns(tmp_path):
+    out = tmp_path / "dqn.json"
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "torchrl_dqn.py"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads(out.read_text())["success_rate"] >= 0.9
