@@ -6,9 +6,11 @@ Quick start::
 
     result = train(TrainConfig(method="sql-sie", trials=2, episodes=2000))
     print(result.summary()["team_steps_after"])
+
+``FormationEnv`` is imported on first use: TorchRL (and TensorDict) load only for the env, so the
+command line and tabular training start faster.
 """
 
-from .env import FormationEnv
 from .methods import METHODS, TrainConfig
 from .train import TrainResult, evaluate, load_run, save_run, train
 from .world import World, WorldConfig, make_world
@@ -28,3 +30,11 @@ __all__ = [
     "save_run",
     "train",
 ]
+
+
+def __getattr__(name):
+    if name == "FormationEnv":
+        from .env import FormationEnv
+
+        return FormationEnv
+    raise AttributeError(f"module 'swarmq_torch' has no attribute {name!r}")

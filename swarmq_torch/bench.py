@@ -196,13 +196,63 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     }
 
 
-def _sub(args: dict, cold_cache: bool = False) -> dict:
+#: The README's main job (its output is quoted there).
+MAIN_JOB = ("train", "--method", "sql-sie", "--trials", "10", "--episodes", "4000", "--quiet")
+
+
+def cold_cache_env() -> dict:
+    """The environment of a child process with an empty numba cache of its own."""
     import tempfile
+
+    env = dict(os.environ)
+    env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="swarmq-numba-cold-")
+    return env
+
+
+def measure_main_job(args=MAIN_JOB) -> dict:
+    """The main job as a user runs it, whole process: first with an empty numba cache (``cold``), then
+    again with the cache that run left (``warm``). Each gives the whole-process time, the time to the
+    first step (from the process's start), the learning itself (ROI pre-training, training, greedy
+    evaluation) and the parts outside it."""
+    import tempfile
+
+    from .backends.warmup import COMPILE_CMD
+
+    env = cold_cache_env()
+    out = {}
+    for label in ("cold", "warm"):
+        run = Path(tempfile.mkdtemp(prefix="swarmq-bench-run-")) / "run"
+        t0 = time.time()
+        p = subprocess.run(
+            [sys.executable, "-m", "swarmq_torch", *args, "--out", str(run)],
+            env=env, capture_output=True, text=True, timeout=3600,
+        )  # fmt: skip
+        whole = time.time() - t0
+        if p.returncode != 0:
+            raise RuntimeError(f"main job ({label}) failed:\n{p.stderr[-2000:]}")
+        t = json.loads((run / "summary.json").read_text())["timings"]
+        parts = t.get("parts", {})
+        out[label] = {
+            "whole_process_s": whole,
+            "first_step_s": t["first_step_epoch"] - t0,
+            "learning_s": t["total_seconds"],
+            "overhead_s": whole - t["total_seconds"],
+            "imports_and_start_s": whole - t["wall_seconds_this_call"] - parts.get("outputs", 0.0),
+            "parts": parts,
+            "background_compile": t.get("background_compile"),
+        }
+        if label == "cold":  # let a background compile that outlived the run finish first
+            subprocess.run([sys.executable, "-c", COMPILE_CMD], env=env, timeout=3600)
+    return out
+
+
+def _sub(args: dict, cold_cache: bool = False) -> dict:
 
     cmd = [sys.executable, "-m", "swarmq_torch.bench", json.dumps(args)]
     env = dict(os.environ)
-    if cold_cache:  # an empty numba cache: the first step includes compiling the kernel
-        env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="swarmq-numba-cold-")
+    if cold_cache:  # an empty numba cache and a foreground compile: the kernel's compile time
+        env = cold_cache_env()
+        env["SWARMQ_BACKGROUND_COMPILE"] = "0"
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
     if out.returncode != 0:
         raise RuntimeError(f"bench point {args} failed:\n{out.stderr[-2000:]}")
@@ -216,6 +266,7 @@ def run_bench(
     device: str = "cpu",
     worlds: str | None = None,
     smoke: bool = False,
+    only: str | None = None,
 ) -> dict:
     import torch
 
@@ -238,6 +289,8 @@ def run_bench(
     rows = []
     base = {}
     t_all = time.perf_counter()
+    if only is not None:  # one part alone: "startup" (the main job cold and warm) or "env"
+        methods = []
     for m in methods:
         for B in Bs:
             base[(m, B)] = _sub(
@@ -275,7 +328,7 @@ def run_bench(
                             flush=True,
                         )
     cold = []
-    if "numba" in backends.available("cpu") and not smoke:
+    if "numba" in backends.available("cpu") and not smoke and only is None:
         # SQL only: SQL-SIE's set-up pre-trains its ROI tables with the kernel before the clock starts.
         for m in ("sql",):
             args = {
@@ -296,7 +349,7 @@ def run_bench(
     env_rows = []
     from .observations import OBS_KINDS
 
-    for obs in ("coords",) if smoke else OBS_KINDS:
+    for obs in ("coords",) if smoke else (OBS_KINDS if only in (None, "env") else ()):
         for B in [1] if smoke else [1, 100]:
             r = _sub({"kind": "env", "obs": obs, "worlds": B, "seconds": 0.2 if smoke else secs})
             env_rows.append(r)
@@ -315,6 +368,14 @@ def run_bench(
         "cuda": torch.cuda.is_available(),
         "seconds": None,
     }
+    if "numba" in backends.available("cpu") and not smoke and only in (None, "startup"):
+        result["main_job"] = measure_main_job()
+        for label, m in result["main_job"].items():
+            print(
+                f"main job {label}: whole process {m['whole_process_s']:.1f} s, first step at "
+                f"{m['first_step_s']:.1f} s, learning {m['learning_s']:.1f} s",
+                flush=True,
+            )
     if exp1:
         result["exp1"] = time_exp1()
     result["seconds"] = time.perf_counter() - t_all
@@ -389,6 +450,26 @@ def bench_md(r: dict) -> str:
             f"- numba {c['method']}, B = {c['worlds']}: {c['first_step_s']:.1f} s"
             for c in r["cold_start"]
         ]
+    if r.get("main_job"):
+        mj = r["main_job"]
+        lines += [
+            "",
+            "The README's main job (`swarmq "
+            + " ".join(MAIN_JOB)
+            + " --out DIR`), whole process, with an "
+            "empty numba cache (cold) and then with the cache it left (warm):",
+            "",
+            "| cache | whole process (s) | first step at (s) | learning (s) | outside learning (s) | imports and start (s) | worlds, tables (s) | lower bound (s) | checkpoints (s) | outputs (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for label in ("cold", "warm"):
+            m, p = mj[label], mj[label]["parts"]
+            lines.append(
+                f"| {label} | {m['whole_process_s']:.1f} | {m['first_step_s']:.1f} | {m['learning_s']:.1f} | "
+                f"{m['overhead_s']:.1f} | {m['imports_and_start_s']:.1f} | "
+                f"{p.get('worlds', 0) + p.get('tables', 0):.2f} | {p.get('bound', 0):.2f} | "
+                f"{p.get('checkpoints', 0):.2f} | {p.get('outputs', 0):.2f} |"
+            )
     if r.get("exp1"):
         e = r["exp1"]
         lines += [

@@ -95,7 +95,14 @@ def cmd_train(args) -> int:
     base = RunFolder(out).checkpoint().config.to_dict() if args.resume else None
     cfg = build_config(args, base, **{"method": args.method, "world.agents": args.agents})
     try:
-        res = train(cfg, out=out, resume=args.resume, force=args.force, progress=not args.quiet)
+        res = train(
+            cfg,
+            out=out,
+            resume=args.resume,
+            force=args.force,
+            progress=not args.quiet,
+            logger=args.logger,
+        )
     except RunInterrupted as e:
         if e.checkpoint is not None:
             msg = (
@@ -134,6 +141,28 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def cmd_sweep(args) -> int:
+    from .sweep import sweep
+
+    base = build_config(args).to_dict()
+    rows = sweep(
+        base,
+        args.grid,
+        args.zip,
+        args.out,
+        engine=args.engine,
+        address=args.address,
+        max_parallel=args.max_parallel,
+        logger=args.logger,
+        quiet=args.quiet,
+    )
+    failed = [r for r in rows if r["status"] == "failed"]
+    print(
+        f"wrote {args.out}/results.csv, results.json, report.md ({len(rows)} cells, {len(failed)} failed)"
+    )
+    return 1 if failed else 0
+
+
 def cmd_render(args) -> int:
     from .experiments import render_run
 
@@ -165,7 +194,7 @@ def cmd_reproduce(args) -> int:
     from .experiments import reproduce
 
     cfg_base = build_config(args)
-    reproduce(args.what, cfg_base, args.out, quiet=args.quiet)
+    reproduce(args.what, cfg_base, args.out, quiet=args.quiet, engine=args.engine)
     return 0
 
 
@@ -179,6 +208,7 @@ def cmd_bench(args) -> int:
         device=args.device or "cpu",
         worlds=args.worlds,
         smoke=args.smoke,
+        only=args.only,
     )
     return 0
 
@@ -213,7 +243,48 @@ def make_parser() -> argparse.ArgumentParser:
         help="start over in a non-empty --out (removes the earlier run's files)",
     )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument(
+        "--logger",
+        choices=["csv", "tensorboard", "wandb"],
+        help="also log every trial's episodes through TorchRL's loggers under DIR/logs (wandb offline)",
+    )
     t.set_defaults(func=cmd_train)
+
+    sw = sub.add_parser(
+        "sweep",
+        help="a grid of training runs (cells) on Ray or locally: results.csv, results.json, report.md",
+    )
+    sw.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="a swept config field (dotted), e.g. --grid world.agents=4,9,16; cells are the product",
+    )
+    sw.add_argument(
+        "--zip",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="fields swept together (paired value by value) instead of crossed",
+    )
+    _add_common(sw)
+    sw.add_argument(
+        "--engine", choices=["ray", "local"], help="default ray when installed, else local"
+    )
+    sw.add_argument(
+        "--address", help="join a running Ray cluster (ray start --head) at this address"
+    )
+    sw.add_argument(
+        "--max-parallel",
+        type=_int_ge(0),
+        default=0,
+        help="cells at once (0: as many as Ray's CPUs allow; local: 0 or 1 runs them one by one)",
+    )
+    sw.add_argument("--logger", choices=["csv", "tensorboard", "wandb"])
+    sw.add_argument("--out", required=True, help="the sweep folder")
+    sw.add_argument("--quiet", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
 
     r = sub.add_parser("render", help="animate the greedy policy of a trained run (.gif or .png)")
     r.add_argument("--run", required=True, help="run folder written by swarmq train")
@@ -233,6 +304,12 @@ def make_parser() -> argparse.ArgumentParser:
     _add_common(rp)
     rp.add_argument("--out", required=True)
     rp.add_argument("--quiet", action="store_true")
+    rp.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="where the sensitivity study's cells run (default local, one after another)",
+    )
     rp.set_defaults(func=cmd_reproduce)
 
     b = sub.add_parser("bench", help="throughput against a plain numpy/Python baseline")
@@ -242,6 +319,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--device", help="cpu | cuda")
     b.add_argument(
         "--worlds", type=_int_list, help="comma-separated list of B (default 1,10,100,1000)"
+    )
+    b.add_argument(
+        "--only",
+        choices=["startup", "env"],
+        help="one part alone: startup (the README's main job, cold and warm) or env (FormationEnv)",
     )
     b.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
     b.set_defaults(func=cmd_bench)

@@ -11,7 +11,6 @@ terminated, mask of the N steps made since the last yield), for off-policy learn
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
 
 from . import backends
 from .metrics import episode_metrics
@@ -29,6 +28,7 @@ class EpisodeCollector:
         threads: int | None = None,
         record_transitions: bool = False,
         eps: torch.Tensor | None = None,
+        switch=None,
     ):
         if episodes_per_batch < 1:
             raise ValueError(f"episodes_per_batch: must be >= 1, got {episodes_per_batch}")
@@ -38,6 +38,11 @@ class EpisodeCollector:
         self.E, self.chunk, self.qf, self.threads = episodes_per_batch, chunk_steps, qf, threads
         self.record = record_transitions
         self.eps = eps
+        self.switch = switch  # a backends.warmup.BackendSwitch: move to the kernel once compiled
+        self.switch_chunk = chunk_steps
+        if switch is not None:
+            self.backend = switch.current
+            self.chunk = chunk_steps if switch.current == "numba" else 1
         self.yielded = int(state.ep.min())
 
     @property
@@ -48,26 +53,37 @@ class EpisodeCollector:
         st = self.state
         return int(st.out_agent_steps.sum()) + int(st.ep_agent_steps.sum())
 
-    def __iter__(self):
+    def batches(self):
+        """Advance batch by batch; yields ``(lo, hi, transitions)``: every world has finished episodes
+        ``lo .. hi-1`` since the last batch (``transitions`` is a list of step records, or None). The
+        backend may be changed between batches (the backends are equal step for step)."""
         T = self.ctx.episodes
         while self.yielded < T:
             goal = min(T, (self.yielded // self.E + 1) * self.E)
             rec = [] if self.record else None
             while int(self.state.ep.min()) < goal:
+                if self.switch is not None:
+                    self.switch.maybe_switch(self, self.switch_chunk)
                 n = self.chunk if rec is None else 1
                 backends.advance(self.ctx, self.state, self.backend, n, self.threads, self.qf, rec)
             hi = int(self.state.ep.min())
             hi = hi if hi >= T else (hi // self.E) * self.E
-            td = episode_metrics(self.state, self.yielded, hi, self.eps)
-            self.yielded = hi
-            if self.record:
-                tr = TensorDict(
-                    {
-                        k: torch.stack([getattr(t, k) for t in rec])
-                        for k in ("cell", "action", "reward", "next_cell", "terminated", "mask")
-                    },
-                    batch_size=[len(rec), *self.state.pos.shape],
-                )
-                yield TensorDict({"episodes": td, "transitions": tr}, batch_size=[])
-            else:
+            lo, self.yielded = self.yielded, hi
+            yield lo, hi, rec
+
+    def __iter__(self):
+        from tensordict import TensorDict
+
+        for lo, hi, rec in self.batches():
+            td = episode_metrics(self.state, lo, hi, self.eps)
+            if rec is None:
                 yield td
+                continue
+            tr = TensorDict(
+                {
+                    k: torch.stack([getattr(t, k) for t in rec])
+                    for k in ("cell", "action", "reward", "next_cell", "terminated", "mask")
+                },
+                batch_size=[len(rec), *self.state.pos.shape],
+            )
+            yield TensorDict({"episodes": td, "transitions": tr}, batch_size=[])

@@ -427,16 +427,19 @@ def run_sensitivity(
     quiet=False,
     methods=("sql", "sql-d", "sql-sie"),
     trials: int | None = None,
+    engine: str = "local",
 ) -> dict:
+    """Every reading of SENSITIVITY for each method, through the sweep executor (one run folder per
+    distinct config under ``out/sensitivity/cells``, so a rerun skips what is done)."""
+    from .sweep import Cell, cell_name, config_hash, execute
+
     trials = trials or min(base.trials, 3)
-    rows = []
     t0 = time.perf_counter()
-    done: dict = {}
+    plan, cells = [], {}
     for name, what, kw in SENSITIVITY:
         kw = kw(base) if callable(kw) else kw
         for m in methods:
-            spec_decomp = METHODS[m].decompose
-            if not spec_decomp and any(
+            if not METHODS[m].decompose and any(
                 k in kw for k in ("roi_explore", "roi_border", "reselect", "roi_assign")
             ):
                 continue
@@ -450,33 +453,51 @@ def run_sensitivity(
                 },
                 sort_keys=True,
             )
-            same = key in done
-            r = done[key] if same else train(cfg)
-            done[key] = r
-            s = r.summary()
-            ws = cfg.window_start()
-            succ = r.metrics["success"][:, ws:]
-            ts = r.metrics["team_steps"][:, ws:].double()
-            ok_mean = float(ts[succ].mean()) if bool(succ.any()) else None
-            rows.append(
-                {
-                    "choice": name + (" (= default)" if same else ""),
-                    "what": what,
-                    "method": m,
-                    "team_steps_after": s["team_steps_after"],
-                    "team_steps_successful_only": ok_mean,
-                    "gap_after": s["gap_after"],
-                    "success_after": s["success_after"],
-                    "greedy_team_steps": s.get("greedy_team_steps"),
-                    "lower_bound": s["lower_bound"],
-                    "wall_seconds": s["wall_seconds"],
-                    "agent_steps": 0 if same else s["agent_steps"],
-                }
-            )
-            _log(
-                quiet,
-                f"sensitivity {name:22s} {m:8s} team steps after {_fmt(s['team_steps_after'])}  success {_fmt(s['success_after'], 3)}",
-            )
+            same = key in cells
+            if not same:
+                values = {"choice": name, "method": m}
+                folder = (
+                    out
+                    / "sensitivity"
+                    / "cells"
+                    / f"{cell_name(values)}-{config_hash(cfg.to_dict())}"
+                )
+                cells[key] = Cell(values, cfg.to_dict(), folder)
+            plan.append((name, what, m, cfg, key, same))
+    results = execute(
+        list(cells.values()), out / "sensitivity", ["choice", "method"], engine, quiet=quiet
+    )
+    failed = [r for r in results if r["status"] == "failed"]
+    if failed:
+        raise RuntimeError(f"sensitivity: cell {failed[0]['cell']} failed: {failed[0]['error']}")
+    rows = []
+    for name, what, m, cfg, key, same in plan:
+        folder = cells[key].folder
+        s = json.loads((folder / "summary.json").read_text())
+        metrics = load_run(folder).metrics
+        ws = cfg.window_start()
+        succ = metrics["success"][:, ws:]
+        ts = metrics["team_steps"][:, ws:].double()
+        ok_mean = float(ts[succ].mean()) if bool(succ.any()) else None
+        rows.append(
+            {
+                "choice": name + (" (= default)" if same else ""),
+                "what": what,
+                "method": m,
+                "team_steps_after": s["team_steps_after"],
+                "team_steps_successful_only": ok_mean,
+                "gap_after": s["gap_after"],
+                "success_after": s["success_after"],
+                "greedy_team_steps": s.get("greedy_team_steps"),
+                "lower_bound": s["lower_bound"],
+                "wall_seconds": s["wall_seconds"],
+                "agent_steps": 0 if same else s["agent_steps"],
+            }
+        )
+        _log(
+            quiet,
+            f"sensitivity {name:22s} {m:8s} team steps after {_fmt(s['team_steps_after'])}  success {_fmt(s['success_after'], 3)}",
+        )
     return {"rows": rows, "trials": trials, "seconds": time.perf_counter() - t0}
 
 
@@ -500,7 +521,9 @@ def _sens_md(sens: dict) -> str:
     return "\n".join(lines)
 
 
-def reproduce(what: str, base: TrainConfig, out, quiet: bool = False) -> dict:
+def reproduce(
+    what: str, base: TrainConfig, out, quiet: bool = False, engine: str = "local"
+) -> dict:
     """Run ``what`` (roi | exp1 | exp2 | exp3 | sensitivity | all) and write tables.md, tables.csv,
     results.json and figures/ into ``out``."""
     out = Path(out)
@@ -579,7 +602,7 @@ def reproduce(what: str, base: TrainConfig, out, quiet: bool = False) -> dict:
             ]
             md.append("")
         elif part == "sensitivity":
-            r = run_sensitivity(base, out, quiet)
+            r = run_sensitivity(base, out, quiet, engine=engine)
             md += ["## Sensitivity", "", _sens_md(r), ""]
         else:
             raise ValueError(

@@ -24,15 +24,15 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDict
 
 #: The per-episode scalars, in the order of ``episodes.csv``.
 SCALARS = ("team_steps", "first_step", "gap", "success", "on_targets", "collisions", "agent_steps")
 METRICS = (*SCALARS, "epsilon")
 
 
-def episode_metrics(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> TensorDict:
-    """TensorDict ``[B, hi - lo]`` of the metrics of episodes ``lo .. hi-1`` (all finished)."""
+def episode_scalars(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> dict:
+    """``{name: [B, hi - lo]}`` metrics of episodes ``lo .. hi-1`` (all finished), as plain tensors
+    (copies): what the training loop reads, with no TensorDict import on its path."""
     B = st.out_team.shape[0]
     sl = slice(lo, hi)
     team = st.out_team[:, sl]
@@ -50,7 +50,14 @@ def episode_metrics(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> Te
     }
     if eps is not None:
         d["epsilon"] = eps[sl].float().expand(B, hi - lo)
-    return TensorDict({k: v.clone() for k, v in d.items()}, batch_size=[B, hi - lo])
+    return {k: v.clone() for k, v in d.items()}
+
+
+def episode_metrics(st, lo: int, hi: int, eps: torch.Tensor | None = None):
+    """TensorDict ``[B, hi - lo]`` of the metrics of episodes ``lo .. hi-1`` (all finished)."""
+    from tensordict import TensorDict
+
+    return TensorDict(episode_scalars(st, lo, hi, eps), batch_size=[st.out_team.shape[0], hi - lo])
 
 
 def mean_std(x) -> dict:

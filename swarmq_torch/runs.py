@@ -127,12 +127,12 @@ class TrainResult:
 
 def metrics_from_state(st: RunState) -> dict:
     """The finished episodes' metrics ``[B, done]`` of a run state."""
-    from .metrics import episode_metrics
+    from .metrics import episode_scalars
 
     T = st.out_team.shape[1]
     done = int(st.ep.min())
-    td = episode_metrics(st, 0, max(done, 0) if done < T else T)
-    return {k: td[k] for k in (*SCALARS, "return")}
+    d = episode_scalars(st, 0, max(done, 0) if done < T else T)
+    return {k: d[k] for k in (*SCALARS, "return")}
 
 
 def lower_bounds(cfg: TrainConfig, worlds: list[World]) -> list[int]:

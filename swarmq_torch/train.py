@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import resource
 import signal
@@ -15,9 +16,11 @@ import torch
 
 from . import backends
 from .backends.state import Context, RunState, new_state
+from .backends.warmup import BackendSwitch
 from .config import ConfigError
 from .config import err as _err
 from .dynamics import RewardScheme, Tables, build_tables
+from .io import atomic_write_text
 from .methods import TrainConfig, epsilon_schedule
 from .metrics import SCALARS
 from .rng import eps_thresholds, mix32
@@ -40,6 +43,8 @@ from .world import N_ACTIONS, World, make_world
 #: Seed mixers that key the ROI pre-training and the greedy evaluation streams apart from training.
 ROI_SEED_SALT = 0x5A17
 EVAL_SEED_SALT = 0xE7A1
+LOGGERS = ("csv", "tensorboard", "wandb")
+
 #: Steps per backend call outside training (ROI pre-training, greedy evaluation): no effect on results.
 AUX_CHUNK = {"numba": 4096, "torch": 64}
 EVAL_CHUNK = {"numba": 1024, "torch": 64}
@@ -192,7 +197,7 @@ class RoiResult:
     agent_steps: int = 0
 
 
-def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResult:
+def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu", switch=None) -> RoiResult:
     """Section V.B: K per-target Q-matrices learned inside the ROI (one agent, +10 on its target,
     -1 on a wall, start drawn from the ROI's entry cells each episode), epsilon decay 0.5 %.
 
@@ -234,6 +239,8 @@ def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu") -> RoiResu
     )
     backend = backends.resolve(cfg.backend, str(device))
     while int(st.ep.min()) < T:
+        if switch is not None:
+            backend = switch.poll()
         backends.advance(ctx, st, backend, AUX_CHUNK[backend], cfg.threads)
     qroi = st.q1[:, 0].reshape(cfg.trials, Kt, R, N_ACTIONS)
     steps = st.out_team.reshape(cfg.trials, Kt, T)
@@ -287,7 +294,11 @@ def greedy_setup(result: TrainResult, episodes: int, seed: int, worlds=None):
 
 
 def evaluate(
-    result: TrainResult, episodes: int | None = None, seed: int | None = None, worlds=None
+    result: TrainResult,
+    episodes: int | None = None,
+    seed: int | None = None,
+    worlds=None,
+    backend: str | None = None,
 ) -> dict:
     """Greedy evaluation (epsilon 0, no learning, no sharing) of the trained tables; returns the metric
     tensors ``[B, episodes]``. Ties are still split at random (from an evaluation seed)."""
@@ -295,13 +306,13 @@ def evaluate(
     episodes = cfg.eval_episodes if episodes is None else episodes
     seed = int(mix32((cfg.seed ^ EVAL_SEED_SALT) & 0xFFFFFFFF)) if seed is None else seed
     ctx, st, _ = greedy_setup(result, episodes, seed, worlds)
-    backend = backends.resolve(cfg.backend, "cpu")
+    backend = backend or backends.resolve(cfg.backend, "cpu")
     while int(st.ep.min()) < episodes:
         backends.advance(ctx, st, backend, EVAL_CHUNK[backend], cfg.threads)
-    from .metrics import episode_metrics
+    from .metrics import episode_scalars
 
-    td = episode_metrics(st, 0, episodes)
-    return {k: td[k] for k in SCALARS}
+    d = episode_scalars(st, 0, episodes)
+    return {k: d[k] for k in SCALARS}
 
 
 def train(
@@ -312,6 +323,7 @@ def train(
     stop_after: int | None = None,
     qf=None,
     force: bool = False,
+    logger: str | None = None,
 ) -> TrainResult:
     """Train ``cfg``. With ``out`` the run folder is locked, claimed and filled (``config.json``,
     ``run.json``, ``checkpoint.pt`` every ``checkpoint_every`` episodes, and at the end
@@ -319,18 +331,28 @@ def train(
     ``resume`` (continue its run, under an unchanged config but for ``runs.RESUME_FREE``) or ``force``
     (start over). ``stop_after`` stops (with a checkpoint) once every world has done that many
     episodes: the test hook for interrupted runs. Ctrl-C or SIGTERM writes a checkpoint and raises
-    :class:`~swarmq_torch.runs.RunInterrupted` (a ``KeyboardInterrupt``)."""
+    :class:`~swarmq_torch.runs.RunInterrupted` (a ``KeyboardInterrupt``). ``logger`` (``csv``,
+    ``tensorboard`` or ``wandb``, offline) logs every trial's episodes through TorchRL's loggers under
+    ``out/logs``."""
     if resume and out is None:
         raise _err("resume", "needs the run folder (out) to resume from")
+    if logger is not None and logger not in LOGGERS:
+        raise _err("logger", f"got {logger!r}, allowed values are {', '.join(map(repr, LOGGERS))}")
+    if logger is not None and out is None:
+        raise _err("logger", "needs a run folder (out) to write its logs in")
     if cfg.device != "cpu" and not torch.cuda.is_available():
         raise _err("device", f"{cfg.device!r} requested but CUDA is not available")
+    t0 = time.perf_counter()
     backend = backends.resolve(cfg.backend, cfg.device, tabular=qf is None)
     threads = resolve_threads(cfg.threads, backend)
     worlds = trial_worlds(cfg)
     check_memory(cfg, worlds)
+    t_worlds = time.perf_counter() - t0
     folder = RunFolder(out) if out is not None else None
     with folder or contextlib.nullcontext(), _sigterm_as_interrupt():
         run = _Run(cfg, worlds, backend, threads, folder, qf)
+        run.parts["worlds"] = t_worlds
+        run.logger_kind = logger
         return run.execute(resume, force, progress, stop_after)
 
 
@@ -368,15 +390,23 @@ class _Run:
         self.roi_steps = None
         self.run_id = uuid.uuid4().hex
         self.saved_episode: int | None = None
+        self.logger_kind: str | None = None
+        # On a cold numba cache, start on the torch reference and move to the kernel once compiled.
+        self.switch = BackendSwitch(backend, auto=cfg.backend == "auto" and qf is None)
+        #: Seconds per part of this call outside the learning itself (docs/benchmarks.md).
+        self.parts: dict = {"tables": time.perf_counter() - self.t_start, "checkpoints": 0.0}
 
     def save(self) -> None:
         if self.folder is None or self.st is None:
             return
+        t0 = time.perf_counter()
         ck = make_checkpoint(
             self.cfg, self.st, self.worlds, self.run_id, self.roi_steps, self.timings
         )
         self.folder.save_checkpoint(ck)
         self.saved_episode = int(self.st.ep.min())
+        self.folder.write_info(self.run_id, "running", self.cfg, episodes_done=self.saved_episode)
+        self.parts["checkpoints"] += time.perf_counter() - t0
 
     def start(self, resume: bool, force: bool) -> None:
         cfg, device = self.cfg, self.cfg.device
@@ -402,7 +432,7 @@ class _Run:
             self.run_id = self.folder.start(cfg, force)
         B, K, S = cfg.batch, self.tables.n_agents, self.tables.n_states
         if cfg.spec.decompose:
-            roi = pretrain_roi(cfg, self.worlds, device)
+            roi = pretrain_roi(cfg, self.worlds, device, self.switch)
             qroi = roi.qroi.repeat_interleave(cfg.worlds_per_trial, dim=0)
             self.roi_steps = roi.steps
             self.timings["roi_seconds"] = roi.seconds
@@ -424,7 +454,7 @@ class _Run:
             col = EpisodeCollector(
                 self.ctx, st, self.backend, episodes_per_batch=min(100, cfg.checkpoint_every, cfg.episodes),
                 chunk_steps=cfg.chunk_steps if self.backend == "numba" else 1, qf=self.qf,
-                threads=self.threads, eps=eps,
+                threads=self.threads, eps=eps, switch=self.switch if self.backend == "numba" else None,
             )  # fmt: skip
             bar = _progress(progress, cfg.episodes, int(st.ep.min()), f"{cfg.method} x{cfg.trials}")
             t_train = time.perf_counter()
@@ -448,15 +478,18 @@ class _Run:
     def _loop(self, col, bar, stop_after, t_train):
         cfg, st = self.cfg, self.st
         first_chunk = None
+        log = _EpisodeLogger(self.logger_kind, self.folder, cfg) if self.logger_kind else None
         last_ckpt = int(st.ep.min())
         try:
-            for td in col:
+            for lo, hi, _ in col.batches():
                 if first_chunk is None:
                     first_chunk = time.perf_counter() - t_train
-                hi = int(td["episode"].max()) + 1 if td.numel() else int(st.ep.min())
+                if log is not None:
+                    log.episodes(st, lo, hi, col.eps)
                 if bar is not None:
                     bar.update(hi - bar.n)
-                    bar.set_postfix(team_steps=f"{td['team_steps'].float().mean():.0f}")
+                    team = st.out_team[:, lo:hi].float().mean() if hi > lo else float("nan")
+                    bar.set_postfix(team_steps=f"{team:.0f}")
                 # Progress every 100 episodes; a checkpoint each time a checkpoint_every boundary
                 # is crossed.
                 if hi // cfg.checkpoint_every > last_ckpt // cfg.checkpoint_every:
@@ -476,13 +509,16 @@ class _Run:
 
     def _finish(self, col, interrupted: bool) -> TrainResult:
         cfg, st, timings = self.cfg, self.st, self.timings
+        t0 = time.perf_counter()
+        bounds = lower_bounds(cfg, self.worlds)
+        self.parts["bound"] = time.perf_counter() - t0
         res = TrainResult(
             config=cfg,
             metrics=metrics_from_state(st),
             q1=st.q1.cpu(),
             qroi=st.qroi.cpu() if cfg.spec.decompose else None,
             roi_steps=self.roi_steps,
-            lower_bound=lower_bounds(cfg, self.worlds),
+            lower_bound=bounds,
             timings=timings,
             agent_steps=col.agent_steps(),
             worlds=self.worlds,
@@ -490,7 +526,7 @@ class _Run:
         )
         if not interrupted and self.qf is None:
             t_eval = time.perf_counter()
-            res.evaluation = evaluate(res, worlds=self.worlds)
+            res.evaluation = evaluate(res, worlds=self.worlds, backend=self.switch.poll())
             timings["eval_seconds"] = time.perf_counter() - t_eval
         timings["total_seconds"] = (
             timings.get("roi_seconds", 0.0)
@@ -500,12 +536,59 @@ class _Run:
         timings["wall_seconds_this_call"] = time.perf_counter() - self.t_start
         timings["backend"] = self.backend
         timings["threads"] = self.threads
+        if self.switch.started_on != self.switch.target:
+            # Started on torch while the kernel compiled in the background (a cold numba cache).
+            timings["background_compile"] = {
+                "switched_at_episode": self.switch.switched_at_episode,
+                "finished_on": self.switch.current,
+            }
+        timings["parts"] = self.parts
+        timings["first_step_epoch"] = backends.first_advance_epoch
         if self.folder is not None:
             self.save()
             if not interrupted:
+                t0 = time.perf_counter()
                 write_outputs(res, self.folder.path)
                 self.folder.write_info(self.run_id, "finished", cfg)
+                self.parts["outputs"] = time.perf_counter() - t0
+                # summary.json again, now with the time its outputs took (a small file).
+                atomic_write_text(
+                    self.folder.path / "summary.json", json.dumps(res.summary(), indent=2)
+                )
         return res
+
+
+class _EpisodeLogger:
+    """Every trial's episodes through a TorchRL logger (``out/logs/<method>``): team steps, success,
+    first-to-last gap and epsilon per episode, tagged ``trial_<i>/<metric>`` (SAE worlds of a trial
+    averaged)."""
+
+    def __init__(self, kind: str, folder, cfg: TrainConfig):
+        from torchrl.record.loggers import get_logger
+
+        kw = {"offline": True} if kind == "wandb" else {}
+        if kind == "wandb":
+            kw["save_dir"] = str(folder.path / "logs")
+        try:
+            self.logger = get_logger(
+                kind, logger_name=str(folder.path / "logs"), experiment_name=cfg.method, **kw
+            )
+        except ImportError as e:
+            raise _err("logger", f"{kind!r} needs a package that is not installed ({e})") from None
+        self.trials, self.W = cfg.trials, cfg.worlds_per_trial
+
+    def episodes(self, st, lo: int, hi: int, eps) -> None:
+        from .metrics import episode_scalars
+
+        d = episode_scalars(st, lo, hi, eps)
+        per = {
+            k: d[k].double().reshape(self.trials, self.W, -1).mean(1)
+            for k in ("team_steps", "success", "gap", "epsilon")
+        }
+        for i in range(self.trials):
+            for k, v in per.items():
+                for e, x in zip(range(lo, hi), v[i].tolist()):
+                    self.logger.log_scalar(f"trial_{i}/{k}", x, step=e)
 
 
 def _progress(on: bool, total: int, initial: int, desc: str):

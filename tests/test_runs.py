@@ -278,3 +278,38 @@ def test_targets_outside_the_roi_are_refused_for_decomposed_methods():
     with pytest.raises(ConfigError, match=r"^world.targets: target \(5, 5\) lies outside the ROI"):
         train(small(method="sql-sie", world=w))
     train(small(method="sql", world=w, episodes=5))  # fine without the decomposition
+
+
+def test_an_interrupt_during_a_threaded_chunk_leaves_a_whole_chunk():
+    import signal
+
+    from swarmq_torch.backends import numba_cpu
+    from swarmq_torch.backends.state import new_state
+    from swarmq_torch.train import _map_idx, _tables_for, make_context, trial_worlds
+
+    cfg = small(method="sql", trials=4, episodes=100000, max_steps=1000)
+    tables = _tables_for(cfg, trial_worlds(cfg), "cpu")
+    ctx = make_context(cfg, tables)
+
+    def fresh():
+        q1 = torch.zeros(4, tables.n_agents, tables.n_states, 4)
+        return new_state(ctx, 4, q1, torch.zeros(4, 1, 1, 4), _map_idx(cfg), torch.arange(4), "cpu")
+
+    a, b = fresh(), fresh()
+    numba_cpu.run_steps(ctx, a, 1, threads=2)  # compiled or loaded before the clock
+    numba_cpu.run_steps(ctx, b, 1, threads=2)
+
+    def ctrl_c(*_):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, ctrl_c)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.05)
+        with pytest.raises(KeyboardInterrupt):
+            numba_cpu.run_steps(ctx, a, 400_000, threads=2)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    numba_cpu.run_steps(ctx, b, 400_000, threads=2)
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k  # the interrupted chunk ran to its end

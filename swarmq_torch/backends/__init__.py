@@ -8,6 +8,8 @@ same counter-based draws, so they are interchangeable (tested equal step for ste
 
 from __future__ import annotations
 
+import time
+
 from . import numba_cpu, torch_ref
 from .state import Context, RunState, new_state, reset_worlds
 
@@ -48,8 +50,16 @@ def advance(
     record=None,
 ) -> None:
     """Advance every world of ``st`` by ``n`` steps with ``backend``."""
+    global first_advance_epoch
     if backend == "numba":
         numba_cpu.run_steps(ctx, st, n, threads)
     else:
         for _ in range(n):
             torch_ref.step_once(ctx, st, qf, record)
+    if first_advance_epoch is None:
+        first_advance_epoch = time.time()
+
+
+#: Wall-clock time (``time.time()``) when this process finished its first call of :func:`advance`:
+#: the benchmark's "time to first step".
+first_advance_epoch: float | None = None

@@ -3,15 +3,21 @@
 It implements exactly the rules of :mod:`swarmq_torch.backends.torch_ref` (and is tested equal to it
 step for step, bit for bit): the same counter-based draws, the same float32 arithmetic in the same
 order. Worlds (SAE groups) are independent, so they run in parallel threads without changing results.
+
+The kernel is serial and releases the GIL (``nogil``); :func:`run_steps` splits the groups of worlds over
+a pool of Python threads. This compiles in less than half the time of numba's ``parallel=True`` (the
+parfor passes dominate a cold compile; docs/benchmarks.md) at the same speed.
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor, wait
+
 import numpy as np
 
 try:
-    import numba
-    from numba import njit, prange
+    from numba import njit
 
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised on machines without the [fast] extra
@@ -141,9 +147,9 @@ if AVAILABLE:
         step[b] = 0
         ep_agent_steps[b] = 0
 
-    @njit(cache=True, parallel=True)
+    @njit(cache=True, nogil=True)
     def run_chunk(
-        n_steps, seed, T, max_steps, W, al, g, eps_thr,
+        g0, g1, n_steps, seed, T, max_steps, W, al, g, eps_thr,
         tie_first, decompose, share_within, share_across, sae_average, share_period,
         roi_explore, roi_learn, reselect_every, roi_reserve, learn, blocking,
         r_coll, r_target, r_roi, bonus_mode, sc_succ, sc_on, sc_off, roi_target_reward,
@@ -156,9 +162,8 @@ if AVAILABLE:
         B, K = pos.shape
         A = q1.shape[3]
         Kt = qroi.shape[1]
-        G = B // W
         total = 0
-        for grp in prange(G):
+        for grp in range(g0, g1):
             act = np.empty(K, dtype=np.int64)
             rmode = np.zeros(K, dtype=np.bool_)
             need = np.zeros(K, dtype=np.bool_)
@@ -425,13 +430,10 @@ def run_steps(ctx: Context, st: RunState, n: int, threads: int | None = None) ->
     has_entry = ctx.entry_cells is not None
     entry = ctx.entry_cells if has_entry else st.pos.new_zeros((1, 1))
     count = ctx.entry_count if has_entry else st.pos.new_ones((1,))
-    if threads is not None:
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     tb = ctx.tables
     sc = ctx.scheme
     f32 = np.float32
-    return int(
-        run_chunk(
+    args = (
             int(n),
             int(ctx.seed),
             int(ctx.episodes),
@@ -497,4 +499,32 @@ def run_steps(ctx: Context, st: RunState, n: int, threads: int | None = None) ->
             _np(entry),
             _np(count),
         )  # fmt: skip
-    )
+    G = st.batch // int(ctx.group)
+    n_threads = max(1, min(threads or os.cpu_count() or 1, G))
+    if n_threads == 1:
+        return int(run_chunk(0, G, *args))
+    # Contiguous ranges of groups, one per thread; the kernel releases the GIL.
+    cuts = [G * i // n_threads for i in range(n_threads + 1)]
+    futures = [_pool(n_threads).submit(run_chunk, a, b, *args) for a, b in zip(cuts, cuts[1:])]
+    # A Ctrl-C (or SIGTERM) arrives here, in the waiting thread: the kernels cannot stop mid-chunk, so
+    # wait for all of them and re-raise after, leaving a whole chunk's state for the checkpoint.
+    interrupt = None
+    while True:
+        try:
+            wait(futures)
+            break
+        except KeyboardInterrupt as e:
+            interrupt = e
+    if interrupt is not None:
+        raise interrupt
+    return int(sum(f.result() for f in futures))
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool(n: int) -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None or _POOL._max_workers < n:
+        _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="swarmq-kernel")
+    return _POOL
