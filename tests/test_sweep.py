@@ -137,3 +137,39 @@ def test_csv_logger_and_a_missing_logger(tmp_path):
     with pytest.raises(ConfigError, match="^logger: "):
         train(TrainConfig.from_dict(BASE), out=tmp_path / "b", logger="visdom")
     shutil.rmtree(tmp_path / "a")
+
+
+def test_a_cell_killed_mid_run_is_resumed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from swarmq_torch.sweep import expand, make_cells, run_cell
+
+    base = {**BASE, "episodes": 200000, "checkpoint_every": 50}
+    cell = make_cells(base, expand(["method=sql"], []), tmp_path)[0]
+    cfg = tmp_path / "cell.json"
+    cfg.write_text(json.dumps(cell.config))
+    p = subprocess.Popen(
+        [sys.executable, "-m", "swarmq_torch", "train", "--config", str(cfg), "--quiet",
+         "--out", str(cell.folder)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            if json.loads((cell.folder / "run.json").read_text()).get("episodes_done", 0) >= 100:
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.2)
+    p.send_signal(signal.SIGKILL)  # a lost worker: no handler runs, the lock goes with the process
+    p.wait(timeout=60)
+    done_before = json.loads((cell.folder / "run.json").read_text())["episodes_done"]
+    assert 100 <= done_before < 200000
+    # What a rerun of the sweep does for this cell (run_cell), with a shorter budget so the test is
+    # quick: episodes may change on resume, down to the episodes done.
+    r = run_cell({**cell.config, "episodes": done_before + 100}, str(cell.folder))
+    assert r["status"] == "done" and r["resumed"]
+    assert json.loads((cell.folder / "summary.json").read_text())["episodes"] == done_before + 100
