@@ -131,36 +131,38 @@ class Observer:
         flat = torch.cat([view.flatten(2), vec], -1)
         return {"observation": flat, "view": view, "vector": vec}
 
-    def _padded(self, cells: torch.Tensor) -> torch.Tensor:
-        """Flat index on the padded grid of cells ``s = x * M2 + y``."""
-        return (cells // self.H + self.r) * self.Hp + (cells % self.H + self.r)
-
     def _view(self, map_idx, x, y, taken) -> torch.Tensor:
         B, K = x.shape
-        n, side = self.Wp * self.Hp, 2 * self.r + 1
-        # Padded coordinates of each window: the agent at (x, y) sees padded (x + u, y + v), u, v in
-        # 0 .. 2r; the window of every agent, flattened: [B, K * side * side].
+        side = 2 * self.r + 1
+        # The static channels: the window of every agent gathered from the padded grids (the agent
+        # at (x, y) sees padded (x + u, y + v), u, v in 0 .. 2r).
         u = x[:, :, None, None] + self.r + self.du
         v = y[:, :, None, None] + self.r + self.dv
-        win = (u * self.Hp + v).reshape(B, -1)
-        # The three moving channels, scattered into one [B, 3 * n] grid in one call.
-        agents = self._padded(x * self.H + y)
-        tcells = self._padded(self.targets[map_idx])
-        idx = torch.cat([agents, tcells + n, tcells + 2 * n], 1)
-        w = torch.cat(
-            [torch.ones_like(taken, dtype=torch.float32), (~taken).float(), taken.float()], 1
-        )
-        dyn = torch.zeros(B, 3 * n, device=x.device).scatter_add_(1, idx, w).view(B, 3, n)
-        dyn = dyn.gather(2, win[:, None, :].expand(B, 3, -1))  # [B, 3, K * side * side]
+        win = (u * self.Hp + v).reshape(B, 1, -1)  # [B, 1, K * side * side]
         # One map: expanding is free; several maps: one copy per world.
         static = (
             self.static.expand(B, -1, -1) if self.static.shape[0] == 1 else self.static[map_idx]
         )
-        st = static.gather(2, win[:, None, :].expand(B, 2, -1))  # [B, 2, K * side * side]
-        view = torch.cat([st[:, :1], dyn, st[:, 1:]], 1)  # channel order of LOCAL_CHANNELS
-        view = view.view(B, len(LOCAL_CHANNELS), K, side, side).transpose(1, 2).contiguous()
-        view[:, :, 1, self.r, self.r] -= 1.0  # the agent itself is not another agent
-        return view
+        st = static.gather(2, win.expand(B, 2, -1)).view(B, 2, K, side * side).transpose(1, 2)
+        # The moving channels from pairwise offsets (K x K per world, far fewer than the window's
+        # cells): agent i, or target j, lands in agent k's window at (dx + r, dy + r).
+        tc = self.targets[map_idx]
+        others = self._pairs(x, y, x, y, ~torch.eye(K, dtype=torch.bool, device=x.device))
+        free = self._pairs(x, y, tc // self.H, tc % self.H, (~taken)[:, None, :])
+        took = self._pairs(x, y, tc // self.H, tc % self.H, taken[:, None, :])
+        view = torch.stack([st[:, :, 0], others, free, took, st[:, :, 1]], 2)
+        return view.view(B, K, len(LOCAL_CHANNELS), side, side)
+
+    def _pairs(self, x, y, ox, oy, keep) -> torch.Tensor:
+        """``[B, K, side * side]``: for each agent ``k``, how many of the points ``(ox, oy)`` ``[B, N]``
+        (where ``keep`` ``[B or 1, K or 1, N]``) fall in its window."""
+        r, side = self.r, 2 * self.r + 1
+        dx = ox[:, None, :] - x[:, :, None]  # [B, K, N]
+        dy = oy[:, None, :] - y[:, :, None]
+        inside = (dx.abs() <= r) & (dy.abs() <= r) & keep
+        idx = ((dx + r) * side + (dy + r)).clamp(0, side * side - 1)
+        out = torch.zeros(*x.shape, side * side, device=x.device)
+        return out.scatter_add_(2, idx, inside.float())
 
     def _roi_offset(self, map_idx, x, y) -> torch.Tensor:
         c = self.roi_centre[map_idx]  # [B, 2]
