@@ -365,3 +365,32 @@ def test_ctrl_c_during_roi_pretraining_says_nothing_was_saved(tmp_path):
     assert p.returncode == 130, err
     assert "before the first checkpoint" in err and "checkpoint saved" not in err
     assert not (out / "checkpoint.pt").exists()
+
+
+def test_two_trainings_into_one_folder_at_once(tmp_path, capsys):
+    import time
+
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "swarmq_torch.cli", "train", "--method", "sql", "--trials", "2"]
+    args += ["--episodes", "100000", "--quiet", "--out", str(out)]
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not (out / "run.json").is_file() and time.time() < deadline:
+            time.sleep(0.1)
+        rc, _, err = run_main(capsys, "train", "--method", "sql", "--force", "--out", out)
+        assert rc == 2 and f"in use by another swarmq run (pid {p.pid})" in err
+        rc, _, err = run_main(capsys, "train", "--resume", "--out", out)
+        assert rc == 2 and "in use" in err
+    finally:
+        p.kill()
+        p.wait(timeout=60)
+
+
+def test_sweep_command_smoke(tmp_path):
+    out = tmp_path / "sweep"
+    swarmq("sweep", "--engine", "local", "--grid", "method=sql,sql-sie", "--trials", "1",
+           "--episodes", "10", "--quiet", *SMALLW, "--set", "world.agents=4",
+           "--set", "roi_episodes=20", "--out", str(out))  # fmt: skip
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [r["status"] for r in rows] == ["done", "done"] and (out / "report.md").is_file()
