@@ -153,6 +153,28 @@ class FormationEnv(EnvBase):
 
     STATE = ("pos", "finished", "taken", "steps", "over", "map_idx")
 
+    @classmethod
+    def from_config(cls, cfg, batch_size=None, **kw) -> FormationEnv:
+        """The env of a :class:`~swarmq_torch.methods.TrainConfig`: its worlds (one per trial with
+        ``map_per_trial``), the method's reward scheme, step limit, ROI border, blocking, ``obs`` and
+        ``view_radius``; ``batch_size`` defaults to the trials."""
+        from .train import trial_worlds
+
+        worlds = trial_worlds(cfg)
+        B = cfg.trials if batch_size is None else batch_size
+        return cls(
+            worlds if len(worlds) > 1 else worlds[0],
+            batch_size=B,
+            rewards=cfg.reward_scheme(),
+            max_steps=cfg.max_steps,
+            roi_border=cfg.resolved_roi_border(),
+            agent_blocking=cfg.agent_blocking,
+            obs=cfg.obs,
+            view_radius=cfg.view_radius,
+            device=cfg.device,
+            **kw,
+        )
+
     def _static_masks(self) -> None:
         """``[M, S]`` obstacle and base masks of the maps, on the env's device."""
         W, H = self.tables.width, self.tables.height

@@ -41,6 +41,7 @@ from .config import (
 )
 from .config import err as _err
 from .dynamics import BONUS_MODES, ROI_BORDERS, RewardScheme, sql_rewards, subtask1_rewards
+from .observations import OBS_KINDS
 from .world import WorldConfig
 
 
@@ -143,6 +144,11 @@ class TrainConfig:
     """Agents block each other (the paper names no agent-agent collisions)."""
     map_per_trial: bool = checked(False, Bool())
     """One obstacle map per trial (seed world.seed + trial) instead of one map for all."""
+    obs: str = checked("local", Choice(choices=OBS_KINDS))
+    """The observation of the env built from this config (``FormationEnv.from_config``), for networks:
+    local | coords | cell (docs/world.md). The tabular methods read the cell index whatever it is."""
+    view_radius: int = checked(5, Int(1, 64))
+    """r of the local view, (2r+1) x (2r+1) cells."""
     roi_episodes: int = checked(1000, Int(1))
     """ROI pre-training episodes (Section V.B)."""
     roi_max_steps: int = checked(100, Int(1))

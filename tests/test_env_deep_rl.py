@@ -242,3 +242,15 @@ def test_the_torchrl_recipe_learns(tmp_path):
     )
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(out.read_text())["success_rate"] >= 0.9
+
+
+def test_env_from_a_train_config():
+    from swarmq_torch.methods import TrainConfig
+
+    cfg = TrainConfig(method="sql-sie", trials=3, obs="coords", view_radius=2, world=small())
+    env = FormationEnv.from_config(cfg)
+    assert env.batch_size == torch.Size([3]) and env.observer.kind == "coords"
+    assert env.tables.roi_border == "wall" and env.scheme == cfg.reward_scheme()
+    per_trial = FormationEnv.from_config(cfg.replace(map_per_trial=True, obs="local"))
+    assert len(per_trial.worlds) == 3 and per_trial.observer.r == 2
+    check_env_specs(per_trial)
