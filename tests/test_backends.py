@@ -92,3 +92,30 @@ def test_chunking_and_threads_do_not_change_results():
     for _ in range(400):
         backends.advance(ctx, s2, "numba", 3, threads=2)
     assert_same(s1, s2, "chunked")
+
+
+def test_the_kernel_arguments_are_packed_by_name():
+    """Each kernel parameter is found by its name (an alias, a run-state, context or table field), so
+    reordering the kernel's parameters cannot silently feed it the wrong tensor."""
+    import numpy as np
+
+    from swarmq_torch.backends import numba_cpu
+    from swarmq_torch.backends.state import new_state
+
+    if not numba_cpu.AVAILABLE:
+        pytest.skip("numba is not installed")
+    cfg = TrainConfig(method="sql-sie", trials=2, episodes=3, world=WorldConfig(**SMALL))
+    worlds = trial_worlds(cfg)
+    tables = _tables_for(cfg, worlds, "cpu")
+    ctx = make_context(cfg, tables)
+    q1 = torch.zeros(2, tables.n_agents, tables.n_states, 4)
+    st = new_state(ctx, 2, q1, torch.zeros(2, 1, 1, 4), _map_idx(cfg), torch.arange(2), "cpu")
+    names = numba_cpu.kernel_params()
+    args = dict(zip(names, numba_cpu.pack(ctx, st, 7)))
+    assert len(args) == len(names) == len(set(names))
+    for field, t in st.state_dict().items():
+        alias = {"out_on_targets": "out_on", "out_collisions": "out_coll",
+                 "out_agent_steps": "out_steps", "out_return": "out_ret"}.get(field, field)  # fmt: skip
+        assert np.shares_memory(args[alias], t.numpy()), field  # the kernel writes the state itself
+    assert args["n_steps"] == 7 and args["W"] == 1 and args["al"] == np.float32(cfg.alpha)
+    assert args["share_within"] is True and args["next_state"] is not None

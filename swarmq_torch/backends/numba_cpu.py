@@ -23,6 +23,8 @@ try:
 except ImportError:  # pragma: no cover - exercised on machines without the [fast] extra
     AVAILABLE = False
 
+import torch
+
 from .state import Context, RunState
 
 MASK = 0xFFFFFFFF
@@ -417,8 +419,61 @@ if AVAILABLE:
 BONUS_CODE = {"none": 0, "td": 1, "add": 2}
 
 
-def _np(t):
-    return t.numpy()
+def kernel_params() -> list[str]:
+    """``run_chunk``'s parameters after ``g0, g1``, in order (read from its definition)."""
+    import inspect
+
+    return list(inspect.signature(run_chunk.py_func).parameters)[2:]
+
+
+def _aliases(ctx: Context, st: RunState, n: int) -> dict:
+    """The kernel parameters whose name is not the name of a run-state, context or table field."""
+    sc = ctx.scheme
+    has_entry = ctx.entry_cells is not None
+    return {
+        "n_steps": int(n),
+        "T": int(ctx.episodes),
+        "W": int(ctx.group),
+        "al": ctx.alpha,
+        "g": ctx.gamma,
+        "blocking": ctx.tables.agent_blocking,
+        "r_coll": sc.collision,
+        "r_target": sc.target,
+        "r_roi": sc.roi,
+        "bonus_mode": BONUS_CODE[sc.bonus],
+        "sc_succ": sc.team_success,
+        "sc_on": sc.team_fail_on_target,
+        "sc_off": sc.team_fail_off_target,
+        "out_on": st.out_on_targets,
+        "out_coll": st.out_collisions,
+        "out_steps": st.out_agent_steps,
+        "out_ret": st.out_return,
+        "has_entry": has_entry,
+        "entry_cells": ctx.entry_cells if has_entry else st.pos.new_zeros((1, 1)),
+        "entry_count": ctx.entry_count if has_entry else st.pos.new_ones((1,)),
+    }
+
+
+def _kernel_value(v):
+    """Tensors as numpy views of their memory, floats as float32 (the kernel's arithmetic)."""
+    if isinstance(v, torch.Tensor):
+        return v.numpy()
+    if isinstance(v, float):
+        return np.float32(v)
+    return v
+
+
+def pack(ctx: Context, st: RunState, n: int) -> tuple:
+    """The kernel's arguments, by name, from the run state, the context and its tables (one place;
+    no positional list to keep in step with the kernel's definition)."""
+    sources = [_aliases(ctx, st, n), st.state_dict(), vars(ctx), vars(ctx.tables)]
+    out = []
+    for name in kernel_params():
+        src = next((d for d in sources if name in d), None)
+        if src is None:
+            raise AssertionError(f"numba kernel: no value for its parameter {name!r}")
+        out.append(_kernel_value(src[name]))
+    return tuple(out)
 
 
 def run_steps(ctx: Context, st: RunState, n: int, threads: int | None = None) -> int:
@@ -427,78 +482,7 @@ def run_steps(ctx: Context, st: RunState, n: int, threads: int | None = None) ->
         raise RuntimeError(
             "backend 'numba': numba is not installed (pip install 'swarmq-torch[fast]')"
         )
-    has_entry = ctx.entry_cells is not None
-    entry = ctx.entry_cells if has_entry else st.pos.new_zeros((1, 1))
-    count = ctx.entry_count if has_entry else st.pos.new_ones((1,))
-    tb = ctx.tables
-    sc = ctx.scheme
-    f32 = np.float32
-    args = (
-            int(n),
-            int(ctx.seed),
-            int(ctx.episodes),
-            int(ctx.max_steps),
-            int(ctx.group),
-            f32(ctx.alpha),
-            f32(ctx.gamma),
-            _np(ctx.eps_thr),
-            ctx.tie_first,
-            ctx.decompose,
-            ctx.share_within,
-            ctx.share_across,
-            ctx.sae_average,
-            int(ctx.share_period),
-            ctx.roi_explore,
-            ctx.roi_learn,
-            ctx.reselect_every,
-            ctx.roi_reserve,
-            ctx.learn,
-            tb.agent_blocking,
-            f32(sc.collision),
-            f32(sc.target),
-            f32(sc.roi),
-            BONUS_CODE[sc.bonus],
-            f32(sc.team_success),
-            f32(sc.team_fail_on_target),
-            f32(sc.team_fail_off_target),
-            f32(ctx.roi_target_reward),
-            _np(tb.next_state),
-            _np(tb.collide),
-            _np(tb.target_of),
-            _np(tb.in_roi),
-            _np(tb.roi_local),
-            _np(tb.starts),
-            _np(st.q1),
-            _np(st.dirty),
-            _np(st.qroi),
-            _np(st.pos),
-            _np(st.finished),
-            _np(st.taken),
-            _np(st.chosen),
-            _np(st.last_s),
-            _np(st.last_a),
-            _np(st.last_term),
-            _np(st.finish_step),
-            _np(st.ret),
-            _np(st.coll),
-            _np(st.step),
-            _np(st.ep),
-            _np(st.waiting),
-            _np(st.ep_agent_steps),
-            _np(st.period_score),
-            _np(st.map_idx),
-            _np(st.world_id),
-            _np(st.out_team),
-            _np(st.out_first),
-            _np(st.out_success),
-            _np(st.out_on_targets),
-            _np(st.out_collisions),
-            _np(st.out_agent_steps),
-            _np(st.out_return),
-            has_entry,
-            _np(entry),
-            _np(count),
-        )  # fmt: skip
+    args = pack(ctx, st, n)
     G = st.batch // int(ctx.group)
     n_threads = max(1, min(threads or os.cpu_count() or 1, G))
     if n_threads == 1:
