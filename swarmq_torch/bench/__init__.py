@@ -3,7 +3,7 @@
 Each point runs in its own subprocess (so its peak RSS is its own) from a fresh run at episode 0 of
 the paper's map (50 x 50, K = 16, 5 % obstacles): early episodes, epsilon near 1, almost every agent
 active, the phase that dominates a run's agent-steps. Throughput counts agent-steps (moves made by
-agents still active). The baseline is ``scripts/plain_baseline.py`` (NumPy tables, Python loops),
+agents still active). The baseline is :mod:`swarmq_torch.bench.plain_baseline` (NumPy tables, Python loops),
 measured on the same method and number of worlds in the same ``swarmq bench`` invocation.
 """
 
@@ -23,26 +23,18 @@ def bench_episodes(B: int) -> int:
 
 
 def _baseline_module():
-    import importlib.util
+    from . import plain_baseline  # inside the package, so the benchmark works from a wheel
 
-    p = Path(__file__).resolve().parents[1] / "scripts" / "plain_baseline.py"
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"bench: the plain baseline {p} is missing (run swarmq bench from a source checkout)"
-        )
-    spec = importlib.util.spec_from_file_location("plain_baseline", p)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return plain_baseline
 
 
 def _setup(method: str, B: int, backend: str, threads: int, device: str):
     import torch
 
-    from . import backends
-    from .backends.state import new_state
-    from .methods import TrainConfig
-    from .train import _tables_for, make_context, pretrain_roi, trial_worlds
+    from .. import backends
+    from ..backends.state import new_state
+    from ..methods import TrainConfig
+    from ..train import _tables_for, make_context, pretrain_roi, trial_worlds
 
     cfg = TrainConfig(
         method=method,
@@ -81,7 +73,7 @@ def measure_point(
     import torch
 
     torch.set_num_threads(threads)
-    from . import backends as _b  # noqa: F401  (imports count in the floor, not the run)
+    from .. import backends as _b  # noqa: F401  (imports count in the floor, not the run)
 
     floor = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     cfg, ctx, st, backends, _ = _setup(method, B, backend, threads, device)
@@ -161,8 +153,8 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     step spent building the observation (the same observation call alone)."""
     import torch
 
-    from .env import FormationEnv
-    from .world import WorldConfig
+    from ..env import FormationEnv
+    from ..world import WorldConfig
 
     torch.set_num_threads(1)
     env = FormationEnv(WorldConfig(), batch_size=B, obs=obs, max_steps=10**6)
@@ -216,7 +208,7 @@ def measure_main_job(args=MAIN_JOB) -> dict:
     evaluation) and the parts outside it."""
     import tempfile
 
-    from .backends.warmup import COMPILE_CMD
+    from ..backends.warmup import COMPILE_CMD
 
     env = cold_cache_env()
     out = {}
@@ -270,8 +262,8 @@ def run_bench(
 ) -> dict:
     import torch
 
-    from . import backends
-    from .io import atomic_write_text
+    from .. import backends
+    from ..io import atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -347,7 +339,7 @@ def run_bench(
                 flush=True,
             )
     env_rows = []
-    from .observations import OBS_KINDS
+    from ..observations import OBS_KINDS
 
     for obs in ("coords",) if smoke else (OBS_KINDS if only in (None, "env") else ()):
         for B in [1] if smoke else [1, 100]:
@@ -386,8 +378,8 @@ def run_bench(
 
 
 def time_exp1() -> dict:
-    from .methods import TrainConfig
-    from .train import train
+    from ..methods import TrainConfig
+    from ..train import train
 
     res = {}
     t0 = time.perf_counter()
@@ -485,8 +477,9 @@ def bench_md(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-if __name__ == "__main__":
-    a = json.loads(sys.argv[1])
+def point_main(argv: list[str]) -> None:
+    """One measurement in this process (the child side of ``_sub``): prints its JSON."""
+    a = json.loads(argv[0])
     if a["kind"] == "baseline":
         res = measure_baseline(a["method"], a["worlds"], a["seconds"])
     elif a["kind"] == "env":
