@@ -92,7 +92,13 @@ def cmd_train(args) -> int:
         raise ValueError("--resume and --force: give one (continue the run, or start it over)")
     # On resume the options are laid over the run's own config; check_resume refuses any change
     # that is not allowed, naming each field.
-    base = RunFolder(out).checkpoint().config.to_dict() if args.resume else None
+    base = None
+    if args.resume:
+        if not out.is_dir():
+            raise FileNotFoundError(f"resume: no run folder {out}")
+        folder = RunFolder(out)
+        with folder:  # refuse a folder another run holds before reading its checkpoint
+            base = folder.checkpoint().config.to_dict()
     cfg = build_config(args, base, **{"method": args.method, "world.agents": args.agents})
     try:
         res = train(

@@ -326,7 +326,7 @@ def test_cli_refuses_a_non_empty_folder_and_force_starts_over(finished_run, caps
             "episodes: this run needs",
         ),
         (["train", "--resume", "--force", "--out", "OUT"], "--resume and --force"),
-        (["train", "--resume", "--out", "OUT"], "no checkpoint in"),
+        (["train", "--resume", "--out", "OUT"], "resume: no run folder"),
         (["world", "--out", "DIR"], "is a folder"),
         (["render", "--run", "OUT", "--out", "x.gif"], "no such folder"),
     ],
