@@ -41,7 +41,11 @@ def atomic_torch_save(path, obj) -> None:
     _atomic(path, lambda f: torch.save(obj, f))
 
 
-def load_checkpoint(path, fmt: str = "swarmq-checkpoint-v2") -> dict:
+#: The format tag of the checkpoints this version writes and reads.
+CHECKPOINT_FORMAT = "swarmq-checkpoint-v2"
+
+
+def load_checkpoint(path, fmt: str = CHECKPOINT_FORMAT) -> dict:
     """Load one of our checkpoints without executing code from it (``weights_only=True``) and check
     its format tag; the content is validated by :func:`swarmq_torch.runs.read_checkpoint`."""
     path = Path(path)

@@ -201,6 +201,11 @@ class TrainConfig:
     def batch(self) -> int:
         return self.trials * self.worlds_per_trial
 
+    def map_indices(self) -> list[int]:
+        """``[batch]`` the map of each world: its trial's map with ``map_per_trial``, else map 0."""
+        W = self.worlds_per_trial
+        return [(b // W) if self.map_per_trial else 0 for b in range(self.batch)]
+
     def reward_scheme(self) -> RewardScheme:
         base = subtask1_rewards() if self.spec.decompose else sql_rewards()
         d = dataclasses.asdict(base)

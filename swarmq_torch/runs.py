@@ -32,12 +32,11 @@ import torch
 from .backends.state import RunState, state_spec
 from .config import changed_fields
 from .config import err as _err
-from .io import atomic_torch_save, atomic_write_text, load_checkpoint
+from .io import CHECKPOINT_FORMAT, atomic_torch_save, atomic_write_text, load_checkpoint
 from .methods import TrainConfig
 from .metrics import SCALARS, mean_std, per_trial
 from .world import N_ACTIONS, World
 
-CHECKPOINT_FORMAT = "swarmq-checkpoint-v2"
 RUN_FORMAT = "swarmq-run-v1"
 
 #: The files a run writes; ``force`` removes exactly these (and leftover temporaries).
@@ -297,8 +296,7 @@ def validate_state(d: dict, cfg: TrainConfig, worlds: list[World], where: str) -
     rng("out_on_targets", 0, K)
     rng("out_collisions", 0, L * K)
     rng("out_agent_steps", 0, L * K)
-    W = cfg.worlds_per_trial
-    want_map = torch.as_tensor([(b // W) if cfg.map_per_trial else 0 for b in range(B)])
+    want_map = torch.as_tensor(cfg.map_indices())
     if not torch.equal(d["map_idx"], want_map) or not torch.equal(d["world_id"], torch.arange(B)):
         raise ValueError(f"{where}: run state 'map_idx' or 'world_id' does not match its config")
     free = torch.stack([torch.as_tensor(~w.obstacles.reshape(-1)) for w in worlds])
@@ -319,13 +317,15 @@ def validate_roi_steps(rs, cfg: TrainConfig, K: int, where: str) -> None:
         raise ValueError(f"{where}: 'roi_steps' holds values outside [0, {cfg.roi_max_steps}]")
 
 
+def learning_changes(saved: dict, now: dict) -> list[str]:
+    """Dotted names of the fields that differ between two config dicts and change what is learned
+    (every field but ``RESUME_FREE``)."""
+    return [f for f in changed_fields(saved, now) if f.split(".")[0] not in RESUME_FREE]
+
+
 def check_resume(cfg: TrainConfig, saved: TrainConfig, done: int) -> None:
     """Refuse to resume under a config that changes what is learned, naming every changed field."""
-    changed = [
-        f
-        for f in changed_fields(saved.to_dict(), cfg.to_dict())
-        if f.split(".")[0] not in RESUME_FREE
-    ]
+    changed = learning_changes(saved.to_dict(), cfg.to_dict())
     if changed:
         a, b = saved.to_dict(), cfg.to_dict()
 
@@ -386,11 +386,7 @@ class RunFolder:
         try:
             p.mkdir(parents=True, exist_ok=True)
             fd = os.open(p / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-        except FileExistsError:
-            raise _err(
-                "out", f"cannot create the folder {p}: a part of its path is a file"
-            ) from None
-        except NotADirectoryError:
+        except (FileExistsError, NotADirectoryError):
             raise _err(
                 "out", f"cannot create the folder {p}: a part of its path is a file"
             ) from None

@@ -141,12 +141,10 @@ def run_cell(config: dict, folder: str, logger: str | None = None) -> dict:
         summary_path = folder / "summary.json"
         info = RunFolder(folder).run_info() if folder.is_dir() else None
         if info and info.get("status") == "finished" and summary_path.is_file():
-            from .config import changed_fields
-            from .runs import RESUME_FREE
+            from .runs import learning_changes
 
             saved = json.loads((folder / "config.json").read_text())
-            diff = changed_fields(saved, json.loads(json.dumps(cfg.to_dict())))
-            if not [f for f in diff if f.split(".")[0] not in RESUME_FREE]:
+            if not learning_changes(saved, cfg.to_dict()):
                 return {"status": "skipped", "summary": json.loads(summary_path.read_text()),
                         "seconds": 0.0}  # fmt: skip
         resume = (folder / "checkpoint.pt").is_file() and info is not None

@@ -262,8 +262,7 @@ def _tables_for(cfg: TrainConfig, worlds, device):
 
 
 def _map_idx(cfg: TrainConfig) -> list[int]:
-    W = cfg.worlds_per_trial
-    return [(b // W) if cfg.map_per_trial else 0 for b in range(cfg.batch)]
+    return cfg.map_indices()
 
 
 def greedy_setup(result: TrainResult, episodes: int, seed: int, worlds=None):

@@ -11,6 +11,7 @@ parfor passes dominate a cold compile; docs/benchmarks.md) at the same speed.
 
 from __future__ import annotations
 
+import functools
 import os
 from concurrent.futures import ThreadPoolExecutor, wait
 
@@ -419,11 +420,12 @@ if AVAILABLE:
 BONUS_CODE = {"none": 0, "td": 1, "add": 2}
 
 
-def kernel_params() -> list[str]:
-    """``run_chunk``'s parameters after ``g0, g1``, in order (read from its definition)."""
+@functools.cache
+def kernel_params() -> tuple[str, ...]:
+    """``run_chunk``'s parameters after ``g0, g1``, in order (read from its definition, once)."""
     import inspect
 
-    return list(inspect.signature(run_chunk.py_func).parameters)[2:]
+    return tuple(inspect.signature(run_chunk.py_func).parameters)[2:]
 
 
 def _aliases(ctx: Context, st: RunState, n: int) -> dict:

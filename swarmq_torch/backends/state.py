@@ -129,38 +129,25 @@ def state_spec(B: int, K: int, S: int, A: int, Kt: int, R: int, T: int) -> dict:
 def new_state(
     ctx: Context, batch: int, q1: torch.Tensor, qroi: torch.Tensor, map_idx, world_id, device
 ) -> RunState:
-    B, K, T = batch, ctx.n_agents, ctx.episodes
-    z = lambda *s, dt=torch.int64: torch.zeros(s, dtype=dt, device=device)  # noqa: E731
+    S, A = q1.shape[2], q1.shape[3]
+    spec = state_spec(batch, ctx.n_agents, S, A, qroi.shape[1], qroi.shape[2], ctx.episodes)
+    given = {
+        "q1": q1,
+        "qroi": qroi,
+        "map_idx": torch.as_tensor(map_idx, dtype=torch.int64, device=device),
+        "world_id": torch.as_tensor(world_id, dtype=torch.int64, device=device),
+    }
+    # Everything else starts at 0, but "no choice" and "no last action", which are -1.
+    fill = {"chosen": -1, "last_a": -1}
     st = RunState(
-        q1=q1,
-        dirty=torch.zeros(B, q1.shape[2], dtype=torch.bool, device=device),
-        qroi=qroi,
-        pos=z(B, K),
-        finished=z(B, K, dt=torch.bool),
-        taken=z(B, K, dt=torch.bool),
-        chosen=torch.full((B, K), -1, dtype=torch.int64, device=device),
-        last_s=z(B, K),
-        last_a=torch.full((B, K), -1, dtype=torch.int64, device=device),
-        last_term=z(B, K, dt=torch.bool),
-        finish_step=z(B, K),
-        ret=z(B, K, dt=torch.float32),
-        coll=z(B, K),
-        step=z(B),
-        ep=z(B),
-        waiting=z(B, dt=torch.bool),
-        ep_agent_steps=z(B),
-        period_score=z(B),
-        map_idx=torch.as_tensor(map_idx, dtype=torch.int64, device=device),
-        world_id=torch.as_tensor(world_id, dtype=torch.int64, device=device),
-        out_team=z(B, T),
-        out_first=z(B, T),
-        out_success=z(B, T, dt=torch.bool),
-        out_on_targets=z(B, T),
-        out_collisions=z(B, T),
-        out_agent_steps=z(B, T),
-        out_return=z(B, T, K, dt=torch.float32),
+        **{
+            name: given[name]
+            if name in given
+            else torch.full(shape, fill.get(name, 0), dtype=dtype, device=device)
+            for name, (shape, dtype) in spec.items()
+        }
     )
-    reset_worlds(ctx, st, torch.ones(B, dtype=torch.bool, device=device))
+    reset_worlds(ctx, st, torch.ones(batch, dtype=torch.bool, device=device))
     return st
 
 
