@@ -147,3 +147,16 @@ def test_the_documented_loose_case():
     )  # fmt: skip
     validate_world(w)  # ['.T', '.T', 'AA']
     assert (w.lower_bound(), exact_optimum(w)) == (2, 3)
+
+
+def test_a_start_on_its_target_still_costs_a_step():
+    """Targets are taken by a move, never at reset: one step when a move into a wall keeps the agent
+    on its target, two when it must step off and back."""
+    edge = World(2, 2, np.zeros((2, 2), dtype=bool), np.asarray([[0, 0]]), np.asarray([[0, 0]]),
+                 (1, 1, 1, 1), (1, 0, 1, 1))  # fmt: skip
+    validate_world(edge)
+    assert (edge.lower_bound(), exact_optimum(edge)) == (1, 1)
+    centre = World(3, 3, np.zeros((3, 3), dtype=bool), np.asarray([[1, 1]]), np.asarray([[1, 1]]),
+                   (0, 0, 1, 1), (2, 2, 1, 1))  # fmt: skip
+    validate_world(centre)
+    assert (centre.lower_bound(), exact_optimum(centre)) == (1, 2)  # the bound is loose here
