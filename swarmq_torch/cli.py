@@ -10,6 +10,7 @@ import copy
 import sys
 from pathlib import Path
 
+from . import presets
 from .config import apply_overrides, flatten, parse_assignment
 from .methods import METHODS, TrainConfig, load_config
 from .runs import RESUME_FREE
@@ -44,6 +45,12 @@ def _add_common(p):
         "--config", help="JSON or TOML file of TrainConfig fields (a [world] table for the map)"
     )
     p.add_argument(
+        "--preset",
+        help="a named set of config fields laid over --config, before --set ("
+        + presets.describe().replace("%", "%%")
+        + "; docs/reproduction.md)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -70,10 +77,12 @@ def _sets(args) -> list[tuple[str, object]]:
 
 def build_config(args, base: dict | None = None, **fixed) -> TrainConfig:
     """The config of a command: ``base`` (a resumed run's config), then the ``--config`` file, the
-    explicit options, ``fixed`` (dotted keys) and the ``--set`` overrides, in that order."""
+    ``--preset``, the explicit options, ``fixed`` (dotted keys) and the ``--set`` overrides, in that
+    order."""
     d: dict = copy.deepcopy(base) if base else {}
     if getattr(args, "config", None):
         apply_overrides(d, flatten(load_config(args.config)))
+    presets.apply_preset(d, getattr(args, "preset", None))
     for name in ("trials", "episodes", "seed", "device", "backend", "threads"):
         v = getattr(args, name, None)
         if v is not None:
@@ -170,7 +179,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .experiments import render_run
+    from .render import render_run
 
     path = render_run(args.run, args.out, trial=args.trial, max_frames=args.frames)
     print(f"wrote {path}")
@@ -200,7 +209,9 @@ def cmd_reproduce(args) -> int:
     from .experiments import reproduce
 
     cfg_base = build_config(args)
-    reproduce(args.what, cfg_base, args.out, quiet=args.quiet, engine=args.engine)
+    reproduce(
+        args.what, cfg_base, args.out, quiet=args.quiet, engine=args.engine, fidelity=args.fidelity
+    )
     return 0
 
 
@@ -315,6 +326,13 @@ def make_parser() -> argparse.ArgumentParser:
         choices=["local", "ray"],
         default="local",
         help="where the sensitivity study's cells run (default local, one after another)",
+    )
+    rp.add_argument(
+        "--fidelity",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="with sensitivity: also run the fidelity sweeps (every open choice over a range, "
+        "scored against Tables II and III; docs/reproduction.md). --no-fidelity: the table alone",
     )
     rp.set_defaults(func=cmd_reproduce)
 

@@ -45,6 +45,8 @@ class RewardScheme:
     """On taking a free target."""
     roi: float = checked(0.0, Float(-REWARD_MAX, REWARD_MAX))
     """On entering the ROI from outside."""
+    step: float = checked(0.0, Float(-REWARD_MAX, REWARD_MAX))
+    """On every move of an agent still active, added to the others (0 in the paper's schemes)."""
     team_success: float = checked(10.0, Float(-REWARD_MAX, REWARD_MAX))
     """End-of-episode bonus r+ to every agent when all targets are taken."""
     team_fail_on_target: float = checked(-1.0, Float(-REWARD_MAX, REWARD_MAX))
@@ -276,6 +278,8 @@ def step_rewards(scheme: RewardScheme, out: StepOut, dtype=torch.float32) -> tor
         r = r + out.took.to(dtype) * scheme.target
     if scheme.roi:
         r = r + out.entered_roi.to(dtype) * scheme.roi
+    if scheme.step:
+        r = r + out.active.to(dtype) * scheme.step
     return r
 
 

@@ -46,6 +46,7 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from . import dynamics
+from .backends.state import Context, RunState, close_step, episode_bonus, new_state, reset_worlds
 from .dynamics import RewardScheme, build_tables
 from .observations import Observer
 from .world import N_ACTIONS, World, WorldConfig, make_world
@@ -136,22 +137,36 @@ class FormationEnv(EnvBase):
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self._static_masks()
-        self.map_idx = (
-            torch.arange(B, device=self.device)
-            if len(worlds) > 1
-            else torch.zeros(B, dtype=torch.int64, device=self.device)
-        )
+        map_idx = torch.arange(B) if len(worlds) > 1 else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
-        self.pos = self.tables.starts[self.map_idx].clone()
-        self.finished = torch.zeros(B, K, dtype=torch.bool, device=self.device)
-        self.taken = torch.zeros(B, K, dtype=torch.bool, device=self.device)
-        self.steps = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self.ctx, self.st = self._episode_layer(map_idx)
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
         self.trajectory: list[torch.Tensor] = []
         self.rng = torch.Generator(device="cpu")
         self._set_seed(0 if seed is None else seed)
 
+    def _episode_layer(self, map_idx: torch.Tensor) -> tuple[Context, RunState]:
+        """The training loop's context and run state (no tables to learn), so the env steps, ends and
+        resets episodes with the same functions (:mod:`swarmq_torch.backends.state`)."""
+        B, K, dev = self.batch_size[0], self.n_agents, self.device
+        ctx = Context(
+            tables=self.tables, scheme=self.scheme, n_agents=K, episodes=1,
+            max_steps=self.max_steps, seed=0, group=1, alpha=0.0, gamma=0.0,
+            eps_thr=torch.zeros(1, dtype=torch.int64, device=dev), learn=False,
+        )  # fmt: skip
+        none = torch.zeros(B, 1, 1, N_ACTIONS, device=dev)
+        return ctx, new_state(ctx, B, none.expand(B, K, 1, N_ACTIONS).clone(), none, map_idx,
+                              torch.arange(B), dev)  # fmt: skip
+
+    #: The world's state, as the env exposes it: views of the run state ``st``, and ``over``.
     STATE = ("pos", "finished", "taken", "steps", "over", "map_idx")
+
+    # The world's state is the run state's (a view, not a copy).
+    pos = property(lambda self: self.st.pos)
+    finished = property(lambda self: self.st.finished)
+    taken = property(lambda self: self.st.taken)
+    steps = property(lambda self: self.st.step)
+    map_idx = property(lambda self: self.st.map_idx)
 
     @classmethod
     def from_config(cls, cfg, batch_size=None, **kw) -> FormationEnv:
@@ -191,8 +206,10 @@ class FormationEnv(EnvBase):
         self.tables = self.tables.to(dev)
         self.observer.to(self.tables)
         self._static_masks()
-        for name in self.STATE:
-            setattr(self, name, getattr(self, name).to(dev))
+        self.ctx.tables = self.tables
+        self.ctx.eps_thr = self.ctx.eps_thr.to(dev)
+        self.st = self.st.to(dev)
+        self.over = self.over.to(dev)
         return self
 
     # ------------------------------------------------------------------ specs
@@ -310,11 +327,7 @@ class FormationEnv(EnvBase):
         if mask is None:
             mask = torch.ones(B, dtype=torch.bool, device=self.device)
         mask = mask.to(self.device)
-        w = mask[:, None]
-        self.pos = torch.where(w, self.tables.starts[self.map_idx], self.pos)
-        self.finished = self.finished & ~w
-        self.taken = self.taken & ~w
-        self.steps = torch.where(mask, torch.zeros_like(self.steps), self.steps)
+        reset_worlds(self.ctx, self.st, mask)
         self.over = self.over & ~mask
         self.trajectory = [self.pos.clone()]
         return self._obs(*self._zeros())
@@ -341,21 +354,12 @@ class FormationEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         a = self._check_action(tensordict.get(("agents", "action"), None))
         running = ~self.over
-        out = dynamics.step(
-            self.tables, self.map_idx, self.pos, a, self.finished, self.taken, running
-        )
+        st = self.st
+        out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
-        self.pos, self.finished, self.taken = out.pos, out.finished, out.taken
-        self.steps = self.steps + running.long()
-        success = self.taken.all(1)
-        end = running & (success | (self.steps >= self.max_steps))
+        success, end = close_step(self.ctx, st, out, r, running)
         self.over = self.over | end
-        bonus = (
-            dynamics.team_bonus(self.scheme, self.finished, success)
-            if self.scheme.bonus != "none"
-            else torch.zeros_like(r)
-        )
-        bonus = torch.where(end[:, None], bonus, torch.zeros_like(bonus))
+        bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())
         return self._obs(out.took, out.entered_roi, bonus, r)
 

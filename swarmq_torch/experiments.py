@@ -1,31 +1,24 @@
-"""The paper's experiments (ROI learning, Experiments 1-3), the sensitivity to its open choices,
-tables, statistics and figures. Training itself is :func:`swarmq_torch.train.train`."""
+"""The paper's experiments (ROI learning, Experiments 1-3), the sensitivity to its open choices and
+their statistics. Training itself is :func:`swarmq_torch.train.train`; the Markdown, CSV and figures
+are :mod:`swarmq_torch.report`'s, the fidelity sweeps :mod:`swarmq_torch.fidelity`'s."""
 
 from __future__ import annotations
 
 import copy
-import csv
-import io
 import json
-import platform
 import time
 from pathlib import Path
 
 import torch
 
+from . import report
 from .io import atomic_write_text
 from .methods import METHODS, TrainConfig
 from .metrics import area_under_curve, mean_std, per_trial, welch_t
-from .train import TrainResult, evaluate, load_run, pretrain_roi, train, trial_worlds
-
-#: The paper's numbers (Tables II and III, Section V.B, and the p-values of Section V.C.2).
-PAPER = {
-    "team_steps_after": {"sql": (378.0, 103.2), "sql-d": (128.0, 2.1), "sql-sie": (98.5, 0.2)},
-    "gap_after": {"sql": (298.2, 103.4), "sql-d": (41.1, 2.5), "sql-sie": (21.3, 0.3)},
-    "p_team_steps": {"sql-sie vs sql": 9.15e-8, "sql-sie vs sql-d": 7.17e-20},
-    "p_gap": {"sql-sie vs sql": 1.08e-7, "sql-sie vs sql-d": 2.08e-15},
-    "roi_best_steps": [5, 2, 5, 8],
-}
+from .paper import PAPER
+from .report import figure, fmt
+from .roi import pretrain_roi
+from .train import TrainResult, load_run, train, trial_worlds
 
 
 def _log(quiet, *a):
@@ -33,48 +26,7 @@ def _log(quiet, *a):
         print(*a, flush=True)
 
 
-def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
-    """Animate (``.gif``) or draw (``.png``) one greedy episode of a trained run."""
-    from .backends.torch_ref import step_once
-    from .render import save_gif, save_png
-    from .train import greedy_setup
-
-    res = load_run(run)
-    cfg = res.config
-    if not 0 <= trial < cfg.trials:
-        raise ValueError(f"trial: must be in [0, {cfg.trials}), got {trial}")
-    ctx, st, worlds = greedy_setup(res, episodes=1, seed=12345)
-    b = trial * cfg.worlds_per_trial
-    traj = [st.pos[b].clone()]
-    rec: list = []
-    while int(st.ep[b]) < 1:
-        step_once(ctx, st, record=rec)
-        traj.append(rec[-1].next_cell[b].clone())  # the step's end, before any reset
-    tr = torch.stack(traj).numpy()
-    world = worlds[int(st.map_idx[b])]
-    out = Path(out)
-    if out.suffix == ".png":
-        H = world.height
-        save_png(
-            out,
-            world,
-            agents=[(int(c) // H, int(c) % H) for c in tr[-1]],
-            trajectories=tr,
-            title=f"{cfg.method} greedy episode, trial {trial}: {len(tr) - 1} steps",
-        )
-    elif out.suffix == ".gif":
-        every = max(1, len(tr) // max_frames)
-        save_gif(out, world, tr, every=every)
-    else:
-        raise ValueError(f"out: expected a .gif or .png file, got {out.name!r}")
-    return out
-
-
 # --------------------------------------------------------------------------- helpers
-def _machine() -> str:
-    import os
-
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, python {platform.python_version()}"
 
 
 def _cfg(base: TrainConfig, **kw) -> TrainConfig:
@@ -108,20 +60,6 @@ def _row(name: str, res: TrainResult, paper_key: str | None = None) -> dict:
     return row
 
 
-def _fmt(d, digits=1):
-    if d is None or d.get("mean") is None:
-        return "n/a"
-    if d.get("std") is None:
-        return f"{d['mean']:.{digits}f}"
-    # Never print a non-zero std as 0.0.
-    sd = digits + 1 if 0 < d["std"] < 0.5 * 10**-digits else digits
-    return f"{d['mean']:.{digits}f} ± {d['std']:.{sd}f}"
-
-
-def _paper(p):
-    return f"{p[0]} ± {p[1]}" if p else "—"
-
-
 def _tests(results: dict, a: str, b: str, window: int) -> dict:
     """Welch tests of ``a`` against ``b`` on team steps and gap: over the per-trial means (n = trials)
     and over every episode of the window (n = trials * episodes, as large samples as the paper's
@@ -139,94 +77,6 @@ def _tests(results: dict, a: str, b: str, window: int) -> dict:
     return out
 
 
-def _table_md(rows: list[dict]) -> str:
-    lines = [
-        "| method | team steps after (ours) | paper Table II | first-to-last gap (ours) | paper Table III | success after | greedy team steps | lower bound | optimality gap |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        name = r["method"] + (" (ours, not in the paper)" if r.get("ours_only") else "")
-        og = r.get("optimality_gap")
-        ogs = f"{100 * og['mean']:.1f} %" if og and og.get("mean") is not None else "n/a"
-        lines.append(
-            f"| {name} | {_fmt(r['team_steps_after'])} | {_paper(r.get('paper_team_steps_after'))} | {_fmt(r['gap_after'])} | "
-            f"{_paper(r.get('paper_gap_after'))} | {_fmt(r['success_after'], 3)} | {_fmt(r['greedy_team_steps'])} | {_fmt(r['lower_bound'], 0)} | {ogs} |"
-        )
-    return "\n".join(lines)
-
-
-def _rows_csv(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(
-        [
-            "experiment",
-            "method",
-            "team_steps_mean",
-            "team_steps_std",
-            "paper_team_steps_mean",
-            "paper_team_steps_std",
-            "gap_mean",
-            "gap_std",
-            "paper_gap_mean",
-            "paper_gap_std",
-            "success_mean",
-            "greedy_team_steps_mean",
-            "lower_bound",
-            "optimality_gap_mean",
-            "wall_seconds",
-            "agent_steps",
-        ]
-    )
-    for r in rows:
-        pt = r.get("paper_team_steps_after") or (None, None)
-        pg = r.get("paper_gap_after") or (None, None)
-        g = r.get("greedy_team_steps") or {}
-        og = r.get("optimality_gap") or {}
-        w.writerow(
-            [
-                r.get("experiment", ""),
-                r["method"],
-                r["team_steps_after"]["mean"],
-                r["team_steps_after"]["std"],
-                pt[0],
-                pt[1],
-                r["gap_after"]["mean"],
-                r["gap_after"]["std"],
-                pg[0],
-                pg[1],
-                r["success_after"]["mean"],
-                g.get("mean"),
-                r["lower_bound"]["mean"],
-                og.get("mean"),
-                r["wall_seconds"],
-                r["agent_steps"],
-            ]
-        )
-    return buf.getvalue()
-
-
-def _fig(
-    out: Path, name: str, curves: dict, title: str, window=None, inset=None, ylabel="team steps"
-):
-    try:
-        from .render import learning_curve
-    except ImportError:
-        return None
-    learning_curve(out / "figures" / name, curves, title=title, window_start=window, ylabel=ylabel)
-    if inset is not None:
-        lo, hi = inset
-        learning_curve(
-            out / "figures" / name.replace(".png", f"_{lo}-{hi}.png"),
-            {k: v[:, lo:hi] for k, v in curves.items()},
-            title=title + f" (episodes {lo}-{hi})",
-            smooth=20,
-            x0=lo,
-            ylabel=ylabel,
-        )
-    return f"figures/{name}"
-
-
 # --------------------------------------------------------------------------- parts
 def run_roi(base: TrainConfig, out: Path, quiet=False) -> dict:
     t0 = time.perf_counter()
@@ -236,7 +86,7 @@ def run_roi(base: TrainConfig, out: Path, quiet=False) -> dict:
     steps = roi.steps.double()  # [trials, Kt, E]
     mean = steps.mean(0)
     last = max(1, cfg.roi_episodes // 10)
-    from .train import roi_worlds
+    from .roi import roi_worlds
     from .world import bfs
 
     rws, cells = roi_worlds(worlds[0])
@@ -256,7 +106,7 @@ def run_roi(base: TrainConfig, out: Path, quiet=False) -> dict:
         for j in range(steps.shape[1])
     ]
     figs = [
-        _fig(
+        figure(
             out,
             "fig3_roi.png",
             {f"target {j + 1}": steps[:, j] for j in range(min(4, steps.shape[1]))},
@@ -294,7 +144,7 @@ def run_exp1(base: TrainConfig, out: Path, quiet=False) -> tuple[dict, dict]:
         results[name] = train(cfg, progress=not quiet)
         _log(
             quiet,
-            f"exp1 {name}: team steps after {_fmt(results[name].summary()['team_steps_after'])} ({results[name].timings['total_seconds']:.1f} s)",
+            f"exp1 {name}: team steps after {fmt(results[name].summary()['team_steps_after'])} ({results[name].timings['total_seconds']:.1f} s)",
         )
     ws = base.window_start()
     rows = [_row(n, r, n) for n, r in results.items()]
@@ -304,7 +154,7 @@ def run_exp1(base: TrainConfig, out: Path, quiet=False) -> tuple[dict, dict]:
         f"sql-sie vs {o}": _tests(results, "sql-sie", o, ws) for o in ("sql", "sql-d", "sql-sae")
     }
     figs = [
-        _fig(
+        figure(
             out,
             "fig4_methods.png",
             {n: _trial_curves(r) for n, r in results.items() if n != "sql-sie+reserve"},
@@ -329,9 +179,7 @@ def run_exp2(
             results[P] = exp1_sie
         else:
             results[P] = train(_cfg(base, method="sql-sie", share_period=P), progress=not quiet)
-        _log(
-            quiet, f"exp2 P={P}: team steps after {_fmt(results[P].summary()['team_steps_after'])}"
-        )
+        _log(quiet, f"exp2 P={P}: team steps after {fmt(results[P].summary()['team_steps_after'])}")
     rows = []
     for P, r in results.items():
         row = _row(f"sql-sie P={P}", r)
@@ -340,7 +188,7 @@ def run_exp2(
         row["auc"] = mean_std(torch.tensor([area_under_curve(c) for c in curves]))
         rows.append(row)
     figs = [
-        _fig(
+        figure(
             out,
             "fig5_sharing_period.png",
             {
@@ -370,9 +218,7 @@ def run_exp3(
                 _log(quiet, f"exp3 K={K}: skipped ({e})")
                 continue
             results[K] = train(cfg, progress=not quiet)
-        _log(
-            quiet, f"exp3 K={K}: team steps after {_fmt(results[K].summary()['team_steps_after'])}"
-        )
+        _log(quiet, f"exp3 K={K}: team steps after {fmt(results[K].summary()['team_steps_after'])}")
     rows = []
     for K, r in results.items():
         row = _row(f"sql-sie K={K}", r)
@@ -381,7 +227,7 @@ def run_exp3(
     T = base.episodes
     inset = (2000, 4000) if T >= 4000 else None
     figs = [
-        _fig(
+        figure(
             out,
             "fig6_agents.png",
             {f"K = {K}": _trial_curves(r) for K, r in results.items()},
@@ -431,7 +277,7 @@ def run_sensitivity(
 ) -> dict:
     """Every reading of SENSITIVITY for each method, through the sweep executor (one run folder per
     distinct config under ``out/sensitivity/cells``, so a rerun skips what is done)."""
-    from .sweep import Cell, cell_name, config_hash, execute
+    from .sweep import Cell, config_hash, execute
 
     trials = trials or min(base.trials, 3)
     t0 = time.perf_counter()
@@ -456,12 +302,8 @@ def run_sensitivity(
             same = key in cells
             if not same:
                 values = {"choice": name, "method": m}
-                folder = (
-                    out
-                    / "sensitivity"
-                    / "cells"
-                    / f"{cell_name(values)}-{config_hash(cfg.to_dict())}"
-                )
+                # Named by method and config alone: the fidelity sweeps share these runs.
+                folder = out / "sensitivity" / "cells" / f"{m}-{config_hash(cfg.to_dict())}"
                 cells[key] = Cell(values, cfg.to_dict(), folder)
             plan.append((name, what, m, cfg, key, same))
     results = execute(
@@ -496,137 +338,68 @@ def run_sensitivity(
         )
         _log(
             quiet,
-            f"sensitivity {name:22s} {m:8s} team steps after {_fmt(s['team_steps_after'])}  success {_fmt(s['success_after'], 3)}",
+            f"sensitivity {name:22s} {m:8s} team steps after {fmt(s['team_steps_after'])}  success {fmt(s['success_after'], 3)}",
         )
     return {"rows": rows, "trials": trials, "seconds": time.perf_counter() - t0}
 
 
-def _sens_md(sens: dict) -> str:
-    lines = [
-        f"Sensitivity to the paper's open choices ({sens['trials']} trials each; team steps after the window, mean ± std over trials; "
-        "'successful only' averages only the episodes in which every target was taken).",
-        "",
-        "| choice | method | team steps after | successful only | gap after | success after | greedy team steps |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in sens["rows"]:
-        so = (
-            f"{r['team_steps_successful_only']:.1f}"
-            if r["team_steps_successful_only"] is not None
-            else "n/a"
-        )
-        lines.append(
-            f"| {r['choice']} | {r['method']} | {_fmt(r['team_steps_after'])} | {so} | {_fmt(r['gap_after'])} | {_fmt(r['success_after'], 3)} | {_fmt(r['greedy_team_steps'])} |"
-        )
-    return "\n".join(lines)
-
-
 def reproduce(
-    what: str, base: TrainConfig, out, quiet: bool = False, engine: str = "local"
+    what: str,
+    base: TrainConfig,
+    out,
+    quiet: bool = False,
+    engine: str = "local",
+    fidelity: bool = True,
 ) -> dict:
     """Run ``what`` (roi | exp1 | exp2 | exp3 | sensitivity | all) and write tables.md, tables.csv,
-    results.json and figures/ into ``out``."""
+    results.json and figures/ into ``out``. With ``fidelity`` the sensitivity part also runs the
+    fidelity sweeps (:mod:`swarmq_torch.fidelity`)."""
     out = Path(out)
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    parts = ["roi", "exp1", "exp2", "exp3", "sensitivity"] if what == "all" else [what]
-    results: dict = {"machine": _machine(), "base_config": base.to_dict(), "parts": {}}
+    parts = list(PARTS) if what == "all" else [what]
+    if any(p not in PARTS for p in parts):
+        raise ValueError(f"what: got {what!r}, allowed values are {', '.join(PARTS)}, all")
+    results: dict = {"machine": report.machine(), "base_config": base.to_dict(), "parts": {}}
     rows: list[dict] = []
     md = [f"# swarmq reproduce {what}", "", f"Machine: {results['machine']}", ""]
     exp1_res = None
     for part in parts:
         t0 = time.perf_counter()
+        sie = exp1_res.get("sql-sie") if exp1_res else None
         if part == "roi":
             r = run_roi(base, out, quiet)
-            md += [
-                "## ROI learning (Section V.B, Fig. 3)",
-                "",
-                "| target | cell | steps, last 10 % of episodes | best of the mean curve | optimal (mean over entry cells) |",
-                "|---|---|---|---|---|",
-            ]
-            md += [
-                f"| {t['target']} | {tuple(t['cell'])} | {_fmt(t['steps_last_10pct'])} | {t['best_mean_curve']:.1f} | {t['optimal_mean_from_entry']:.2f} |"
-                for t in r["per_target"]
-            ]
-            md += [
-                "",
-                f"Paper: best policies for targets 1-4 have {PAPER['roi_best_steps']} steps (from an unstated start).",
-                "",
-            ]
         elif part == "exp1":
             r, exp1_res = run_exp1(base, out, quiet)
-            rows += r["rows"]
-            md += [
-                "## Experiment 1 (Tables II and III, Fig. 4)",
-                "",
-                _table_md(r["rows"]),
-                "",
-                "Welch's t-test p-values (two-sided):",
-                "",
-                "| comparison | team steps, n = trials | team steps, n = episodes | gap, n = trials | gap, n = episodes | paper (team steps / gap) |",
-                "|---|---|---|---|---|---|",
-            ]
-            for k, t in r["tests"].items():
-                pp = (PAPER["p_team_steps"].get(k), PAPER["p_gap"].get(k))
-                md.append(
-                    f"| {k} | {_p(t['team_steps_trials'])} | {_p(t['team_steps_episodes'])} | {_p(t['gap_trials'])} | {_p(t['gap_episodes'])} | {pp[0] if pp[0] else '—'} / {pp[1] if pp[1] else '—'} |"
-                )
-            md.append("")
         elif part == "exp2":
-            sie = exp1_res.get("sql-sie") if exp1_res else None
             r = run_exp2(base, out, quiet, sie)
-            rows += r["rows"]
-            md += [
-                "## Experiment 2 (sharing period, Fig. 5)",
-                "",
-                "| period | team steps after | gap after | area under the curve |",
-                "|---|---|---|---|",
-            ]
-            md += [
-                f"| {x['method']} | {_fmt(x['team_steps_after'])} | {_fmt(x['gap_after'])} | {_fmt(x['auc'], 0)} |"
-                for x in r["rows"]
-            ]
-            md.append("")
         elif part == "exp3":
-            sie = exp1_res.get("sql-sie") if exp1_res else None
             r = run_exp3(base, out, quiet, sie)
-            rows += r["rows"]
-            md += [
-                "## Experiment 3 (number of agents, Fig. 6)",
-                "",
-                "| agents | team steps after | gap after | greedy team steps | lower bound |",
-                "|---|---|---|---|---|",
-            ]
-            md += [
-                f"| {x['method']} | {_fmt(x['team_steps_after'])} | {_fmt(x['gap_after'])} | {_fmt(x['greedy_team_steps'])} | {_fmt(x['lower_bound'], 0)} |"
-                for x in r["rows"]
-            ]
-            md.append("")
-        elif part == "sensitivity":
-            r = run_sensitivity(base, out, quiet, engine=engine)
-            md += ["## Sensitivity", "", _sens_md(r), ""]
         else:
-            raise ValueError(
-                f"what: got {part!r}, allowed values are roi, exp1, exp2, exp3, sensitivity, all"
-            )
+            r = run_sensitivity(base, out, quiet, engine=engine)
+            if fidelity:
+                from .fidelity import run_fidelity
+
+                fid = run_fidelity(base, out / "sensitivity", engine=engine, quiet=quiet)
+                r["fidelity"] = {k: fid[k] for k in ("final", "seconds", "figures")}
+        rows += r.get("rows", []) if part != "sensitivity" else []
+        md += report.part_md(part, r)
+        if "fidelity" in r:
+            md += ["## Fidelity sweeps", "", (out / "sensitivity" / "fidelity.md").read_text()]
         r["wall_seconds"] = time.perf_counter() - t0
         r["agent_steps"] = int(sum(x.get("agent_steps", 0) for x in r.get("rows", []))) + int(
             r.get("roi_agent_steps", 0)
         )
         results["parts"][part] = r
-        md.append(f"_{part}: wall {r['wall_seconds']:.1f} s, {r['agent_steps']:,} agent-steps._")
-        md.append("")
+        md += [f"_{part}: wall {r['wall_seconds']:.1f} s, {r['agent_steps']:,} agent-steps._", ""]
         # Write after every part: an interrupted run keeps what it finished.
         atomic_write_text(out / "results.json", json.dumps(results, indent=1, default=str))
         atomic_write_text(out / "tables.md", "\n".join(md))
-        atomic_write_text(out / "tables.csv", _rows_csv(rows))
+        atomic_write_text(out / "tables.csv", report.rows_csv(rows))
     _log(quiet, f"wrote {out}/tables.md, tables.csv, results.json, figures/")
     return results
 
 
-def _p(t: dict) -> str:
-    if t.get("p") is None:
-        return "n/a"
-    return "< 1e-300" if t["p"] == 0 else f"{t['p']:.3g}"
+PARTS = ("roi", "exp1", "exp2", "exp3", "sensitivity")
 
 
-__all__ = ["reproduce", "render_run", "evaluate", "PAPER", "SENSITIVITY"]
+__all__ = ["reproduce", "PAPER", "SENSITIVITY", "PARTS"]

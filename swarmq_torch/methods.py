@@ -67,6 +67,14 @@ TIE_BREAKS = ("random", "first")
 RESELECT = ("on_taken", "every_step")
 SAE_STRATEGIES = ("best", "average")
 ROI_ASSIGN = ("eq5", "reserve")
+Q_NOISE = ("uniform", "symmetric")
+EPS_SCHEDULES = ("episode", "step", "linear")
+#: Readings of Table II/III's averages (metrics only, learning is unchanged): docs/reproduction.md.
+METRIC_UNFINISHED = ("limit", "ignored")
+METRIC_FAILED = ("counted", "excluded")
+METRIC_SUCCESS = ("all", "all_but_one")
+#: Longest per-step epsilon table (steps until the floor); a longer one is refused naming eps_decay.
+EPS_STEP_TABLE_MAX = 20_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,8 +122,17 @@ class TrainConfig:
     """Per-episode relative decay: eps_t = max(eps_min, eps0 * (1 - eps_decay) ** t)."""
     eps_min: float = checked(0.05, Float(0.0, 1.0))
     """Epsilon floor."""
+    eps_schedule: str = checked("episode", Choice(choices=EPS_SCHEDULES))
+    """episode (Table I: eps drops by eps_decay of its value after each episode) | step (the same decay
+    after each step of the world, counted over its episodes) | linear (from eps0 down to eps_min in a
+    straight line, reaching it at the same episode as the episode schedule)."""
     q_init: float = checked(0.0, Float(-1e6, 1e6))
     """Initial value of every Q entry (0: the paper's reading; > 0: optimistic)."""
+    q_init_noise: float = checked(0.0, Float(0.0, 1e6))
+    """c >= 0: add random noise to the initial tables, c * U with U from ``q_init_dist`` (drawn from the
+    run seed, per world, agent, cell and action; 0: none)."""
+    q_init_dist: str = checked("uniform", Choice(choices=Q_NOISE))
+    """The noise U: uniform in [0, 1) | symmetric, uniform in [-1, 1)."""
     tie_break: str = checked("random", Choice(choices=TIE_BREAKS))
     """Greedy ties: random (uniform over the tied actions) | first (lowest action index)."""
     share_period: int = checked(1, Int(1))
@@ -157,6 +174,14 @@ class TrainConfig:
     """ROI pre-training epsilon decay (0.5 %)."""
     floor_episode: int = checked(3000, Int(0))
     """Summaries average the episodes from this one on (the paper's 'after episode 3000')."""
+    metric_unfinished: str = checked("limit", Choice(choices=METRIC_UNFINISHED))
+    """Team steps, how an agent that never takes a target counts: limit (as max_steps) | ignored (team
+    steps are the last arrival among the agents that finished). Metrics only."""
+    metric_failed: str = checked("counted", Choice(choices=METRIC_FAILED))
+    """Summaries over the window: counted (every episode) | excluded (successful episodes only)."""
+    metric_success: str = checked("all", Choice(choices=METRIC_SUCCESS))
+    """What a successful episode is: all (every target taken) | all_but_one (at most one target free:
+    the paper's 'more than one target not occupied ... is considered a failure'). Metrics only."""
     eval_episodes: int = checked(1, Int(1))
     """Greedy evaluation episodes after training (epsilon 0, no learning)."""
     backend: str = checked("auto", Choice(choices=BACKENDS))
@@ -180,6 +205,8 @@ class TrainConfig:
                 f"with map_per_trial the seeds world.seed + trial must stay below 2**32, got {self.world.seed}",
             )
         self.reward_scheme()  # validates the keys and values of rewards
+        if self.eps_schedule == "step":
+            self._step_table_length()
 
     def replace(self, overrides: dict | None = None, **kw) -> TrainConfig:
         """A copy with fields replaced; keys may be dotted (``{"world.width": 20}``). The one override
@@ -214,20 +241,64 @@ class TrainConfig:
             d["bonus"] = self.bonus
         return from_dict(RewardScheme, d, "rewards")
 
+    def initial_q(self, shape, seed: int):
+        """``[B, ...]`` float32 initial tables: ``q_init`` plus ``q_init_noise`` drawn from ``seed``."""
+        from .qfunction import initial_table
+
+        return initial_table(shape, self.q_init, self.q_init_noise, self.q_init_dist, seed)
+
+    def canonical(self) -> TrainConfig:
+        """The same run with ``bonus`` and ``roi_border`` left at None where they equal the method's
+        default: equal runs get equal configs (one sweep cell)."""
+        plain = dataclasses.replace(self, bonus=None, roi_border=None)
+        return dataclasses.replace(
+            self,
+            bonus=None if self.reward_scheme().bonus == plain.reward_scheme().bonus else self.bonus,
+            roi_border=None
+            if self.resolved_roi_border() == plain.resolved_roi_border()
+            else self.roi_border,
+        )
+
     def resolved_roi_border(self) -> str:
         if self.roi_border is not None:
             return self.roi_border
         return "wall" if self.spec.decompose else "free"
 
+    def epsilon(self, episodes: int | None = None):
+        """``[T]`` float64 epsilon of each episode (NaN for the step schedule, where it changes within
+        an episode: :meth:`epsilon_per_step`)."""
+        import torch
+
+        T = self.episodes if episodes is None else episodes
+        if self.eps_schedule == "step":
+            return torch.full((T,), float("nan"), dtype=torch.float64)
+        if self.eps_schedule == "linear":
+            return linear_schedule(self.eps0, self.eps_min, self.floor_reached_episode(), T)
+        return epsilon_schedule(self.eps0, self.eps_decay, self.eps_min, T)
+
+    def epsilon_per_step(self):
+        """``[L]`` float64 epsilon after ``n`` steps of a world (the step schedule), up to the floor;
+        step ``n >= L`` uses the last entry."""
+        return epsilon_schedule(self.eps0, self.eps_decay, self.eps_min, self._step_table_length())
+
+    def _step_table_length(self) -> int:
+        L = 1 + _steps_to_floor(self.eps0, self.eps_decay, self.eps_min)
+        L = min(L, self.episodes * self.max_steps)
+        if L > EPS_STEP_TABLE_MAX:
+            raise _err(
+                "eps_decay",
+                f"{self.eps_decay} takes {L:,} steps to reach eps_min with eps_schedule 'step'; at "
+                f"most {EPS_STEP_TABLE_MAX:,} are supported",
+            )
+        return L
+
     def floor_reached_episode(self) -> int:
-        """First episode index t with eps_t at the floor."""
-        if self.eps0 <= self.eps_min:
-            return 0
-        if self.eps_decay == 0:
+        """First episode index t with eps_t at the floor (the step schedule: the earliest it can be)."""
+        n = _steps_to_floor(self.eps0, self.eps_decay, self.eps_min)
+        if self.eps_decay == 0 and n:
             return self.episodes
-        return max(
-            0, math.ceil(math.log(self.eps_min / self.eps0) / math.log(1 - self.eps_decay) - 1e-12)
-        )
+        # The step schedule counts steps; an episode has at most max_steps of them.
+        return -(-n // self.max_steps) if self.eps_schedule == "step" else n
 
     def window_start(self) -> int:
         """First episode of the summary window: ``floor_episode``, or the last quarter of a shorter run."""
@@ -263,6 +334,25 @@ def load_config(path) -> dict:
         if not mp.is_absolute():
             world["obstacle_map"] = str(Path(path).resolve().parent / mp)
     return d
+
+
+def _steps_to_floor(eps0: float, decay: float, eps_min: float) -> int:
+    """First ``t`` with ``eps0 * (1 - decay) ** t <= eps_min`` (a huge number when decay is 0)."""
+    if eps0 <= eps_min:
+        return 0
+    if decay == 0:
+        return 2**62
+    return max(0, math.ceil(math.log(eps_min / eps0) / math.log(1 - decay) - 1e-12))
+
+
+def linear_schedule(eps0: float, eps_min: float, floor_episode: int, episodes: int):
+    """``eps_t = eps0 - (eps0 - eps_min) * t / floor_episode`` down to ``eps_min`` (float64)."""
+    import torch
+
+    t = torch.arange(episodes, dtype=torch.float64)
+    if floor_episode <= 0:
+        return torch.full((episodes,), eps_min, dtype=torch.float64)
+    return torch.clamp(eps0 - (eps0 - eps_min) * t / floor_episode, min=eps_min)
 
 
 def epsilon_schedule(eps0: float, decay: float, eps_min: float, episodes: int):

@@ -7,6 +7,8 @@ team_steps           the last agent's finishing step, the paper's mission comple
                      never takes a target counts as the step limit
 first_step           the first agent's finishing step (same convention)
 gap                  team_steps - first_step (Table III)
+last_arrival         the last finishing step among the agents that took a target (0: none did); -1 in
+                     runs saved before this metric existed
 success              every target taken
 on_targets           agents on a target at the end
 collisions           collisions summed over agents
@@ -26,7 +28,16 @@ import math
 import torch
 
 #: The per-episode scalars, in the order of ``episodes.csv``.
-SCALARS = ("team_steps", "first_step", "gap", "success", "on_targets", "collisions", "agent_steps")
+SCALARS = (
+    "team_steps",
+    "first_step",
+    "gap",
+    "success",
+    "on_targets",
+    "collisions",
+    "agent_steps",
+    "last_arrival",
+)
 METRICS = (*SCALARS, "epsilon")
 
 
@@ -46,6 +57,7 @@ def episode_scalars(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> di
         "on_targets": st.out_on_targets[:, sl],
         "collisions": st.out_collisions[:, sl],
         "agent_steps": st.out_agent_steps[:, sl],
+        "last_arrival": st.out_last[:, sl],
         "return": st.out_return[:, sl],
     }
     if eps is not None:
@@ -60,9 +72,43 @@ def episode_metrics(st, lo: int, hi: int, eps: torch.Tensor | None = None):
     return TensorDict(episode_scalars(st, lo, hi, eps), batch_size=[st.out_team.shape[0], hi - lo])
 
 
+def read_episodes(
+    m: dict,
+    n_agents: int,
+    max_steps: int,
+    unfinished: str = "limit",
+    failed: str = "counted",
+    success: str = "all",
+) -> dict:
+    """``{"team_steps", "gap", "success"}`` ``[B, T]`` float64 under a reading of Table II and III
+    (``TrainConfig.metric_*``; learning is unchanged). Episodes a reading excludes are NaN.
+
+    * ``unfinished``: ``limit`` counts an agent that took no target as ``max_steps``; ``ignored``
+      takes the last arrival among the agents that did (``max_steps`` when none did).
+    * ``success``: ``all`` targets taken, or ``all_but_one`` (at most one target free).
+    * ``failed``: ``counted`` averages every episode, ``excluded`` the successful ones only."""
+    team = m["team_steps"].double()
+    first = m["first_step"].double()
+    if unfinished == "ignored":
+        last = m["last_arrival"]
+        if bool((last < 0).any()):
+            raise ValueError(
+                "metric_unfinished: 'ignored' needs the last_arrival metric, which this run "
+                "predates; train it again"
+            )
+        team = torch.where(m["on_targets"] > 0, last.double(), float(max_steps))
+    ok = m["success"] if success == "all" else m["on_targets"] >= n_agents - 1
+    gap = team - first
+    if failed == "excluded":
+        team = torch.where(ok, team, float("nan"))
+        gap = torch.where(ok, gap, float("nan"))
+    return {"team_steps": team, "gap": gap, "success": ok.double()}
+
+
 def mean_std(x) -> dict:
     """``{"mean", "std", "n"}`` with the sample (n-1) std; std is None for a single value."""
     x = torch.as_tensor(x, dtype=torch.float64).reshape(-1)
+    x = x[~x.isnan()]  # a trial with no episode left under a reading
     n = int(x.numel())
     if n == 0:
         return {"mean": None, "std": None, "n": 0}
@@ -74,7 +120,9 @@ def mean_std(x) -> dict:
 def per_trial(x: torch.Tensor, trials: int, start: int, end: int | None = None) -> torch.Tensor:
     """``[B, T]`` -> ``[trials]``: the mean over episodes ``start:end`` and over each trial's worlds."""
     x = x[:, start:end].double()
-    return x.reshape(trials, -1).mean(1)
+    x = x.reshape(trials, -1)
+    # NaN marks episodes a reading excludes (read_episodes); plain data keeps the plain mean.
+    return x.nanmean(1) if bool(x.isnan().any()) else x.mean(1)
 
 
 def welch_t(a, b) -> dict:

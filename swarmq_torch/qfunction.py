@@ -22,8 +22,30 @@ import torch
 from . import rng
 from .world import N_ACTIONS
 
-
 # --------------------------------------------------------------------------- pure rules
+#: Keys the initial-noise stream apart from the action draws of the same run seed.
+INIT_SEED_SALT = 0x1417
+
+
+def initial_table(
+    shape, q_init: float, noise: float = 0.0, dist: str = "uniform", seed: int = 0, world_ids=None
+) -> torch.Tensor:
+    """``[B, ...]`` float32 initial Q-table: ``q_init + noise * U`` with ``U`` in [0, 1) (``uniform``)
+    or [-1, 1) (``symmetric``), a counter-based draw per world (``world_ids [B]``, default 0..B-1) and
+    entry, computed on the host in float64: the same table for every backend and device."""
+    if noise == 0:
+        return torch.full(tuple(shape), q_init, dtype=torch.float32)
+    B, n = shape[0], 1
+    for d in shape[1:]:
+        n *= d
+    ids = torch.arange(B) if world_ids is None else torch.as_tensor(world_ids, dtype=torch.int64)
+    key = rng.world_key(int(rng.mix32((seed ^ INIT_SEED_SALT) & rng.MASK32)), ids)[:, None]
+    u = rng.draws(key, torch.arange(n, dtype=torch.int64)[None, :])[0].double() / rng.U24
+    if dist == "symmetric":
+        u = 2.0 * u - 1.0
+    return (q_init + noise * u).float().reshape(tuple(shape))
+
+
 def greedy_action(qrow: torch.Tensor, v: torch.Tensor, tie_break: str = "random") -> torch.Tensor:
     """``qrow [..., A]`` -> ``[...]`` greedy action; among tied maxima pick ``rng.pick(v, n_tied)``-th."""
     maxv = qrow.amax(-1, keepdim=True)

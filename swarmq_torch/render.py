@@ -175,3 +175,48 @@ def learning_curve(
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)
+
+
+#: Seeds the tie-breaking draws of the greedy episode that ``render_run`` shows.
+RENDER_SEED = 12345
+
+
+def render_run(run, out, trial: int = 0, max_frames: int = 120):
+    """Animate (``.gif``) or draw (``.png``) one greedy episode of a trained run; returns the path."""
+    from pathlib import Path
+
+    import torch
+
+    from .backends.torch_ref import step_once
+    from .runs import load_run
+    from .train import greedy_setup
+
+    res = load_run(run)
+    cfg = res.config
+    if not 0 <= trial < cfg.trials:
+        raise ValueError(f"trial: must be in [0, {cfg.trials}), got {trial}")
+    ctx, st, worlds = greedy_setup(res, episodes=1, seed=RENDER_SEED)
+    b = trial * cfg.worlds_per_trial
+    traj = [st.pos[b].clone()]
+    rec: list = []
+    while int(st.ep[b]) < 1:
+        step_once(ctx, st, record=rec)
+        traj.append(rec[-1].next_cell[b].clone())  # the step's end, before any reset
+    tr = torch.stack(traj).numpy()
+    world = worlds[int(st.map_idx[b])]
+    out = Path(out)
+    if out.suffix == ".png":
+        H = world.height
+        save_png(
+            out,
+            world,
+            agents=[(int(c) // H, int(c) % H) for c in tr[-1]],
+            trajectories=tr,
+            title=f"{cfg.method} greedy episode, trial {trial}: {len(tr) - 1} steps",
+        )
+    elif out.suffix == ".gif":
+        every = max(1, len(tr) // max_frames)
+        save_gif(out, world, tr, every=every)
+    else:
+        raise ValueError(f"out: expected a .gif or .png file, got {out.name!r}")
+    return out

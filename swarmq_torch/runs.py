@@ -34,7 +34,7 @@ from .config import changed_fields
 from .config import err as _err
 from .io import CHECKPOINT_FORMAT, atomic_torch_save, atomic_write_text, load_checkpoint
 from .methods import TrainConfig
-from .metrics import SCALARS, mean_std, per_trial
+from .metrics import SCALARS, mean_std, per_trial, read_episodes
 from .world import N_ACTIONS, World
 
 RUN_FORMAT = "swarmq-run-v1"
@@ -62,6 +62,9 @@ RESUME_FREE = (
     "checkpoint_every",
     "eval_episodes",
     "floor_episode",
+    "metric_unfinished",
+    "metric_failed",
+    "metric_success",
 )
 
 
@@ -95,6 +98,10 @@ class TrainResult:
         cfg = self.config
         n, ws = cfg.trials, cfg.window_start()
         m = self.metrics
+        r = read_episodes(
+            m, int(self.q1.shape[1]), cfg.max_steps, cfg.metric_unfinished, cfg.metric_failed,
+            cfg.metric_success,
+        )  # fmt: skip
         out = {
             "method": cfg.method,
             "agents": int(self.q1.shape[1]),
@@ -106,10 +113,15 @@ class TrainResult:
             "agent_steps": self.agent_steps,
             "agent_steps_per_second": self.agent_steps
             / max(self.timings.get("train_seconds", 0.0), 1e-9),
-            "team_steps_after": mean_std(per_trial(m["team_steps"], n, ws)),
-            "gap_after": mean_std(per_trial(m["gap"], n, ws)),
+            "metric_reading": {
+                "unfinished": cfg.metric_unfinished,
+                "failed": cfg.metric_failed,
+                "success": cfg.metric_success,
+            },
+            "team_steps_after": mean_std(per_trial(r["team_steps"], n, ws)),
+            "gap_after": mean_std(per_trial(r["gap"], n, ws)),
             "first_step_after": mean_std(per_trial(m["first_step"], n, ws)),
-            "success_after": mean_std(per_trial(m["success"], n, ws)),
+            "success_after": mean_std(per_trial(r["success"], n, ws)),
             "collisions_after": mean_std(per_trial(m["collisions"], n, ws)),
             "lower_bound": mean_std(torch.tensor(self.lower_bound, dtype=torch.float64)),
             "timings": self.timings,
@@ -240,7 +252,11 @@ def read_checkpoint(path) -> Checkpoint:
         raise ValueError(f"{where}: its timings are not a table")
     if not worlds or worlds_hash(worlds) != raw["world_hash"]:
         raise ValueError(f"{where}: its worlds do not match their content hash")
-    st = validate_state(raw["state"], cfg, worlds, where)
+    state = dict(raw["state"])
+    if "out_last" not in state and isinstance(state.get("out_team"), torch.Tensor):
+        # Saved before the last_arrival metric: unknown (-1) for the episodes already done.
+        state["out_last"] = torch.full_like(state["out_team"], -1)
+    st = validate_state(state, cfg, worlds, where)
     validate_roi_steps(rs, cfg, worlds[0].n_agents, where)
     return Checkpoint(path, raw["run_id"], cfg, st, worlds, rs, timings)
 
@@ -293,6 +309,7 @@ def validate_state(d: dict, cfg: TrainConfig, worlds: list[World], where: str) -
     rng("period_score", 0, L * T)
     for name in ("out_team", "out_first"):
         rng(name, 0, L)
+    rng("out_last", -1, L)
     rng("out_on_targets", 0, K)
     rng("out_collisions", 0, L * K)
     rng("out_agent_steps", 0, L * K)

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import apply_overrides, err, parse_assignment
+from .config import apply_overrides, changed_fields, err, parse_assignment
 from .io import atomic_write_text
 
 #: Summary metrics that become ``<metric>_mean``, ``<metric>_std``, ``<metric>_n`` columns.
@@ -109,7 +109,22 @@ def expand(grid: list[str], zipped: list[str]) -> list[dict]:
 
 
 def config_hash(d: dict) -> str:
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
+    """Hash of a config by the fields it sets away from the defaults, so a cell keeps its folder when
+    a later version adds fields (with defaults that keep the old behaviour)."""
+    from .methods import TrainConfig
+
+    try:
+        full = TrainConfig.from_dict(copy.deepcopy(d)).to_dict()
+    except (ValueError, TypeError):  # an invalid cell fails when it runs, with its error recorded
+        full = d
+    diff = {f: _leaf(full, f) for f in changed_fields(TrainConfig().to_dict(), full)}
+    return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _leaf(d: dict, dotted: str):
+    for part in dotted.split("."):
+        d = d.get(part) if isinstance(d, dict) else None
+    return d
 
 
 def cell_name(values: dict) -> str:
@@ -143,8 +158,8 @@ def run_cell(config: dict, folder: str, logger: str | None = None) -> dict:
         if info and info.get("status") == "finished" and summary_path.is_file():
             from .runs import learning_changes
 
-            saved = json.loads((folder / "config.json").read_text())
-            if not learning_changes(saved, cfg.to_dict()):
+            saved = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
+            if not learning_changes(saved.to_dict(), cfg.to_dict()):
                 return {"status": "skipped", "summary": json.loads(summary_path.read_text()),
                         "seconds": 0.0}  # fmt: skip
         resume = (folder / "checkpoint.pt").is_file() and info is not None
@@ -166,14 +181,27 @@ def _local(cells, max_parallel: int, logger, on_result):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    from .train import _sigterm_as_interrupt
+
     threads = max(1, (os.cpu_count() or 1) // max_parallel)
-    with ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn")) as pool:
+    with (
+        _sigterm_as_interrupt(),
+        ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn")) as pool,
+    ):
         futs = {
             pool.submit(run_cell, _with_threads(c.config, threads), str(c.folder), logger): c
             for c in cells
         }
-        for f in as_completed(futs):
-            on_result(futs[f], f.result())
+        try:
+            for f in as_completed(futs):
+                on_result(futs[f], f.result())
+        except KeyboardInterrupt:
+            # Stop the workers too (each checkpoints its cell on SIGTERM): none is left running a
+            # cell after the sweep is gone, and a rerun resumes them.
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def _with_threads(config: dict, threads: int) -> dict:

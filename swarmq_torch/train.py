@@ -9,9 +9,7 @@ import resource
 import signal
 import time
 import uuid
-from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from . import backends
@@ -19,11 +17,12 @@ from .backends.state import Context, RunState, new_state
 from .backends.warmup import BackendSwitch
 from .config import ConfigError
 from .config import err as _err
-from .dynamics import RewardScheme, Tables, build_tables
+from .dynamics import Tables, build_tables
 from .io import atomic_write_text
-from .methods import TrainConfig, epsilon_schedule
+from .methods import TrainConfig
 from .metrics import SCALARS
 from .rng import eps_thresholds, mix32
+from .roi import pretrain_roi
 from .runs import (
     RunFolder,
     RunInterrupted,
@@ -40,14 +39,14 @@ from .runs import (
 )
 from .world import N_ACTIONS, World, make_world
 
-#: Seed mixers that key the ROI pre-training and the greedy evaluation streams apart from training.
-ROI_SEED_SALT = 0x5A17
+#: Keys the greedy evaluation's random stream apart from training's (same run seed).
 EVAL_SEED_SALT = 0xE7A1
 LOGGERS = ("csv", "tensorboard", "wandb")
 
-#: Steps per backend call outside training (ROI pre-training, greedy evaluation): no effect on results.
-AUX_CHUNK = {"numba": 4096, "torch": 64}
+#: Steps per backend call in the greedy evaluation: no effect on results.
 EVAL_CHUNK = {"numba": 1024, "torch": 64}
+#: Episodes per world between two looks at a run (progress, logging, checkpoints): no effect on results.
+PROGRESS_EVERY = 100
 
 
 def set_threads(n: int | None) -> int:
@@ -126,8 +125,9 @@ def make_context(
 ) -> Context:
     spec = cfg.spec
     T = cfg.episodes if episodes is None else episodes
+    per_step = eps is None and cfg.eps_schedule == "step"
     if eps is None:
-        eps = epsilon_schedule(cfg.eps0, cfg.eps_decay, cfg.eps_min, T)
+        eps = cfg.epsilon_per_step() if per_step else cfg.epsilon(T)
     return Context(
         tables=tables,
         scheme=cfg.reward_scheme(),
@@ -139,6 +139,7 @@ def make_context(
         alpha=cfg.alpha,
         gamma=cfg.gamma,
         eps_thr=eps_thresholds(eps).to(tables.next_state.device),
+        eps_per_step=per_step,
         tie_first=cfg.tie_break == "first",
         decompose=spec.decompose,
         share_within=spec.share_within,
@@ -154,102 +155,18 @@ def make_context(
 
 
 # --------------------------------------------------------------------------- ROI pre-training
-def roi_worlds(world: World) -> tuple[list[World], list[np.ndarray]]:
-    """The ROI of ``world`` as ``K`` one-agent worlds, one per target, and their entry cells: ROI cells
-    next to a free cell outside the ROI, where agents arrive from sub-task 1 (minus the target)."""
-    x0, y0, w, h = world.roi
-    obst = world.obstacles[x0 : x0 + w, y0 : y0 + h].copy()
-    entry = []
-    for lx in range(w):
-        for ly in range(h):
-            x, y = x0 + lx, y0 + ly
-            if obst[lx, ly]:
-                continue
-            for dx, dy in ((0, 1), (0, -1), (-1, 0), (1, 0)):
-                nx, ny = x + dx, y + dy
-                if (
-                    0 <= nx < world.width
-                    and 0 <= ny < world.height
-                    and not world.in_rect(world.roi, nx, ny)
-                    and not world.obstacles[nx, ny]
-                ):
-                    entry.append((lx, ly))
-                    break
-    worlds, cells = [], []
-    for tx, ty in world.targets:
-        lt = (int(tx) - x0, int(ty) - y0)
-        e = [c for c in entry if c != lt]
-        if not e:
-            raise ValueError("roi: the ROI has no entry cell besides the target")
-        ws = World(
-            w, h, obst, np.asarray([e[0]]), np.asarray([lt]), (0, 0, w, h), (0, 0, w, h), world.seed
-        )
-        worlds.append(ws)
-        cells.append(np.asarray([ex * h + ey for ex, ey in e], dtype=np.int64))
-    return worlds, cells
 
 
-@dataclass
-class RoiResult:
-    qroi: torch.Tensor  # [trials, Kt, R, A]
-    steps: torch.Tensor  # [trials, Kt, roi_episodes] steps per episode
-    seconds: float
-    agent_steps: int = 0
-
-
-def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu", switch=None) -> RoiResult:
-    """Section V.B: K per-target Q-matrices learned inside the ROI (one agent, +10 on its target,
-    -1 on a wall, start drawn from the ROI's entry cells each episode), epsilon decay 0.5 %.
-
-    One pre-training per trial (worlds ``trial * Kt + j``), on the trial's map."""
-    t0 = time.perf_counter()
-    per_map = [roi_worlds(w) for w in worlds]
-    rws = [w for ws, _ in per_map for w in ws]
-    Kt = len(per_map[0][0])
-    tables = build_tables(rws, roi_border="free", device=device)
-    flat = [c for _, cs in per_map for c in cs]
-    E = max(len(c) for c in flat)
-    entry = torch.stack(
-        [torch.as_tensor(np.pad(c, (0, E - len(c)), constant_values=-1)) for c in flat]
-    ).to(device)
-    entry_count = torch.as_tensor([len(c) for c in flat], dtype=torch.int64, device=device)
-    T = cfg.roi_episodes
-    eps = epsilon_schedule(cfg.eps0, cfg.roi_eps_decay, cfg.eps_min, T)
-    ctx = Context(
-        tables=tables,
-        scheme=RewardScheme(collision=-1.0, target=10.0, roi=0.0, bonus="none"),
-        n_agents=1,
-        episodes=T,
-        max_steps=cfg.roi_max_steps,
-        seed=int(mix32((cfg.seed ^ ROI_SEED_SALT) & 0xFFFFFFFF)),
-        group=1,
-        alpha=cfg.alpha,
-        gamma=cfg.gamma,
-        eps_thr=eps_thresholds(eps).to(device),
-        tie_first=cfg.tie_break == "first",
-        entry_cells=entry,
-        entry_count=entry_count,
-    )
-    B = cfg.trials * Kt
-    R = tables.n_states
-    maps = [(i if cfg.map_per_trial else 0) * Kt + j for i in range(cfg.trials) for j in range(Kt)]
-    q = torch.full((B, 1, R, N_ACTIONS), cfg.q_init, dtype=torch.float32, device=device)
-    st = new_state(
-        ctx, B, q, torch.zeros(B, 1, 1, N_ACTIONS, device=device), maps, torch.arange(B), device
-    )
-    backend = backends.resolve(cfg.backend, str(device))
-    while int(st.ep.min()) < T:
-        if switch is not None:
-            backend = switch.poll()
-        backends.advance(ctx, st, backend, AUX_CHUNK[backend], cfg.threads)
-    qroi = st.q1[:, 0].reshape(cfg.trials, Kt, R, N_ACTIONS)
-    steps = st.out_team.reshape(cfg.trials, Kt, T)
-    return RoiResult(
-        qroi=qroi,
-        steps=steps,
-        seconds=time.perf_counter() - t0,
-        agent_steps=int(st.out_agent_steps.sum()),
-    )
+def fresh_state(cfg: TrainConfig, ctx: Context, qroi: torch.Tensor, device) -> RunState:
+    """The run state before the first episode: initial tables, every world at its start."""
+    B, K, S = cfg.batch, ctx.tables.n_agents, ctx.tables.n_states
+    q1 = cfg.initial_q((B, K, S, N_ACTIONS), cfg.seed).to(device)
+    st = new_state(ctx, B, q1, qroi, _map_idx(cfg), torch.arange(B), device)
+    if cfg.q_init_noise:
+        # Noisy entries differ across agents before anyone updates them: the kernel's first share
+        # must reduce every cell, as the reference's full Eq. 6 does.
+        st.dirty.fill_(True)
+    return st
 
 
 def _tables_for(cfg: TrainConfig, worlds, device):
@@ -429,7 +346,7 @@ class _Run:
             return
         if self.folder is not None:
             self.run_id = self.folder.start(cfg, force)
-        B, K, S = cfg.batch, self.tables.n_agents, self.tables.n_states
+        B = cfg.batch
         if cfg.spec.decompose:
             roi = pretrain_roi(cfg, self.worlds, device, self.switch)
             qroi = roi.qroi.repeat_interleave(cfg.worlds_per_trial, dim=0)
@@ -437,8 +354,7 @@ class _Run:
             self.timings["roi_seconds"] = roi.seconds
         else:
             qroi = torch.zeros(B, 1, 1, N_ACTIONS, device=device)
-        q1 = torch.full((B, K, S, N_ACTIONS), cfg.q_init, dtype=torch.float32, device=device)
-        self.st = new_state(self.ctx, B, q1, qroi, _map_idx(cfg), torch.arange(B), device)
+        self.st = fresh_state(cfg, self.ctx, qroi, device)
         self.save()  # from here on a killed run can resume
 
     def execute(self, resume, force, progress, stop_after) -> TrainResult:
@@ -449,9 +365,9 @@ class _Run:
             from .collector import EpisodeCollector
 
             st = self.st
-            eps = epsilon_schedule(cfg.eps0, cfg.eps_decay, cfg.eps_min, cfg.episodes)
+            eps = cfg.epsilon()
             col = EpisodeCollector(
-                self.ctx, st, self.backend, episodes_per_batch=min(100, cfg.checkpoint_every, cfg.episodes),
+                self.ctx, st, self.backend, episodes_per_batch=min(PROGRESS_EVERY, cfg.checkpoint_every, cfg.episodes),
                 chunk_steps=cfg.chunk_steps if self.backend == "numba" else 1, qf=self.qf,
                 threads=self.threads, eps=eps, switch=self.switch if self.backend == "numba" else None,
             )  # fmt: skip
@@ -489,7 +405,7 @@ class _Run:
                     bar.update(hi - bar.n)
                     team = st.out_team[:, lo:hi].float().mean() if hi > lo else float("nan")
                     bar.set_postfix(team_steps=f"{team:.0f}")
-                # Progress every 100 episodes; a checkpoint each time a checkpoint_every boundary
+                # Progress every PROGRESS_EVERY episodes; a checkpoint each time a checkpoint_every boundary
                 # is crossed.
                 if hi // cfg.checkpoint_every > last_ckpt // cfg.checkpoint_every:
                     self.save()

@@ -5,9 +5,8 @@ import torch
 
 from conftest import SMALL
 from swarmq_torch import backends
-from swarmq_torch.backends.state import new_state
 from swarmq_torch.methods import TrainConfig
-from swarmq_torch.train import _map_idx, _tables_for, make_context, pretrain_roi, trial_worlds
+from swarmq_torch.train import _tables_for, fresh_state, make_context, pretrain_roi, trial_worlds
 from swarmq_torch.world import WorldConfig
 
 pytestmark = pytest.mark.skipif(
@@ -28,33 +27,41 @@ CASES = [
     dict(method="sql-sie", roi_assign="reserve"),
     dict(method="sql", agent_blocking=True),
     dict(method="sql-sie", agent_blocking=True, map_per_trial=True, bonus="td"),
+    # The fidelity options (issue 12): initial noise, a per-step reward, the epsilon schedules.
+    dict(method="sql", q_init_noise=0.3),
+    dict(method="sql-sie", q_init=-0.2, q_init_noise=0.4, q_init_dist="symmetric"),
+    dict(method="sql-d-sae", q_init_noise=0.05),
+    dict(method="sql", rewards={"step": -0.01}),
+    dict(method="sql-sie", rewards={"step": -0.3}, roi_learn=True),
+    dict(method="sql", eps_schedule="step", eps_decay=0.002),
+    dict(method="sql-sae", eps_schedule="step", eps_decay=0.01, share_period=2),
+    dict(method="sql-d", eps_schedule="linear"),
 ]
 
 
 def make(kw, backend):
     cfg = TrainConfig(
-        trials=3,
-        episodes=12,
-        max_steps=60,
-        eps_decay=0.1,
-        roi_episodes=60,
-        sae_worlds=2,
-        backend=backend,
-        world=WorldConfig(**SMALL),
-        **kw,
+        **{
+            "trials": 3,
+            "episodes": 12,
+            "max_steps": 60,
+            "eps_decay": 0.1,
+            "roi_episodes": 60,
+            "sae_worlds": 2,
+            "backend": backend,
+            "world": WorldConfig(**SMALL),
+            **kw,
+        }
     )
     worlds = trial_worlds(cfg)
     tb = _tables_for(cfg, worlds, "cpu")
     ctx = make_context(cfg, tb)
-    K, S, B = tb.n_agents, tb.n_states, cfg.batch
+    B = cfg.batch
     if cfg.spec.decompose:
         qroi = pretrain_roi(cfg, worlds).qroi.repeat_interleave(cfg.worlds_per_trial, 0)
     else:
         qroi = torch.zeros(B, 1, 1, 4)
-    st = new_state(
-        ctx, B, torch.full((B, K, S, 4), cfg.q_init), qroi, _map_idx(cfg), torch.arange(B), "cpu"
-    )
-    return ctx, st
+    return ctx, fresh_state(cfg, ctx, qroi, "cpu")
 
 
 def assert_same(a, b, where):
@@ -100,7 +107,6 @@ def test_the_kernel_arguments_are_packed_by_name():
     import numpy as np
 
     from swarmq_torch.backends import numba_cpu
-    from swarmq_torch.backends.state import new_state
 
     if not numba_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
@@ -108,11 +114,21 @@ def test_the_kernel_arguments_are_packed_by_name():
     worlds = trial_worlds(cfg)
     tables = _tables_for(cfg, worlds, "cpu")
     ctx = make_context(cfg, tables)
-    q1 = torch.zeros(2, tables.n_agents, tables.n_states, 4)
-    st = new_state(ctx, 2, q1, torch.zeros(2, 1, 1, 4), _map_idx(cfg), torch.arange(2), "cpu")
+    st = fresh_state(cfg, ctx, torch.zeros(2, 1, 1, 4), "cpu")
     names = numba_cpu.kernel_params()
-    args = dict(zip(names, numba_cpu.pack(ctx, st, 7)))
+    groups = numba_cpu.pack(ctx, st, 7)
+    args = {k: v for grp in groups for k, v in grp._asdict().items()}
     assert len(args) == len(names) == len(set(names))
+    # The kernel reads its inputs by field name only (no positional lists).
+    import inspect
+
+    assert list(inspect.signature(numba_cpu.run_chunk.py_func).parameters) == [
+        "g0",
+        "g1",
+        "kc",
+        "km",
+        "ks",
+    ]
     for field, t in st.state_dict().items():
         alias = {"out_on_targets": "out_on", "out_collisions": "out_coll",
                  "out_agent_steps": "out_steps", "out_return": "out_ret"}.get(field, field)  # fmt: skip

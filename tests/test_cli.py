@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -94,12 +95,16 @@ def test_reproduce_parts(tmp_path, what):
         "--out",
         str(tmp_path),
     ]
+    if what == "sensitivity":  # the fidelity sweeps: tests/test_fidelity.py
+        args.append("--no-fidelity")
     if what == "exp3":  # a 5x5 ROI holds the 3x3 box of K = 9 but not the 4x4 of K = 16
         args[-2:-2] = ["--set", "world.roi_size=5", "--set", "world.base_size=5"]
+    t0 = time.perf_counter()
     swarmq(*args)
+    elapsed = time.perf_counter() - t0
     res = json.loads((tmp_path / "results.json").read_text())
     part = res["parts"][what]
-    assert part["wall_seconds"] > 0
+    assert 0 < part["wall_seconds"] < elapsed  # the part's own time, inside the command's
     md = (tmp_path / "tables.md").read_text()
     assert (tmp_path / "tables.csv").is_file()
     if what == "exp1":

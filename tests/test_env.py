@@ -40,9 +40,8 @@ def test_collector_with_random_policy_and_transforms():
     col = Collector(env, policy=None, frames_per_batch=100, total_frames=200)
     n = 0
     for td in col:
-        assert td["next", "agents", "reward"].shape[-3:] == (4, 1) or td[
-            "next", "agents", "reward"
-        ].shape[-2:] == (4, 1)
+        # [*batch, K, 1]: the collector's batch dims, then the agents.
+        assert td["next", "agents", "reward"].shape == (*td.batch_size, 4, 1)
         assert ("next", "agents", "episode_reward") in td.keys(True)
         n += 1
     assert n == 2
@@ -120,6 +119,23 @@ def test_partial_reset_only_masked_worlds():
     assert torch.equal(r["agents", "cell"][1], moved[1])
 
 
+def test_an_agent_reset_flag_resets_its_whole_world_only():
+    """("agents", "_reset") ``[B, K, 1]``: a flag on any agent resets that agent's world (worlds reset
+    whole), and only it."""
+    env = small_env(2)
+    td = env.reset()
+    td["agents", "action"] = torch.full((2, 4), UP)
+    td = env.step(td)["next"]
+    moved = td["agents", "cell"].clone()
+    flags = torch.zeros(2, 4, 1, dtype=torch.bool)
+    flags[1, 2] = True
+    td.set(("agents", "_reset"), flags)
+    r = env.reset(td)
+    assert torch.equal(r["agents", "cell"][1], env.tables.starts[0])
+    assert torch.equal(r["agents", "cell"][0], moved[0])
+    assert env.steps.tolist() == [1, 0]
+
+
 @pytest.mark.parametrize(
     "action,msg",
     [
@@ -178,3 +194,45 @@ def test_an_agent_finishing_early_does_not_reset_its_world_in_a_rollout():
     assert (cells[:6, 1] == w.state(4, 1)).all()
     assert root_done[:6].tolist() == [False] * 5 + [True]
     assert r["next", "truncated"][0, 5, 0] and not r["next", "terminated"][0, 5, 0]
+
+
+@pytest.mark.parametrize("method", ["sql", "sql-d"])
+def test_the_env_and_the_training_loop_share_the_episode_layer(method):
+    """Replaying the training loop's own actions in FormationEnv gives the same cells and step rewards,
+    ends episodes at the same steps, and pays the team bonus that training applies."""
+    from conftest import SMALL
+    from swarmq_torch.backends.torch_ref import step_once
+    from swarmq_torch.methods import TrainConfig
+    from swarmq_torch.roi import pretrain_roi
+    from swarmq_torch.train import _tables_for, fresh_state, make_context, trial_worlds
+    from swarmq_torch.world import WorldConfig
+
+    cfg = TrainConfig(method=method, trials=2, episodes=3, max_steps=40, eps_decay=0.3,
+                      bonus="td", map_per_trial=True, world=WorldConfig(**SMALL))  # fmt: skip
+    worlds = trial_worlds(cfg)
+    ctx = make_context(cfg, _tables_for(cfg, worlds, "cpu"))
+    qroi = pretrain_roi(cfg, worlds).qroi if cfg.spec.decompose else torch.zeros(2, 1, 1, 4)
+    st = fresh_state(cfg, ctx, qroi, "cpu")
+    env = FormationEnv.from_config(cfg.replace(obs="cell"))
+    td = env.reset()
+    ends = 0
+    while int(st.ep.min()) < cfg.episodes and int(st.ep.max()) < cfg.episodes:
+        rec: list = []
+        ep_before, ret_before = st.ep.clone(), st.ret.clone()
+        step_once(ctx, st, record=rec)
+        tr = rec[0]
+        td["agents", "action"] = tr.action
+        td = env.step(td)
+        nxt = td["next"]
+        assert torch.equal(nxt["agents", "cell"], tr.next_cell)
+        assert torch.equal(nxt["agents", "reward"].squeeze(-1), tr.reward)
+        ended = st.ep > ep_before
+        assert torch.equal(nxt["done"].squeeze(-1), ended)
+        if bool(ended.any()):
+            ends += int(ended.sum())
+            b = ended.nonzero()[0, 0]
+            e = int(ep_before[b])
+            bonus = st.out_return[b, e] - ret_before[b] - tr.reward[b]
+            assert torch.allclose(nxt["agents", "team_bonus"][b].squeeze(-1), bonus)
+        td = env.reset(nxt.set("_reset", nxt["done"])) if bool(nxt["done"].any()) else nxt
+    assert ends >= 2

@@ -120,3 +120,28 @@ def test_decomposed_roi_entry_is_terminal_with_plus_10(backend):
     for k, y in ((0, 0), (1, 1)):
         assert st.q1[0, k, w.state(1, y), RIGHT].item() == pytest.approx(1.9, abs=1e-6)
         assert st.q1[0, k, w.state(0, y), RIGHT].item() == pytest.approx(0.99, abs=1e-6)
+
+
+@pytest.mark.parametrize("period", [1, 3])
+def test_sie_shares_only_at_period_boundaries(period):
+    """Eq. 6 runs after every ``share_period``-th episode of a world and at no other time: right after
+    such an episode every agent holds the same table, in between the tables differ."""
+    from conftest import SMALL
+    from swarmq_torch.backends.torch_ref import step_once
+    from swarmq_torch.roi import pretrain_roi
+    from swarmq_torch.train import _tables_for, fresh_state
+
+    cfg = TrainConfig(method="sql-sie", trials=1, episodes=7, max_steps=40, share_period=period,
+                      roi_episodes=30, world=WorldConfig(**SMALL))  # fmt: skip
+    worlds = trial_worlds(cfg)
+    ctx = make_context(cfg, _tables_for(cfg, worlds, "cpu"))
+    st = fresh_state(cfg, ctx, pretrain_roi(cfg, worlds).qroi, "cpu")
+    seen = []
+    while int(st.ep[0]) < cfg.episodes:
+        e = int(st.ep[0])
+        step_once(ctx, st)
+        if int(st.ep[0]) > e:  # episode e just ended
+            same = bool((st.q1 == st.q1[:, :1]).all())
+            seen.append(same)
+            assert same == ((e + 1) % period == 0), (e, same)
+    assert any(seen) and (period == 1 or not all(seen))

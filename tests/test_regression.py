@@ -19,14 +19,27 @@ PINNED = {
 }
 
 
+#: The metrics the pins were taken over (metrics added later are pinned on their own).
+PINNED_METRICS = (
+    "agent_steps",
+    "collisions",
+    "first_step",
+    "gap",
+    "on_targets",
+    "return",
+    "success",
+    "team_steps",
+)
+
+
 def run_hash(res) -> str:
     h = hashlib.sha256()
-    for k in sorted(res.metrics):
+    for k in PINNED_METRICS:
         h.update(res.metrics[k].contiguous().numpy().tobytes())
     h.update(res.q1.numpy().tobytes())
     if res.qroi is not None:
         h.update(res.qroi.numpy().tobytes())
-    for k in sorted(res.evaluation):
+    for k in sorted(set(res.evaluation) & set(PINNED_METRICS)):
         h.update(res.evaluation[k].contiguous().numpy().tobytes())
     return h.hexdigest()[:16]
 

@@ -313,3 +313,29 @@ def test_an_interrupt_during_a_threaded_chunk_leaves_a_whole_chunk():
     numba_cpu.run_steps(ctx, b, 400_000, threads=2)
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k  # the interrupted chunk ran to its end
+
+
+def test_a_checkpoint_from_before_the_last_arrival_metric_resumes(unfinished, tmp_path):
+    """Checkpoints written before ``out_last`` and the fidelity fields existed still resume: the new
+    fields take their defaults and the last arrival of the episodes already done is unknown (-1)."""
+    import shutil
+
+    from swarmq_torch.metrics import read_episodes
+
+    out = tmp_path / "run"
+    shutil.copytree(unfinished, out)
+    new = ("q_init_noise", "q_init_dist", "eps_schedule", "metric_unfinished", "metric_failed",
+           "metric_success")  # fmt: skip
+
+    def old(raw):
+        raw["state"].pop("out_last")
+        for k in new:
+            raw["config"].pop(k)
+
+    _rewrite(out / "checkpoint.pt", old)
+    cfg = TrainConfig.from_dict(json.loads((unfinished / "config.json").read_text()))
+    res = train(cfg, out=out, resume=True)
+    last = res.metrics["last_arrival"]
+    assert bool((last[:, :10] == -1).all()) and bool((last[:, 10:] >= 0).all())
+    with pytest.raises(ValueError, match="predates"):
+        read_episodes(res.metrics, 4, cfg.max_steps, "ignored")

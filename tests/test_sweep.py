@@ -173,3 +173,55 @@ def test_a_cell_killed_mid_run_is_resumed(tmp_path):
     r = run_cell({**cell.config, "episodes": done_before + 100}, str(cell.folder))
     assert r["status"] == "done" and r["resumed"]
     assert json.loads((cell.folder / "summary.json").read_text())["episodes"] == done_before + 100
+
+
+def test_a_terminated_local_sweep_stops_its_workers(tmp_path):
+    """SIGTERM to a parallel local sweep ends its worker processes as well (each checkpoints its
+    cell), instead of leaving them running cells for nobody."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({**BASE, "episodes": 500000, "checkpoint_every": 50}))
+    out = tmp_path / "sweep"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "swarmq_torch", "sweep", "--engine", "local", "--max-parallel", "2",
+         "--config", str(base), "--grid", "seed=0,1", "--quiet", "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+
+    def children():
+        kids = []
+        for t in os.listdir(f"/proc/{p.pid}/task"):
+            with open(f"/proc/{p.pid}/task/{t}/children") as f:
+                kids += [int(x) for x in f.read().split()]
+        return kids
+
+    deadline = time.time() + 120
+    running = []
+    while time.time() < deadline:
+        running = list((out / "cells").glob("*/checkpoint.pt")) if (out / "cells").is_dir() else []
+        if len(running) == 2:
+            break
+        time.sleep(0.2)
+    assert len(running) == 2, "the two cells did not start"
+    workers = children()
+    assert workers
+    p.send_signal(signal.SIGTERM)
+    p.wait(timeout=120)
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+
+    deadline = time.time() + 60
+    while time.time() < deadline and any(alive(w) for w in workers):
+        time.sleep(0.2)
+    assert not any(alive(w) for w in workers)

@@ -11,8 +11,8 @@ parfor passes dominate a cold compile; docs/benchmarks.md) at the same speed.
 
 from __future__ import annotations
 
-import functools
 import os
+from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
@@ -43,128 +43,153 @@ if AVAILABLE:
         x = x ^ (x >> 16)
         return x
 
+    @njit(inline="always")
+    def _draws(ekey, ctr):
+        """rng.draws: two 24-bit integers for draw ``ctr`` of an episode."""
+        h1 = _mix(ekey ^ (ctr & MASK))
+        h2 = _mix(h1 ^ GOLDEN)
+        return h1 >> 8, h2 >> 8
+
+    @njit(inline="always")
+    def _qmax(q, b, k, s):
+        """``max_a q[b, k, s, a]`` (first maximum; float32)."""
+        mx = q[b, k, s, 0]
+        for a in range(1, q.shape[3]):
+            if q[b, k, s, a] > mx:
+                mx = q[b, k, s, a]
+        return mx
+
+    @njit(inline="always")
+    def _td(q, r, qn, term, al, g):
+        """qfunction.q_update for one entry: ``q + alpha * (target - q)``, no bootstrap if terminal."""
+        tgt = r if term else r + g * qn
+        return q + al * (tgt - q)
+
+    @njit(inline="always")
+    def _greedy(qrow, v, tie_first):
+        """qfunction.greedy_action: the greedy action, ties split by the draw ``v`` (or the first)."""
+        A = qrow.shape[0]
+        mx = qrow[0]
+        for aa in range(1, A):
+            if qrow[aa] > mx:
+                mx = qrow[aa]
+        nt = 0
+        for aa in range(A):
+            if qrow[aa] == mx:
+                nt += 1
+        idx = 0 if tie_first else (v * nt) >> 24
+        c = -1
+        for aa in range(A):
+            if qrow[aa] == mx:
+                c += 1
+                if c == idx:
+                    return aa
+        return 0
+
+    @njit(inline="always")
+    def _share_cell(q1, b, s):
+        """qfunction.share_within (Eq. 6) at one cell: the largest non-zero value over the agents."""
+        K, A = q1.shape[1], q1.shape[3]
+        ninf = np.float32(-np.inf)
+        for a in range(A):
+            mx = ninf
+            for k in range(K):
+                x = q1[b, k, s, a]
+                if x != 0 and x > mx:
+                    mx = x
+            if mx == ninf:
+                mx = np.float32(0.0)
+            for k in range(K):
+                q1[b, k, s, a] = mx
+
     @njit(cache=True)
-    def _end_episode(
-        b, success, learn, bonus_mode, share_within, share_across, share_period, max_steps,
-        al, g, sc_succ, sc_on, sc_off,
-        q1, dirty, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
-        step, ep, waiting, ep_agent_steps, period_score, map_idx, starts,
-        out_team, out_first, out_success, out_on, out_coll, out_steps, out_ret,
-        wkey, has_entry, entry_cells, entry_count,
-    ):  # fmt: skip
-        K = pos.shape[1]
-        S = q1.shape[2]
-        A = q1.shape[3]
-        if bonus_mode != 0:
+    def _end_episode(b, success, wkey, kc, km, ks):
+        K = ks.pos.shape[1]
+        S = ks.q1.shape[2]
+        if kc.bonus_mode != 0:
             for k in range(K):
                 if success:
-                    rb = sc_succ
-                elif finished[b, k]:
-                    rb = sc_on
+                    rb = kc.sc_succ
+                elif ks.finished[b, k]:
+                    rb = kc.sc_on
                 else:
-                    rb = sc_off
-                if learn and last_a[b, k] >= 0:
-                    s = last_s[b, k]
-                    a = last_a[b, k]
-                    q = q1[b, k, s, a]
-                    if share_within:
-                        dirty[b, s] = True
-                    if bonus_mode == 2:
-                        q1[b, k, s, a] = q + al * rb
+                    rb = kc.sc_off
+                if kc.learn and ks.last_a[b, k] >= 0:
+                    s = ks.last_s[b, k]
+                    a = ks.last_a[b, k]
+                    q = ks.q1[b, k, s, a]
+                    if kc.share_within:
+                        ks.dirty[b, s] = True
+                    if kc.bonus_mode == 2:
+                        ks.q1[b, k, s, a] = q + kc.al * rb
                     else:
-                        if last_term[b, k]:
-                            tgt = rb
-                        else:
-                            p = pos[b, k]
-                            qn = q1[b, k, p, 0]
-                            for aa in range(1, A):
-                                if q1[b, k, p, aa] > qn:
-                                    qn = q1[b, k, p, aa]
-                            tgt = rb + g * qn
-                        q1[b, k, s, a] = q + al * (tgt - q)
-                ret[b, k] += rb
+                        qn = _qmax(ks.q1, b, k, ks.pos[b, k])
+                        ks.q1[b, k, s, a] = _td(q, rb, qn, ks.last_term[b, k], kc.al, kc.g)
+                ks.ret[b, k] += rb
         team = 0
-        first = max_steps
+        first = kc.max_steps
+        last = 0
         on = 0
-        cs = 0
+        csum = 0
         for k in range(K):
-            f = finish_step[b, k] if finished[b, k] else max_steps
+            f = ks.finish_step[b, k] if ks.finished[b, k] else kc.max_steps
             if f > team:
                 team = f
             if f < first:
                 first = f
-            if finished[b, k]:
+            if ks.finished[b, k]:
                 on += 1
-            cs += coll[b, k]
-        e = ep[b]
-        out_team[b, e] = team
-        out_first[b, e] = first
-        out_success[b, e] = success
-        out_on[b, e] = on
-        out_coll[b, e] = cs
-        out_steps[b, e] = ep_agent_steps[b]
+                if f > last:
+                    last = f
+            csum += ks.coll[b, k]
+        e = ks.ep[b]
+        ks.out_team[b, e] = team
+        ks.out_first[b, e] = first
+        ks.out_last[b, e] = last
+        ks.out_success[b, e] = success
+        ks.out_on[b, e] = on
+        ks.out_coll[b, e] = csum
+        ks.out_steps[b, e] = ks.ep_agent_steps[b]
         for k in range(K):
-            out_ret[b, e, k] = ret[b, k]
-        due = ((e + 1) % share_period) == 0
-        if learn and share_within and due:
-            ninf = np.float32(-np.inf)
+            ks.out_ret[b, e, k] = ks.ret[b, k]
+        due = ((e + 1) % kc.share_period) == 0
+        if kc.learn and kc.share_within and due:
             # Entries no agent updated since the last share are equal across agents already.
             for s in range(S):
-                if not dirty[b, s]:
-                    continue
-                dirty[b, s] = False
-                for a in range(A):
-                    mx = ninf
-                    for k in range(K):
-                        x = q1[b, k, s, a]
-                        if x != 0 and x > mx:
-                            mx = x
-                    if mx == ninf:
-                        mx = np.float32(0.0)
-                    for k in range(K):
-                        q1[b, k, s, a] = mx
-        if learn and share_across:
-            period_score[b] += team
+                if ks.dirty[b, s]:
+                    ks.dirty[b, s] = False
+                    _share_cell(ks.q1, b, s)
+        if kc.learn and kc.share_across:
+            ks.period_score[b] += team
             if due:
-                waiting[b] = True
-        ep[b] = e + 1
-        m = map_idx[b]
-        if has_entry:
+                ks.waiting[b] = True
+        ks.ep[b] = e + 1
+        m = ks.map_idx[b]
+        if kc.has_entry:
             ekey = _mix(wkey ^ _mix((e + 1 + GOLDEN) & MASK))
         for k in range(K):
-            if has_entry:
-                h1 = _mix(ekey ^ ((max_steps * K + k) & MASK))
-                v = _mix(h1 ^ GOLDEN) >> 8
-                pos[b, k] = entry_cells[m, (v * entry_count[m]) >> 24]
+            if kc.has_entry:
+                _, v = _draws(ekey, kc.max_steps * K + k)
+                ks.pos[b, k] = km.entry_cells[m, (v * km.entry_count[m]) >> 24]
             else:
-                pos[b, k] = starts[m, k]
-            finished[b, k] = False
-            taken[b, k] = False
-            chosen[b, k] = -1
-            last_s[b, k] = 0
-            last_a[b, k] = -1
-            last_term[b, k] = False
-            finish_step[b, k] = 0
-            ret[b, k] = 0.0
-            coll[b, k] = 0
-        step[b] = 0
-        ep_agent_steps[b] = 0
+                ks.pos[b, k] = km.starts[m, k]
+            ks.finished[b, k] = False
+            ks.taken[b, k] = False
+            ks.chosen[b, k] = -1
+            ks.last_s[b, k] = 0
+            ks.last_a[b, k] = -1
+            ks.last_term[b, k] = False
+            ks.finish_step[b, k] = 0
+            ks.ret[b, k] = 0.0
+            ks.coll[b, k] = 0
+        ks.step[b] = 0
+        ks.ep_agent_steps[b] = 0
 
     @njit(cache=True, nogil=True)
-    def run_chunk(
-        g0, g1, n_steps, seed, T, max_steps, W, al, g, eps_thr,
-        tie_first, decompose, share_within, share_across, sae_average, share_period,
-        roi_explore, roi_learn, reselect_every, roi_reserve, learn, blocking,
-        r_coll, r_target, r_roi, bonus_mode, sc_succ, sc_on, sc_off, roi_target_reward,
-        next_state, collide, target_of, in_roi, roi_local, starts,
-        q1, dirty, qroi, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
-        step, ep, waiting, ep_agent_steps, period_score, map_idx, world_id,
-        out_team, out_first, out_success, out_on, out_coll, out_steps, out_ret,
-        has_entry, entry_cells, entry_count,
-    ):  # fmt: skip
-        B, K = pos.shape
-        A = q1.shape[3]
-        Kt = qroi.shape[1]
+    def run_chunk(g0, g1, kc, km, ks):
+        B, K = ks.pos.shape
+        A = ks.q1.shape[3]
+        Kt = ks.qroi.shape[1]
         total = 0
         for grp in range(g0, g1):
             act = np.empty(K, dtype=np.int64)
@@ -177,113 +202,96 @@ if AVAILABLE:
             cur = np.empty(K, dtype=np.int64)
             qrow = np.empty(A, dtype=np.float32)
             done_steps = 0
-            wkeys = np.empty(W, dtype=np.int64)
-            for w in range(W):
-                wkeys[w] = _mix(_mix(seed & MASK) ^ world_id[grp * W + w])
-            for _t in range(n_steps):
+            wkeys = np.empty(kc.W, dtype=np.int64)
+            for w in range(kc.W):
+                wkeys[w] = _mix(_mix(kc.seed & MASK) ^ ks.world_id[grp * kc.W + w])
+            for _t in range(kc.n_steps):
                 any_run = False
-                for w in range(W):
-                    b = grp * W + w
-                    if ep[b] >= T or waiting[b]:
+                for w in range(kc.W):
+                    b = grp * kc.W + w
+                    if ks.ep[b] >= kc.T or ks.waiting[b]:
                         continue
                     any_run = True
-                    m = map_idx[b]
-                    e = ep[b]
+                    m = ks.map_idx[b]
+                    e = ks.ep[b]
                     ekey = _mix(wkeys[w] ^ _mix((e + GOLDEN) & MASK))
-                    thr = eps_thr[e]
-                    stp = step[b]
+                    stp = ks.step[b]
+                    if kc.eps_per_step:
+                        thr = km.eps_thr[min(ks.steps_before[b] + stp, km.eps_thr.shape[0] - 1)]
+                    else:
+                        thr = km.eps_thr[e]
                     # ---- phase 1: synchronous decisions
-                    if decompose:
+                    if kc.decompose:
                         for k in range(K):
-                            rmode[k] = (not finished[b, k]) and in_roi[m, pos[b, k]]
+                            rmode[k] = (not ks.finished[b, k]) and km.in_roi[m, ks.pos[b, k]]
                             if not rmode[k]:
-                                chosen[b, k] = -1
+                                ks.chosen[b, k] = -1
                         for k in range(K):
-                            c = chosen[b, k]
-                            need[k] = rmode[k] and (c < 0 or taken[b, max(c, 0)] or reselect_every)
+                            c = ks.chosen[b, k]
+                            need[k] = rmode[k] and (
+                                c < 0 or ks.taken[b, max(c, 0)] or kc.reselect_every
+                            )
                         for k in range(K):
                             if not need[k]:
                                 continue
-                            loc = roi_local[m, pos[b, k]]
+                            loc = km.roi_local[m, ks.pos[b, k]]
                             best = np.float32(-np.inf)
                             bi = -1
                             bestr = np.float32(-np.inf)
                             bir = -1
                             for j in range(Kt):
-                                if taken[b, j]:
+                                if ks.taken[b, j]:
                                     continue
-                                sc = qroi[b, j, loc, 0]
-                                for aa in range(1, A):
-                                    if qroi[b, j, loc, aa] > sc:
-                                        sc = qroi[b, j, loc, aa]
+                                sc = _qmax(ks.qroi, b, j, loc)
                                 if bi < 0 or sc > best:
                                     best = sc
                                     bi = j
-                                if roi_reserve:
+                                if kc.roi_reserve:
                                     res = False
                                     for i in range(K):
-                                        if i != k and rmode[i] and chosen[b, i] == j:
+                                        if i != k and rmode[i] and ks.chosen[b, i] == j:
                                             res = True
                                     if not res and (bir < 0 or sc > bestr):
                                         bestr = sc
                                         bir = j
-                            if roi_reserve and bir >= 0:
-                                chosen[b, k] = bir
+                            if kc.roi_reserve and bir >= 0:
+                                ks.chosen[b, k] = bir
                             else:
-                                chosen[b, k] = bi
+                                ks.chosen[b, k] = bi
                     else:
                         for k in range(K):
                             rmode[k] = False
                     for k in range(K):
-                        if finished[b, k]:
+                        if ks.finished[b, k]:
                             act[k] = -1
                             continue
-                        s = pos[b, k]
+                        s = ks.pos[b, k]
                         if rmode[k]:
-                            loc = roi_local[m, s]
+                            loc = km.roi_local[m, s]
                             for aa in range(A):
-                                qrow[aa] = qroi[b, chosen[b, k], loc, aa]
+                                qrow[aa] = ks.qroi[b, ks.chosen[b, k], loc, aa]
                         else:
                             for aa in range(A):
-                                qrow[aa] = q1[b, k, s, aa]
-                        ctr = stp * K + k
-                        h1 = _mix(ekey ^ (ctr & MASK))
-                        h2 = _mix(h1 ^ GOLDEN)
-                        u = h1 >> 8
-                        v = h2 >> 8
-                        if u < thr and ((not rmode[k]) or roi_explore):
+                                qrow[aa] = ks.q1[b, k, s, aa]
+                        u, v = _draws(ekey, stp * K + k)
+                        if u < thr and ((not rmode[k]) or kc.roi_explore):
                             act[k] = (v * A) >> 24
                         else:
-                            mx = qrow[0]
-                            for aa in range(1, A):
-                                if qrow[aa] > mx:
-                                    mx = qrow[aa]
-                            nt = 0
-                            for aa in range(A):
-                                if qrow[aa] == mx:
-                                    nt += 1
-                            idx = 0 if tie_first else (v * nt) >> 24
-                            c = -1
-                            for aa in range(A):
-                                if qrow[aa] == mx:
-                                    c += 1
-                                    if c == idx:
-                                        act[k] = aa
-                                        break
+                            act[k] = _greedy(qrow, v, kc.tie_first)
                     # ---- phase 2: moves, collisions, target taking, in index order
                     for k in range(K):
-                        cur[k] = pos[b, k]
+                        cur[k] = ks.pos[b, k]
                     for k in range(K):
                         tooka[k] = False
                         cola[k] = False
                         if act[k] < 0:
-                            s2a[k] = pos[b, k]
+                            s2a[k] = ks.pos[b, k]
                             continue
-                        s = pos[b, k]
+                        s = ks.pos[b, k]
                         a = act[k]
-                        s2 = next_state[m, s, a]
-                        col = collide[m, s, a]
-                        if blocking and s2 != s:
+                        s2 = km.next_state[m, s, a]
+                        col = km.collide[m, s, a]
+                        if kc.blocking and s2 != s:
                             for i in range(K):
                                 if i != k and cur[i] == s2:
                                     col = True
@@ -292,10 +300,10 @@ if AVAILABLE:
                         cur[k] = s2
                         s2a[k] = s2
                         cola[k] = col
-                        c = target_of[m, s2]
+                        c = km.target_of[m, s2]
                         ttg[k] = -1
-                        if c >= 0 and not taken[b, c]:
-                            taken[b, c] = True
+                        if c >= 0 and not ks.taken[b, c]:
+                            ks.taken[b, c] = True
                             tooka[k] = True
                             ttg[k] = c
                     # ---- phase 3: rewards and updates (own tables: order-free)
@@ -304,113 +312,99 @@ if AVAILABLE:
                         if act[k] < 0:
                             continue
                         nact += 1
-                        s = pos[b, k]
+                        s = ks.pos[b, k]
                         a = act[k]
                         s2 = s2a[k]
-                        entered = (not in_roi[m, s]) and in_roi[m, s2]
-                        r = np.float32(cola[k]) * r_coll
-                        if r_target != 0:
-                            r = r + np.float32(tooka[k]) * r_target
-                        if r_roi != 0:
-                            r = r + np.float32(entered) * r_roi
-                        if learn and not rmode[k]:
-                            term = tooka[k] or (decompose and entered)
-                            q = q1[b, k, s, a]
-                            if term:
-                                tgt = r
-                            else:
-                                qn = q1[b, k, s2, 0]
-                                for aa in range(1, A):
-                                    if q1[b, k, s2, aa] > qn:
-                                        qn = q1[b, k, s2, aa]
-                                tgt = r + g * qn
-                            q1[b, k, s, a] = q + al * (tgt - q)
-                            if share_within:
-                                dirty[b, s] = True
-                            last_s[b, k] = s
-                            last_a[b, k] = a
-                            last_term[b, k] = term
-                        ret[b, k] += r
+                        entered = (not km.in_roi[m, s]) and km.in_roi[m, s2]
+                        r = np.float32(cola[k]) * kc.r_coll
+                        if kc.r_target != 0:
+                            r = r + np.float32(tooka[k]) * kc.r_target
+                        if kc.r_roi != 0:
+                            r = r + np.float32(entered) * kc.r_roi
+                        if kc.r_step != 0:
+                            r = r + kc.r_step
+                        if kc.learn and not rmode[k]:
+                            term = tooka[k] or (kc.decompose and entered)
+                            ks.q1[b, k, s, a] = _td(
+                                ks.q1[b, k, s, a], r, _qmax(ks.q1, b, k, s2), term, kc.al, kc.g
+                            )
+                            if kc.share_within:
+                                ks.dirty[b, s] = True
+                            ks.last_s[b, k] = s
+                            ks.last_a[b, k] = a
+                            ks.last_term[b, k] = term
+                        ks.ret[b, k] += r
                         if cola[k]:
-                            coll[b, k] += 1
+                            ks.coll[b, k] += 1
                         if tooka[k]:
-                            finish_step[b, k] = stp + 1
-                    if learn and decompose and roi_learn:
+                            ks.finish_step[b, k] = stp + 1
+                    if kc.learn and kc.decompose and kc.roi_learn:
                         for k in range(K):
                             if act[k] < 0 or not rmode[k]:
                                 continue
-                            c = chosen[b, k]
+                            c = ks.chosen[b, k]
                             if c < 0:
                                 c = 0
-                            ls = roi_local[m, pos[b, k]]
+                            ls = km.roi_local[m, ks.pos[b, k]]
                             if ls < 0:
                                 ls = 0
                             s2 = s2a[k]
-                            ls2 = roi_local[m, s2]
+                            ls2 = km.roi_local[m, s2]
                             hit = tooka[k] and ttg[k] == c
-                            r = np.float32(cola[k]) * r_coll + np.float32(hit) * roi_target_reward
+                            r = (
+                                np.float32(cola[k]) * kc.r_coll
+                                + np.float32(hit) * kc.roi_target_reward
+                            )
                             term = tooka[k] or ls2 < 0
                             a = act[k]
-                            q = qroi[b, c, ls, a]
-                            if term:
-                                tgt = r
-                            else:
-                                qn = qroi[b, c, ls2, 0]
-                                for aa in range(1, A):
-                                    if qroi[b, c, ls2, aa] > qn:
-                                        qn = qroi[b, c, ls2, aa]
-                                tgt = r + g * qn
-                            qroi[b, c, ls, a] = q + al * (tgt - q)
+                            qn = _qmax(ks.qroi, b, c, max(ls2, 0))
+                            ks.qroi[b, c, ls, a] = _td(
+                                ks.qroi[b, c, ls, a], r, qn, term, kc.al, kc.g
+                            )
                     for k in range(K):
                         if tooka[k]:
-                            finished[b, k] = True
-                        pos[b, k] = s2a[k]
-                    ep_agent_steps[b] += nact
+                            ks.finished[b, k] = True
+                        ks.pos[b, k] = s2a[k]
+                    ks.ep_agent_steps[b] += nact
                     done_steps += nact
-                    step[b] = stp + 1
+                    ks.step[b] = stp + 1
                     success = True
                     for j in range(K):
-                        if not taken[b, j]:
+                        if not ks.taken[b, j]:
                             success = False
                             break
-                    if success or step[b] >= max_steps:
-                        _end_episode(
-                            b, success, learn, bonus_mode, share_within, share_across, share_period, max_steps,
-                            al, g, sc_succ, sc_on, sc_off,
-                            q1, dirty, pos, finished, taken, chosen, last_s, last_a, last_term, finish_step, ret, coll,
-                            step, ep, waiting, ep_agent_steps, period_score, map_idx, starts,
-                            out_team, out_first, out_success, out_on, out_coll, out_steps, out_ret,
-                            wkeys[w], has_entry, entry_cells, entry_count,
-                        )  # fmt: skip
-                if learn and share_across:
+                    if success or ks.step[b] >= kc.max_steps:
+                        ks.steps_before[b] += stp + 1
+                        _end_episode(b, success, wkeys[w], kc, km, ks)
+                if kc.learn and kc.share_across:
                     ready = True
-                    for w in range(W):
-                        if not waiting[grp * W + w]:
+                    for w in range(kc.W):
+                        if not ks.waiting[grp * kc.W + w]:
                             ready = False
                             break
                     if ready:
-                        b0 = grp * W
-                        if sae_average:
+                        b0 = grp * kc.W
+                        if kc.sae_average:
                             for k in range(K):
-                                for s in range(q1.shape[2]):
+                                for s in range(ks.q1.shape[2]):
                                     for a in range(A):
-                                        acc = q1[b0, k, s, a]
-                                        for w in range(1, W):
-                                            acc = acc + q1[b0 + w, k, s, a]
-                                        acc = acc / np.float32(W)
-                                        for w in range(W):
-                                            q1[b0 + w, k, s, a] = acc
+                                        acc = ks.q1[b0, k, s, a]
+                                        for w in range(1, kc.W):
+                                            acc = acc + ks.q1[b0 + w, k, s, a]
+                                        acc = acc / np.float32(kc.W)
+                                        for w in range(kc.W):
+                                            ks.q1[b0 + w, k, s, a] = acc
                         else:
                             bw = 0
-                            for w in range(1, W):
-                                if period_score[b0 + w] < period_score[b0 + bw]:
+                            for w in range(1, kc.W):
+                                if ks.period_score[b0 + w] < ks.period_score[b0 + bw]:
                                     bw = w
-                            for w in range(W):
+                            for w in range(kc.W):
                                 if w != bw:
-                                    q1[b0 + w] = q1[b0 + bw]
-                        for w in range(W):
-                            waiting[b0 + w] = False
-                            period_score[b0 + w] = 0
+                                    ks.q1[b0 + w] = ks.q1[b0 + bw]
+                        for w in range(kc.W):
+                            ks.waiting[b0 + w] = False
+                            ks.period_score[b0 + w] = 0
                 if not any_run:
                     break
             total += done_steps
@@ -420,12 +414,30 @@ if AVAILABLE:
 BONUS_CODE = {"none": 0, "td": 1, "add": 2}
 
 
-@functools.cache
-def kernel_params() -> tuple[str, ...]:
-    """``run_chunk``'s parameters after ``g0, g1``, in order (read from its definition, once)."""
-    import inspect
+#: The kernel's inputs, by name, in three groups: constants of the run, the maps' tables, and the
+#: arrays it advances in place. ``pack`` fills each field from the run state, the context and its
+#: tables (or an alias), so no positional list has to be kept in step with the kernel.
+Consts = namedtuple(
+    "Consts",
+    "n_steps seed T max_steps W al g eps_per_step tie_first decompose share_within share_across "
+    "sae_average share_period roi_explore roi_learn reselect_every roi_reserve learn blocking "
+    "r_coll r_target r_roi r_step bonus_mode sc_succ sc_on sc_off roi_target_reward has_entry",
+)
+Maps = namedtuple(
+    "Maps", "eps_thr next_state collide target_of in_roi roi_local starts entry_cells entry_count"
+)
+Arrays = namedtuple(
+    "Arrays",
+    "steps_before q1 dirty qroi pos finished taken chosen last_s last_a last_term finish_step ret "
+    "coll step ep waiting ep_agent_steps period_score map_idx world_id out_team out_first out_last "
+    "out_success out_on out_coll out_steps out_ret",
+)
+GROUPS = (Consts, Maps, Arrays)
 
-    return tuple(inspect.signature(run_chunk.py_func).parameters)[2:]
+
+def kernel_params() -> tuple[str, ...]:
+    """Every field the kernel reads, in group order."""
+    return tuple(f for grp in GROUPS for f in grp._fields)
 
 
 def _aliases(ctx: Context, st: RunState, n: int) -> dict:
@@ -442,6 +454,8 @@ def _aliases(ctx: Context, st: RunState, n: int) -> dict:
         "r_coll": sc.collision,
         "r_target": sc.target,
         "r_roi": sc.roi,
+        "r_step": sc.step,
+        "steps_before": steps_before(ctx, st),
         "bonus_mode": BONUS_CODE[sc.bonus],
         "sc_succ": sc.team_success,
         "sc_on": sc.team_fail_on_target,
@@ -456,6 +470,15 @@ def _aliases(ctx: Context, st: RunState, n: int) -> dict:
     }
 
 
+def steps_before(ctx: Context, st: RunState) -> torch.Tensor:
+    """``[B]`` steps of each world's finished episodes (an episode lasts its team steps): where the
+    step schedule of epsilon stands (scratch for the kernel, rebuilt at every call)."""
+    if not ctx.eps_per_step:
+        return st.step.new_zeros(st.batch)
+    done = torch.arange(st.out_team.shape[1], device=st.ep.device)[None, :] < st.ep[:, None]
+    return (st.out_team * done).sum(1)
+
+
 def _kernel_value(v):
     """Tensors as numpy views of their memory, floats as float32 (the kernel's arithmetic)."""
     if isinstance(v, torch.Tensor):
@@ -466,16 +489,19 @@ def _kernel_value(v):
 
 
 def pack(ctx: Context, st: RunState, n: int) -> tuple:
-    """The kernel's arguments, by name, from the run state, the context and its tables (one place;
-    no positional list to keep in step with the kernel's definition)."""
+    """``(Consts, Maps, Arrays)`` for the kernel, each field found by its name in the aliases, the run
+    state, the context or its tables (one place)."""
     sources = [_aliases(ctx, st, n), st.state_dict(), vars(ctx), vars(ctx.tables)]
-    out = []
-    for name in kernel_params():
-        src = next((d for d in sources if name in d), None)
-        if src is None:
-            raise AssertionError(f"numba kernel: no value for its parameter {name!r}")
-        out.append(_kernel_value(src[name]))
-    return tuple(out)
+    groups = []
+    for grp in GROUPS:
+        vals = {}
+        for name in grp._fields:
+            src = next((d for d in sources if name in d), None)
+            if src is None:
+                raise AssertionError(f"numba kernel: no value for its input {name!r}")
+            vals[name] = _kernel_value(src[name])
+        groups.append(grp(**vals))
+    return tuple(groups)
 
 
 def run_steps(ctx: Context, st: RunState, n: int, threads: int | None = None) -> int:

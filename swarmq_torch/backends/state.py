@@ -1,4 +1,7 @@
-"""The run state that every backend advances in place, and the constants it runs under.
+"""The run state that every backend advances in place, the constants it runs under, and the episode
+layer that the training loop and :class:`~swarmq_torch.env.FormationEnv` share: the end-of-step
+bookkeeping (:func:`close_step`), the team bonus of an ending episode (:func:`episode_bonus`) and the
+reset of some or all worlds (:func:`reset_worlds`).
 
 Everything a run needs to continue is in :class:`RunState` (tensors only), so a checkpoint is just its
 ``state_dict`` and a backend switch mid-run is legal.
@@ -10,6 +13,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from .. import dynamics
 from ..dynamics import RewardScheme, Tables
 
 
@@ -26,7 +30,8 @@ class Context:
     group: int  # W, worlds per SAE group (1 without SAE)
     alpha: float
     gamma: float
-    eps_thr: torch.Tensor  # [T] int64 explore thresholds
+    eps_thr: torch.Tensor  # [T] int64 explore thresholds by episode, or [L] by step (eps_per_step)
+    eps_per_step: bool = False  # eps_thr is indexed by the world's steps so far (capped at L - 1)
     tie_first: bool = False
     decompose: bool = False
     share_within: bool = False
@@ -74,6 +79,7 @@ class RunState:
     world_id: torch.Tensor  # [B] int64, keys the random stream
     out_team: torch.Tensor  # [B, T] int64
     out_first: torch.Tensor  # [B, T] int64
+    out_last: torch.Tensor  # [B, T] int64 last arrival among the agents that finished (0: none)
     out_success: torch.Tensor  # [B, T] bool
     out_on_targets: torch.Tensor  # [B, T] int64
     out_collisions: torch.Tensor  # [B, T] int64
@@ -121,7 +127,14 @@ def state_spec(B: int, K: int, S: int, A: int, Kt: int, R: int, T: int) -> dict:
     for name in ("step", "ep", "ep_agent_steps", "period_score", "map_idx", "world_id"):
         spec[name] = ((B,), i64)
     spec["waiting"] = ((B,), b8)
-    for name in ("out_team", "out_first", "out_on_targets", "out_collisions", "out_agent_steps"):
+    for name in (
+        "out_team",
+        "out_first",
+        "out_last",
+        "out_on_targets",
+        "out_collisions",
+        "out_agent_steps",
+    ):
         spec[name] = ((B, T), i64)
     return spec
 
@@ -185,3 +198,29 @@ def reset_worlds(ctx: Context, st: RunState, worlds: torch.Tensor) -> None:
     for name in ("step", "ep_agent_steps"):
         t = getattr(st, name)
         t.copy_(torch.where(worlds, torch.zeros_like(t), t))
+
+
+def close_step(ctx: Context, st: RunState, out, r: torch.Tensor, running: torch.Tensor):
+    """Book one step's outcome ``out`` (a :class:`~swarmq_torch.dynamics.StepOut`) with rewards ``r``
+    ``[B, K]`` into ``st``; returns ``(success, end)`` ``[B]``: every target taken, and the worlds whose
+    episode ends with this step (success or the step limit)."""
+    B, K = st.pos.shape
+    st.ret.add_(r)
+    st.coll.add_(out.collided.long())
+    st.ep_agent_steps.add_(out.active.long().sum(1))
+    st.finish_step.copy_(torch.where(out.took, (st.step + 1)[:, None].expand(B, K), st.finish_step))
+    st.pos.copy_(out.pos)
+    st.finished.copy_(out.finished)
+    st.taken.copy_(out.taken)
+    st.step.add_(running.long())
+    success = st.taken.all(1)
+    return success, running & (success | (st.step >= ctx.max_steps))
+
+
+def episode_bonus(scheme: RewardScheme, st: RunState, end: torch.Tensor, success: torch.Tensor):
+    """``[B, K]`` the team bonus of the worlds whose episode ends (``end``), 0 elsewhere and when the
+    scheme has none."""
+    if scheme.bonus == "none":
+        return torch.zeros(st.finished.shape, dtype=torch.float32, device=st.pos.device)
+    rb = dynamics.team_bonus(scheme, st.finished, success)
+    return torch.where(end[:, None], rb, torch.zeros_like(rb))

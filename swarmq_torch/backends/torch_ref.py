@@ -11,7 +11,7 @@ import torch
 
 from .. import dynamics, rng
 from ..qfunction import QTable, Transitions, egreedy, share_within
-from .state import Context, RunState, reset_worlds
+from .state import Context, RunState, close_step, episode_bonus, reset_worlds
 
 
 def _coords(tables, cell):
@@ -69,7 +69,7 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
 
     ekey = rng.episode_key(rng.world_key(ctx.seed, st.world_id), st.ep)
     u, v = rng.draws(ekey[:, None], st.step[:, None] * K + kk[None, :])
-    thr = ctx.eps_thr[st.ep.clamp(max=T - 1)][:, None]
+    thr = explore_thresholds(ctx, st)[:, None]
 
     # Mode: decomposed agents inside the ROI follow the ROI tables.
     if ctx.decompose:
@@ -111,19 +111,19 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
         if ctx.decompose and ctx.roi_learn:
             _roi_learn(ctx, st, out, action, roi_mode)
 
-    st.ret.add_(r)
-    st.coll.add_(out.collided.long())
-    st.ep_agent_steps.add_(out.active.long().sum(1))
-    st.finish_step.copy_(torch.where(out.took, (st.step + 1)[:, None].expand(B, K), st.finish_step))
-    st.pos.copy_(out.pos)
-    st.finished.copy_(out.finished)
-    st.taken.copy_(out.taken)
-    st.step.add_(running.long())
-
-    success = st.taken.all(1)
-    end = running & (success | (st.step >= ctx.max_steps))
+    success, end = close_step(ctx, st, out, r, running)
     if bool(end.any()):
         end_episodes(ctx, st, qf, end, success)
+
+
+def explore_thresholds(ctx: Context, st: RunState) -> torch.Tensor:
+    """``[B]`` the epsilon threshold of each world's current step (by episode, or by step)."""
+    if not ctx.eps_per_step:
+        return ctx.eps_thr[st.ep.clamp(max=ctx.episodes - 1)]
+    T = st.out_team.shape[1]
+    done = torch.arange(T, device=st.ep.device)[None, :] < st.ep[:, None]
+    n = (st.out_team * done).sum(1) + st.step
+    return ctx.eps_thr[n.clamp(max=ctx.eps_thr.shape[0] - 1)]
 
 
 def _mark_dirty(st: RunState, cells: torch.Tensor, mask: torch.Tensor) -> None:
@@ -160,22 +160,19 @@ def _roi_learn(ctx: Context, st: RunState, out, action, roi_mode) -> None:
 
 
 def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: torch.Tensor) -> None:
-    B, K = st.pos.shape
     sch = ctx.scheme
-    if ctx.learn and sch.bonus != "none":
-        rb = dynamics.team_bonus(sch, st.finished, success)
-        mask = end[:, None] & (st.last_a >= 0)
-        tr = Transitions(
-            st.last_s, None, st.last_a.clamp(min=0), rb, st.pos, None, st.last_term, mask
-        )
-        if isinstance(qf, QTable):
-            qf.update(tr, additive=sch.bonus == "add")
-            if ctx.share_within:
-                _mark_dirty(st, st.last_s, mask)
-        st.ret.add_(torch.where(end[:, None], rb, torch.zeros_like(rb)))
-    elif sch.bonus != "none":
-        rb = dynamics.team_bonus(sch, st.finished, success)
-        st.ret.add_(torch.where(end[:, None], rb, torch.zeros_like(rb)))
+    if sch.bonus != "none":
+        rb = episode_bonus(sch, st, end, success)
+        if ctx.learn:
+            mask = end[:, None] & (st.last_a >= 0)
+            tr = Transitions(
+                st.last_s, None, st.last_a.clamp(min=0), rb, st.pos, None, st.last_term, mask
+            )
+            if isinstance(qf, QTable):
+                qf.update(tr, additive=sch.bonus == "add")
+                if ctx.share_within:
+                    _mark_dirty(st, st.last_s, mask)
+        st.ret.add_(rb)
 
     fs = torch.where(st.finished, st.finish_step, torch.full_like(st.finish_step, ctx.max_steps))
     team = fs.amax(1)
@@ -183,6 +180,7 @@ def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: tor
     e = st.ep[b]
     st.out_team[b, e] = team[b]
     st.out_first[b, e] = fs.amin(1)[b]
+    st.out_last[b, e] = torch.where(st.finished, st.finish_step, 0).amax(1)[b]
     st.out_success[b, e] = success[b]
     st.out_on_targets[b, e] = st.finished.long().sum(1)[b]
     st.out_collisions[b, e] = st.coll.sum(1)[b]

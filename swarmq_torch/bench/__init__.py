@@ -34,7 +34,8 @@ def _setup(method: str, B: int, backend: str, threads: int, device: str):
     from .. import backends
     from ..backends.state import new_state
     from ..methods import TrainConfig
-    from ..train import _tables_for, make_context, pretrain_roi, trial_worlds
+    from ..roi import pretrain_roi
+    from ..train import _tables_for, make_context, trial_worlds
 
     cfg = TrainConfig(
         method=method,
@@ -135,9 +136,7 @@ def measure_baseline(method: str, B: int, seconds: float) -> dict:
     torch.set_num_threads(1)
     cfg, ctx, st, _, qroi = _setup(method, B, "torch", 1, "cpu")
     mod = _baseline_module()
-    r = mod.measure(
-        ctx.tables, method, B, seconds, qroi=qroi[0].numpy() if cfg.spec.decompose else None
-    )
+    r = mod.measure(ctx, B, seconds, qroi=qroi[0].numpy() if cfg.spec.decompose else None)
     r.update(
         {
             "method": method,

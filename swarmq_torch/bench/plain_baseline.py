@@ -1,10 +1,13 @@
-"""The benchmark's plain baseline: what a researcher would write first.
+"""The benchmark's plain baseline: what a researcher would write first, doing the library's work.
 
-NumPy Q-tables, Python loops over worlds, steps and agents, NumPy's own random generator, the same
-rules as the library (collisions, index-order target taking, SQL's reward and team bonus, SQL-SIE's
-ROI entry reward, Eq. 5 choice inside the ROI, Eq. 6 sharing after every episode). It uses the
-library only for the map and its transition tables (data, not the learning loop), so the comparison
-is loop against loop. Not used by training; ``swarmq bench`` times it.
+NumPy Q-tables and Python loops over worlds, steps and agents, following the library's rules exactly
+(tests/test_rules.py checks it bit for bit against the torch reference): the counter-based draws of
+:mod:`swarmq_torch.rng`, synchronous decisions, index-order target taking, the method's rewards and
+team bonus, Eq. 5 inside the ROI, Eq. 6 after every ``share_period``-th episode, float32 arithmetic in
+the reference's order. It takes the constants of a run (a backend :class:`Context`) and its tables,
+so the benchmark's ratio compares the same work. Covered: SQL, SQL-D and SQL-SIE with the default
+options (no SAE, blocking, coordinated choice, ROI exploration or learning, step schedule); anything
+else is refused. Not used by training; ``swarmq bench`` times it.
 """
 
 from __future__ import annotations
@@ -13,117 +16,150 @@ import time
 
 import numpy as np
 
+from ..rng import GOLDEN, MASK32, mix32
+
+_UNSUPPORTED = ("share_across", "roi_explore", "roi_learn", "reselect_every", "roi_reserve",
+                "eps_per_step", "tie_first")  # fmt: skip
+
+
+def _draws(ekey: int, ctr: int) -> tuple[int, int]:
+    h1 = mix32(ekey ^ (ctr & MASK32))
+    return h1 >> 8, mix32(h1 ^ GOLDEN) >> 8
+
 
 class PlainRun:
-    def __init__(
-        self,
-        tables,
-        method: str,
-        n_worlds: int,
-        qroi=None,
-        alpha=0.1,
-        gamma=0.9,
-        eps=1.0,
-        max_steps=1000,
-        seed=0,
-    ):
-        self.nxt = tables.next_state[0].numpy()
-        self.col = tables.collide[0].numpy()
-        self.tgt = tables.target_of[0].numpy()
-        self.in_roi = tables.in_roi[0].numpy()
-        self.loc = tables.roi_local[0].numpy()
-        self.starts = tables.starts[0].numpy()
-        self.K, self.S = self.starts.shape[0], self.nxt.shape[0]
-        self.sie = method == "sql-sie"
+    """``n_worlds`` worlds of one map, stepped one agent at a time."""
+
+    def __init__(self, ctx, n_worlds: int, q1=None, qroi=None):
+        bad = [f for f in _UNSUPPORTED if getattr(ctx, f)]
+        if bad or ctx.tables.agent_blocking or ctx.entry_cells is not None:
+            raise ValueError(f"plain baseline: options {bad or ['agent_blocking']} are not covered")
+        tb = ctx.tables
+        self.ctx = ctx
+        self.nxt, self.col = tb.next_state[0].numpy(), tb.collide[0].numpy()
+        self.tgt, self.in_roi = tb.target_of[0].numpy(), tb.in_roi[0].numpy()
+        self.loc, self.starts = tb.roi_local[0].numpy(), tb.starts[0].numpy()
+        self.K, S = self.starts.shape[0], self.nxt.shape[0]
         self.B = n_worlds
-        self.Q = [np.zeros((self.K, self.S, 4), dtype=np.float32) for _ in range(n_worlds)]
+        self.Q = np.zeros((n_worlds, self.K, S, 4), np.float32) if q1 is None else np.array(q1)
         self.qroi = None if qroi is None else np.asarray(qroi, dtype=np.float32)
-        self.alpha, self.gamma, self.eps, self.max_steps = alpha, gamma, eps, max_steps
-        self.rng = np.random.default_rng(seed)
+        self.thr = ctx.eps_thr.numpy()
+        self.al, self.g = np.float32(ctx.alpha), np.float32(ctx.gamma)
+        sc = ctx.scheme
+        self.r_coll, self.r_target, self.r_roi = (
+            np.float32(x) for x in (sc.collision, sc.target, sc.roi)
+        )
+        self.r_step = np.float32(sc.step)
+        self.wkey = [mix32(mix32(ctx.seed & MASK32) ^ b) for b in range(n_worlds)]
+        self.ep = [0] * n_worlds
+        self.team = [[] for _ in range(n_worlds)]
         self.worlds = [self._fresh() for _ in range(n_worlds)]
 
-    def _fresh(self):
+    def _fresh(self) -> dict:
         K = self.K
-        return {
-            "pos": self.starts.copy(),
-            "fin": np.zeros(K, bool),
-            "taken": np.zeros(K, bool),
-            "step": 0,
-            "chosen": np.full(K, -1),
-            "last": [None] * K,
-        }
+        return {"pos": self.starts.copy(), "fin": np.zeros(K, bool), "taken": np.zeros(K, bool),
+                "step": 0, "chosen": np.full(K, -1), "last": [None] * K,
+                "finish": np.zeros(K, np.int64)}  # fmt: skip
 
-    def _act(self, q):
-        if self.rng.random() < self.eps:
-            return int(self.rng.integers(4))
+    def _greedy(self, q: np.ndarray, v: int) -> int:
         ties = np.flatnonzero(q == q.max())
-        return int(ties[self.rng.integers(len(ties))])
+        return int(ties[(v * len(ties)) >> 24])
+
+    def _choose(self, w: dict, k: int, s: int) -> int:
+        """Eq. 5: the free target whose ROI table promises most here (ties to the lowest)."""
+        c = w["chosen"][k]
+        if c < 0 or w["taken"][c]:
+            scores = [-np.inf if w["taken"][j] else self.qroi[j, self.loc[s]].max()
+                      for j in range(self.K)]  # fmt: skip
+            c = int(np.argmax(scores))
+        return c
 
     def step(self) -> int:
-        """One step of every world; returns the agent moves made."""
+        """One step of every running world; returns the agent moves made."""
         moves = 0
+        ctx = self.ctx
         for b in range(self.B):
-            w, Q = self.worlds[b], self.Q[b]
-            for k in range(self.K):
-                if w["fin"][k]:
-                    continue
-                s = w["pos"][k]
-                roi_mode = self.sie and self.in_roi[s]
-                if roi_mode:
-                    c = w["chosen"][k]
-                    if c < 0 or w["taken"][c]:
-                        scores = [
-                            -np.inf if w["taken"][j] else self.qroi[j, self.loc[s]].max()
-                            for j in range(self.K)
-                        ]
-                        c = int(np.argmax(scores))
-                        w["chosen"][k] = c
-                    a = int(np.argmax(self.qroi[c, self.loc[s]]))
-                else:
-                    w["chosen"][k] = -1
-                    a = self._act(Q[k, s])
-                s2 = self.nxt[s, a]
-                r = -1.0 if self.col[s, a] else 0.0
-                took = False
-                t = self.tgt[s2]
-                if t >= 0 and not w["taken"][t]:
-                    w["taken"][t] = True
-                    w["fin"][k] = True
-                    took = True
-                entered = (not self.in_roi[s]) and self.in_roi[s2]
-                if self.sie:
-                    r += 10.0 * entered
-                    term = took or entered
-                else:
-                    r += 10.0 * took
-                    term = took
-                if not roi_mode:
-                    target = r if term else r + self.gamma * Q[k, s2].max()
-                    Q[k, s, a] += self.alpha * (target - Q[k, s, a])
-                    w["last"][k] = (s, a, term)
-                w["pos"][k] = s2
-                moves += 1
-            w["step"] += 1
-            success = bool(w["taken"].all())
-            if success or w["step"] >= self.max_steps:
-                if not self.sie:
-                    for k in range(self.K):
-                        if w["last"][k] is None:
-                            continue
-                        s, a, term = w["last"][k]
-                        rb = 10.0 if success else (-1.0 if w["fin"][k] else -2.0)
-                        target = rb if term else rb + self.gamma * Q[k, w["pos"][k]].max()
-                        Q[k, s, a] += self.alpha * (target - Q[k, s, a])
-                else:
-                    nz = np.where(Q != 0, Q, -np.inf).max(axis=0)
-                    Q[:] = np.where(np.isinf(nz), 0.0, nz)[None]
-                self.worlds[b] = self._fresh()
+            if self.ep[b] >= ctx.episodes:
+                continue
+            moves += self._world_step(b)
         return moves
 
+    def _world_step(self, b: int) -> int:
+        ctx, w, Q, K = self.ctx, self.worlds[b], self.Q[b], self.K
+        ekey = mix32(self.wkey[b] ^ mix32((self.ep[b] + GOLDEN) & MASK32))
+        thr = self.thr[self.ep[b]]
+        # Decisions first, all from the state at the start of the step.
+        acts, roi = {}, {}
+        for k in range(K):
+            if w["fin"][k]:
+                continue
+            s = w["pos"][k]
+            roi[k] = bool(ctx.decompose and self.in_roi[s])
+            w["chosen"][k] = self._choose(w, k, s) if roi[k] else -1
+        for k in range(K):
+            if w["fin"][k]:
+                continue
+            s = w["pos"][k]
+            u, v = _draws(ekey, w["step"] * K + k)
+            q = self.qroi[w["chosen"][k], self.loc[s]] if roi[k] else Q[k, s]
+            acts[k] = (v * 4) >> 24 if (u < thr and not roi[k]) else self._greedy(q, v)
+        # Then moves in index order, rewards and updates.
+        for k, a in acts.items():
+            s = w["pos"][k]
+            s2 = self.nxt[s, a]
+            took = False
+            t = self.tgt[s2]
+            if t >= 0 and not w["taken"][t]:
+                w["taken"][t] = took = True
+            entered = (not self.in_roi[s]) and self.in_roi[s2]
+            r = np.float32(self.col[s, a]) * self.r_coll
+            if self.r_target:
+                r = r + np.float32(took) * self.r_target
+            if self.r_roi:
+                r = r + np.float32(entered) * self.r_roi
+            if self.r_step:
+                r = r + self.r_step
+            if ctx.learn and not roi[k]:
+                term = took or (ctx.decompose and entered)
+                tgt = r if term else r + self.g * Q[k, s2].max()
+                Q[k, s, a] = Q[k, s, a] + self.al * (tgt - Q[k, s, a])
+                w["last"][k] = (s, a, term)
+            if took:
+                w["fin"][k] = True
+                w["finish"][k] = w["step"] + 1
+            w["pos"][k] = s2
+        w["step"] += 1
+        if w["taken"].all() or w["step"] >= ctx.max_steps:
+            self._end_episode(b)
+        return len(acts)
 
-def measure(tables, method: str, n_worlds: int, seconds: float = 2.0, qroi=None) -> dict:
+    def _end_episode(self, b: int) -> None:
+        ctx, w, Q = self.ctx, self.worlds[b], self.Q[b]
+        success = bool(w["taken"].all())
+        sc = ctx.scheme
+        if ctx.learn and sc.bonus != "none":
+            for k in range(self.K):
+                if w["last"][k] is None:
+                    continue
+                s, a, term = w["last"][k]
+                rb = np.float32(sc.team_success if success else
+                                (sc.team_fail_on_target if w["fin"][k] else sc.team_fail_off_target))  # fmt: skip
+                if sc.bonus == "add":
+                    Q[k, s, a] = Q[k, s, a] + self.al * rb
+                else:
+                    tgt = rb if term else rb + self.g * Q[k, w["pos"][k]].max()
+                    Q[k, s, a] = Q[k, s, a] + self.al * (tgt - Q[k, s, a])
+        self.team[b].append(int(np.where(w["fin"], w["finish"], ctx.max_steps).max()))
+        if ctx.learn and ctx.share_within and (self.ep[b] + 1) % ctx.share_period == 0:
+            nz = np.where(Q != 0, Q, -np.inf).max(axis=0)
+            Q[:] = np.where(np.isinf(nz), np.float32(0.0), nz).astype(np.float32)[None]
+        self.ep[b] += 1
+        self.worlds[b] = self._fresh()
+
+
+def measure(ctx, n_worlds: int, seconds: float = 2.0, qroi=None) -> dict:
     """Agent-steps per second of the plain loop over ``seconds`` (at least one step)."""
-    run = PlainRun(tables, method, n_worlds, qroi=qroi)
+    run = PlainRun(ctx, n_worlds, qroi=qroi)
     t0 = time.perf_counter()
     moves = run.step()
     while time.perf_counter() - t0 < seconds:
