@@ -37,6 +37,8 @@ PAPER = {"team_steps": _PAPER["team_steps_after"], "gap": _PAPER["gap_after"]}
 #: The issue's targets for Table II: (low, high) per method.
 TARGETS = {"sql": (274.8, 481.2), "sql-d": (108.8, 147.2), "sql-sie": (88.7, 108.4)}
 
+#: Bumped when the values cached in a cell's fidelity_values.json change meaning.
+CACHE_VERSION = "v2"
 #: Decades across the scale of the rewards (10, 1, -1 and the bonus): values from 1e-4 to 10 matter.
 LOG_GRID = (1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0)
 
@@ -52,6 +54,12 @@ class Screen:
     numeric: bool = False
     #: The methods the choice changes (the others keep their default run).
     methods: tuple = METHODS3
+    #: Labels of the values the paper's text rules out (``("*",)``: all of them). They are swept and
+    #: reported, but never paired, never finalists and never in a preset.
+    outside: tuple = ()
+
+    def allowed(self, label: str) -> bool:
+        return "*" not in self.outside and label not in self.outside
 
 
 def _scaled_bonus(f: float) -> dict:
@@ -69,21 +77,26 @@ SCREENS = [
            {f"{c:g}": {"q_init_noise": c, "q_init_dist": "symmetric"} for c in LOG_GRID[::2]},
            numeric=True),
     Screen("step reward", "not in the text: Section V.C.1 lists every reward, and no per-step one",
-           {f"{-c:g}": {"rewards": {"step": -c}} for c in LOG_GRID[:4]}, numeric=True),
+           {f"{-c:g}": {"rewards": {"step": -c}} for c in LOG_GRID[:4]}, numeric=True,
+           outside=("*",)),
     Screen("eps_schedule", "'drops by 0.1% of the current value after each episode' (Section V.A)",
-           {"step": {"eps_schedule": "step"}, "linear": {"eps_schedule": "linear"}}),
+           {"step": {"eps_schedule": "step"}, "linear": {"eps_schedule": "linear"}},
+           outside=("*",)),
     Screen("bonus", "SQL: 'at the end of each episode ... a bonus reward' (Section III); SQL-D/SIE: "
            "Algorithm 2 line 'Each agent receives a bonus reward', Section V.C.1 lists none",
-           {"none": {"bonus": "none"}, "td": {"bonus": "td"}, "add": {"bonus": "add"}}),
+           {"none": {"bonus": "none"}, "td": {"bonus": "td"}, "add": {"bonus": "add"}},
+           outside=("none",)),  # SQL without its bonus is not SQL
     Screen("bonus scale", "r+ = 10, r- = -1 / -2 (Section V.C.1; SQL's bonus, the others have none)",
-           {"x0.1": _scaled_bonus(0.1), "x10": _scaled_bonus(10.0)}, methods=("sql",)),
+           {"x0.1": _scaled_bonus(0.1), "x10": _scaled_bonus(10.0)}, methods=("sql",),
+           outside=("*",)),
     Screen("tie_break", "unstated", {"first": {"tie_break": "first"}}),
     Screen("roi", "unstated (sub-task 2 uses 'four Q-matrices obtained from learning in ROI before')",
            {"explore+learn": {"roi_explore": True, "roi_learn": True},
             "border free": {"roi_border": "free"}, "reselect every step": {"reselect": "every_step"},
             "reserve": {"roi_assign": "reserve"}}, methods=("sql-d", "sql-sie")),
     Screen("max_steps", "'within 1000 steps' (Section V.A); Algorithm 1 'while phi < phi_max'",
-           {"500": {"max_steps": 500}, "999": {"max_steps": 999}, "2000": {"max_steps": 2000}}),
+           {"500": {"max_steps": 500}, "999": {"max_steps": 999}, "2000": {"max_steps": 2000}},
+           outside=("500", "2000")),
     Screen("layout", "Fig. 2 only (spacing of starts, formation, obstacle map per trial unstated)",
            {"map_per_trial": {"map_per_trial": True},
             "compact starts": {"world": {"start_spacing": 1}},
@@ -126,12 +139,13 @@ class Reading:
     label: str
     overrides: dict  # method -> config overrides
     stage: str = "screen"
+    allowed: bool = True  # every value in it is one the paper's text allows
     cells: dict = field(default_factory=dict)  # method -> Cell
 
     @classmethod
-    def of(cls, choice: str, label: str, overrides: dict, methods=METHODS3, stage="screen"):
+    def of(cls, choice, label, overrides, methods=METHODS3, stage="screen", allowed=True):
         per = {m: (copy.deepcopy(overrides) if m in methods else {}) for m in METHODS3}
-        return cls(choice, label, per, stage)
+        return cls(choice, label, per, stage, allowed)
 
     @property
     def name(self) -> str:
@@ -170,7 +184,7 @@ def cell_values(cell, metric: dict) -> dict:
     """Team steps and gap after the window (means over trials) of one finished cell, per metric
     reading; cached in the cell's folder."""
     cache = cell.folder / "fidelity_values.json"
-    key = reading_label(metric)
+    key = f"{CACHE_VERSION}:{reading_label(metric)}"
     saved = json.loads(cache.read_text()) if cache.is_file() else {}
     if key not in saved:
         saved = {**saved, **_all_readings(cell)}
@@ -187,8 +201,12 @@ def _all_readings(cell) -> dict:
     out = {}
     for metric in METRIC_READINGS:
         r = read_episodes(res.metrics, K, cfg.max_steps, **metric)
-        vals = {k: mean_std(per_trial(r[k], n, ws)) for k in ("team_steps", "gap", "success")}
-        out[reading_label(metric)] = vals
+        vals = {}
+        for k in ("team_steps", "gap", "success"):
+            t = per_trial(r[k], n, ws)
+            vals[k] = mean_std(t)
+            vals[f"{k}_trials"] = [None if math.isnan(x) else x for x in t.tolist()]
+        out[f"{CACHE_VERSION}:{reading_label(metric)}"] = vals
     return out
 
 
@@ -200,10 +218,43 @@ def score(reading: Reading, metric: dict) -> dict:
         vals[("team_steps", m)] = v["team_steps"]["mean"]
         vals[("gap", m)] = v["gap"]["mean"]
     return {
+        **_score_head(reading, metric, vals, table),
+        "ordering": _ordering(table),
+        "welch": _welch(table),
+    }
+
+
+def _ordering(table: dict) -> bool | None:
+    """The paper's ordering of Table II: SQL-SIE below SQL-D below SQL."""
+    t = [table[m]["team_steps"]["mean"] for m in ("sql-sie", "sql-d", "sql")]
+    return None if None in t else t[0] < t[1] < t[2]
+
+
+def _welch(table: dict) -> dict:
+    """Welch's p of SQL-SIE against SQL and SQL-D on the per-trial team steps (the paper's tests)."""
+    from .metrics import welch_t
+
+    out = {}
+    for other in ("sql", "sql-d"):
+        a = [x for x in table["sql-sie"]["team_steps_trials"] if x is not None]
+        b = [x for x in table[other]["team_steps_trials"] if x is not None]
+        out[f"sql-sie vs {other}"] = welch_t(a, b)["p"]
+    return out
+
+
+def _score_head(reading: Reading, metric: dict, vals: dict, table: dict) -> dict:
+    trials = {m: c.config["trials"] for m, c in reading.cells.items()}
+    return {
+        # Every value averages every trial (a reading that leaves a trial without any episode
+        # does not give a Table II value over all trials).
+        "complete": all(
+            table[m][k]["n"] == trials[m] for m in table for k in ("team_steps", "gap")
+        ),
         "reading": reading.name,
         "choice": reading.choice,
         "label": reading.label,
         "stage": reading.stage,
+        "allowed": reading.allowed,
         "overrides": reading.overrides,
         "metric": metric,
         "objective": objective(vals),
@@ -216,16 +267,19 @@ def score(reading: Reading, metric: dict) -> dict:
 def screen_readings() -> list[Reading]:
     rs = [Reading.of("default", "plain reading", {})]
     for s in SCREENS:
-        rs += [Reading.of(s.name, label, ov, s.methods) for label, ov in s.values.items()]
+        rs += [
+            Reading.of(s.name, label, ov, s.methods, allowed=s.allowed(label))
+            for label, ov in s.values.items()
+        ]
     return rs
 
 
 def pair_readings(scored: list[dict], top: int = 3, per_choice: int = 2) -> list[Reading]:
     """Pairs of the ``top`` most influential choices (by their best objective under any metric
-    reading), each with its ``per_choice`` best values."""
+    reading), each with its ``per_choice`` best values; only values the paper's text allows."""
     best: dict = {}
     for s in scored:
-        if s["choice"] == "default":
+        if s["choice"] == "default" or not s["allowed"]:
             continue
         best.setdefault(s["choice"], {})
         lab = s["label"]
@@ -302,7 +356,7 @@ def run_fidelity(
     pairs = run(pair_readings(screened), screen_trials, screen_episodes)
     ranked = sorted(screened + pairs, key=lambda s: s["objective"])
     final_set, seen = [], set()
-    for s in ranked:
+    for s in (s for s in ranked if s["allowed"]):
         k = json.dumps(s["overrides"], sort_keys=True)
         if k in seen:
             continue
@@ -312,7 +366,10 @@ def run_fidelity(
             break
     final_set.append(Reading.of("default", "plain reading", {}, stage="final"))
     final = run(final_set, final_trials, base.episodes)
+    complete = [s for s in final if s["complete"]]
     result = {
+        # The preset candidate: the best finalist whose every value averages all its trials.
+        "closest": min(complete, key=lambda s: s["objective"]) if complete else None,
         "screen_trials": screen_trials,
         "final_trials": final_trials,
         "episodes": screen_episodes,
@@ -336,55 +393,91 @@ def _v(x, digits=1) -> str:
     return f"{m:.{digits}f}" + (f" ± {s:.{digits}f}" if s is not None else "")
 
 
-def _row(s: dict) -> str:
+def _row(s: dict, extra: bool = False) -> str:
     t = s["table"]
     ok = "".join("✓" if s["within_targets"][m] else "✗" for m in METHODS3)
-    return (
-        f"| {s['reading']} | {reading_label(s['metric'])} | {s['objective']:.3f} | {ok} | "
-        + " | ".join(f"{_v(t[m]['team_steps'])} | {_v(t[m]['gap'])}" for m in METHODS3)
-        + " |"
-    )
+    name = s["reading"] + ("" if s["allowed"] else " (outside the text)")
+    cells = [name, reading_label(s["metric"]), f"{s['objective']:.3f}", ok]
+    cells += [f"{_v(t[m]['team_steps'])} | {_v(t[m]['gap'])}" for m in METHODS3]
+    if extra:
+        p = s["welch"]
+        cells += ["yes" if s["complete"] else "no", "yes" if s["ordering"] else "no",
+                  " / ".join("n/a" if p[k] is None else f"{p[k]:.2g}" for k in sorted(p))]  # fmt: skip
+    return "| " + " | ".join(cells) + " |"
 
 
-HEAD = (
-    "| reading | metric reading (unfinished/failed/success) | objective | targets SQL, SQL-D, SIE | "
-    "SQL team steps | SQL gap | SQL-D team steps | SQL-D gap | SQL-SIE team steps | SQL-SIE gap |\n"
-    "|---|---|---|---|---|---|---|---|---|---|"
-)
+def _head(extra: bool = False) -> str:
+    cols = ["reading", "metric reading (unfinished/failed/success)", "objective",
+            "within target SQL, SQL-D, SIE", "SQL team steps", "SQL gap", "SQL-D team steps",
+            "SQL-D gap", "SQL-SIE team steps", "SQL-SIE gap"]  # fmt: skip
+    if extra:
+        cols += ["every trial counted", "ordering SIE < D < SQL", "Welch p, SIE vs SQL / vs SQL-D"]
+    paper = ["**the paper**", "", "0", ""]
+    paper += [
+        f"{PAPER[k][m][0]} ± {PAPER[k][m][1]}" for m in METHODS3 for k in ("team_steps", "gap")
+    ]
+    if extra:
+        pp = _PAPER["p_team_steps"]
+        paper += ["yes", "yes", f"{pp['sql-sie vs sql']:.2g} / {pp['sql-sie vs sql-d']:.2g}"]
+    return "\n".join(["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols),
+                      "| " + " | ".join(paper) + " |"])  # fmt: skip
 
 
 def report_md(res: dict, top: int = 15) -> str:
     ranked = sorted(res["screened"] + res["pairs"], key=lambda s: s["objective"])
-    plain = [s for s in res["screened"] if s["choice"] == "default" and s["metric"] == PLAIN]
+    inside = [s for s in ranked if s["allowed"]]
+    outside = [s for s in ranked if not s["allowed"]]
+    final = sorted(res["final"], key=lambda s: s["objective"])
+    best_final = []
+    for s in final:
+        if s["reading"] not in {x["reading"] for x in best_final}:
+            best_final.append(s)
+    plain_final = [s for s in final if s["metric"] == PLAIN]
+    n = len(METRIC_READINGS)
     lines = [
-        f"Fidelity sweeps: {len(res['screened']) // len(METRIC_READINGS)} screened readings and "
-        f"{len(res['pairs']) // len(METRIC_READINGS)} pairs ({res['screen_trials']} trials x "
-        f"{res['episodes']} episodes each), {len(METRIC_READINGS)} metric readings of each; objective "
-        "= mean relative error of Table II and III's six values (0 = the paper).",
+        f"Fidelity sweeps: {len(res['screened']) // n} screened readings and "
+        f"{len(res['pairs']) // n} pairs ({res['screen_trials']} trials x {res['episodes']} "
+        f"episodes each), each under the {n} metric readings; objective = mean relative error of "
+        "Table II and III's six values (0 = the paper). Targets (Table II): SQL within one paper std "
+        "of 378, SQL-D within 15 % of 128, SQL-SIE within 10 % of 98.5.",
         "",
-        f"### Finalists ({res['final_trials']} trials x {res['final_episodes']} episodes)",
+        f"### Finalists ({res['final_trials']} trials x {res['final_episodes']} episodes), each under "
+        "its best metric reading and under the plain one",
         "",
-        HEAD,
-        *[_row(s) for s in res["final"] if s["metric"] == _best_metric(res, s)],
+        _head(True),
+        *[_row(s, True) for s in best_final],
+        *[_row(s, True) for s in plain_final if s not in best_final],
         "",
-        f"### Top {top} readings (screening and pairs)",
+        _closest_line(res.get("closest")),
         "",
-        HEAD,
-        *[_row(s) for s in ranked[:top]],
+        f"### Top {top} readings the text allows (screening and pairs)",
+        "",
+        _head(),
+        *[_row(s) for s in inside[:top]],
+        "",
+        "### Top 5 readings outside the text (for contrast)",
+        "",
+        _head(),
+        *[_row(s) for s in outside[:5]],
         "",
         "### Every screened reading, plain metric reading",
         "",
-        HEAD,
-        *[_row(s) for s in plain],
-        *[_row(s) for s in res["screened"] if s["metric"] == PLAIN and s["choice"] != "default"],
+        _head(),
+        *[_row(s) for s in res["screened"] if s["metric"] == PLAIN],
         "",
     ]
     return "\n".join(lines)
 
 
-def _best_metric(res: dict, s: dict) -> dict:
-    same = [x for x in res["final"] if x["reading"] == s["reading"]]
-    return min(same, key=lambda x: x["objective"])["metric"]
+def _closest_line(c: dict | None) -> str:
+    if c is None:
+        return "No finalist counts every trial under any metric reading: no preset candidate."
+    m = c["metric"]
+    return (
+        f"Closest reading that counts every trial (the `paper-closest` preset): **{c['reading']}** "
+        f"with metric_unfinished={m['unfinished']}, metric_failed={m['failed']}, "
+        f"metric_success={m['success']} (objective {c['objective']:.3f})."
+    )
 
 
 def figures(out: Path, screened: list[dict]) -> list[str]:
@@ -400,18 +493,24 @@ def figures(out: Path, screened: list[dict]) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     excluded = {**PLAIN, "failed": "excluded"}
     paths = []
+
+    def find(choice, label, metric):
+        return next(x for x in screened
+                    if x["choice"] == choice and x["label"] == label and x["metric"] == metric)  # fmt: skip
+
     for sc in SCREENS:
         fig, ax = plt.subplots(figsize=(6.4, 3.8))
-        labels = list(sc.values)
+        # The default reading is the value 0 of a numeric choice, and the first of the others.
+        points = [("default", "plain reading", "0" if sc.numeric else "default")]
+        points += [(sc.name, lab, lab) for lab in sc.values]
+        if sc.numeric:
+            points.sort(key=lambda pt: float(pt[2]))
+        labels = [pt[2] for pt in points]
         for m, color in zip(METHODS3, ("tab:red", "tab:blue", "tab:green")):
             for metric, style in ((PLAIN, "-"), (excluded, "--")):
-                ys = []
-                for lab in labels:
-                    s = next(
-                        x for x in screened
-                        if x["choice"] == sc.name and x["label"] == lab and x["metric"] == metric
-                    )  # fmt: skip
-                    ys.append(s["table"][m]["team_steps"]["mean"])
+                ys = [
+                    find(c, lab, metric)["table"][m]["team_steps"]["mean"] for c, lab, _ in points
+                ]
                 xs = [float(x) for x in labels] if sc.numeric else list(range(len(labels)))
                 ax.plot(xs, [math.nan if y is None else y for y in ys], style, marker="o",
                         color=color, label=f"{m} ({'all' if style == '-' else 'successful'})")  # fmt: skip

@@ -46,11 +46,21 @@ def describe() -> str:
     return "; ".join(f"{p.name}: {p.summary}" for p in PRESETS.values())
 
 
+#: Found by ``swarmq reproduce sensitivity`` (docs/reproduction.md, "Fidelity sweeps"): the finalist
+#: closest to Tables II and III (10 trials x 10 000 episodes) among the readings that the text allows
+#: and that count every trial.
 register(
     Preset(
         "paper-closest",
-        "PROVISIONAL",
-        {"metric_failed": "excluded"},
-        {"metric_failed": "unstated"},
+        "q_init=0.001, metric_failed=excluded: the reading closest to Tables II and III",
+        {"q_init": 0.001, "metric_failed": "excluded"},
+        {
+            "q_init": "unstated: Algorithms 1 and 2 say only 'Initialize the states and the Q-table "
+            "for an agent'",
+            "metric_failed": "unstated: Table II is 'the average number of steps after the minimum "
+            "exploration rate has been reached'; Section V.A: 'A successful episode is the one with "
+            "all targets occupied ... The number of actions of the last agent to finish the goal is "
+            "considered as mission completion time for team' (a failed episode has no such time)",
+        },
     )
 )

@@ -399,3 +399,16 @@ def test_sweep_command_smoke(tmp_path):
            "--set", "roi_episodes=20", "--out", str(out))  # fmt: skip
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert [r["status"] for r in rows] == ["done", "done"] and (out / "report.md").is_file()
+
+
+def test_train_with_a_preset_and_a_set_after_it(tmp_path):
+    out = tmp_path / "run"
+    swarmq("train", "--method", "sql-d", "--trials", "1", "--episodes", "20", "--quiet",
+           "--preset", "paper-closest", "--set", "q_init=0.002", *SMALLW,
+           "--set", "world.agents=4", "--set", "roi_episodes=20", "--out", str(out))  # fmt: skip
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["q_init"] == 0.002 and saved["metric_failed"] == "excluded"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["metric_reading"]["failed"] == "excluded"
+    p = swarmq("train", "--preset", "nope", "--out", str(tmp_path / "x"), check=False)
+    assert p.returncode == 2 and "--preset" in p.stderr
