@@ -65,15 +65,15 @@ def _tests(results: dict, a: str, b: str, window: int) -> dict:
     and over every episode of the window (n = trials * episodes, as large samples as the paper's
     p-values suggest it used)."""
     ra, rb = results[a], results[b]
+    xa, xb = ra.read(), rb.read()  # the values Table II and III report, under the run's reading
     out = {}
     for key in ("team_steps", "gap"):
         na, nb = ra.config.trials, rb.config.trials
-        out[f"{key}_trials"] = welch_t(
-            per_trial(ra.metrics[key], na, window), per_trial(rb.metrics[key], nb, window)
-        )
-        ea = ra.metrics[key][:, window:].double().reshape(-1)
-        eb = rb.metrics[key][:, window:].double().reshape(-1)
-        out[f"{key}_episodes"] = welch_t(ea, eb)
+        ta, tb = per_trial(xa[key], na, window), per_trial(xb[key], nb, window)
+        out[f"{key}_trials"] = welch_t(ta[~ta.isnan()], tb[~tb.isnan()])
+        ea = xa[key][:, window:].reshape(-1)
+        eb = xb[key][:, window:].reshape(-1)
+        out[f"{key}_episodes"] = welch_t(ea[~ea.isnan()], eb[~eb.isnan()])
     return out
 
 

@@ -94,14 +94,20 @@ class TrainResult:
     worlds: list = field(default_factory=list)
     run_id: str | None = None
 
+    def read(self) -> dict:
+        """Team steps, gap and success ``[B, T]`` under the config's reading of Table II/III
+        (``metrics.read_episodes``; excluded episodes are NaN)."""
+        cfg = self.config
+        return read_episodes(
+            self.metrics, int(self.q1.shape[1]), cfg.max_steps, cfg.metric_unfinished,
+            cfg.metric_failed, cfg.metric_success,
+        )  # fmt: skip
+
     def summary(self) -> dict:
         cfg = self.config
         n, ws = cfg.trials, cfg.window_start()
         m = self.metrics
-        r = read_episodes(
-            m, int(self.q1.shape[1]), cfg.max_steps, cfg.metric_unfinished, cfg.metric_failed,
-            cfg.metric_success,
-        )  # fmt: skip
+        r = self.read()
         out = {
             "method": cfg.method,
             "agents": int(self.q1.shape[1]),

@@ -434,6 +434,19 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
     else:
         W, H = cfg.width, cfg.height
         obst_fixed = None
+    base, roi = _areas(cfg, W, H)
+    starts, targets = _starts_and_targets(cfg, base, roi, map_starts, map_targets)
+    starts_a = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+    targets_a = np.asarray(targets, dtype=np.int64).reshape(-1, 2)
+    if obst_fixed is not None:
+        w = World(W, H, obst_fixed, starts_a, targets_a, tuple(base), tuple(roi), seed)
+        validate_world(w)
+        return w
+    return _random_obstacles(cfg, W, H, base, roi, starts_a, targets_a, seed)
+
+
+def _areas(cfg: WorldConfig, W: int, H: int) -> tuple:
+    """The base and ROI rectangles ``(x0, y0, w, h)``, checked against the grid."""
     rs = cfg.roi_size if cfg.roi_size is not None else default_area_side(W, H)
     bs = cfg.base_size if cfg.base_size is not None else default_area_side(W, H)
     roi = cfg.roi or (W - rs, H - rs, rs, rs)
@@ -445,13 +458,19 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
                 name,
                 f"rectangle {rect} lies outside the {W}x{H} grid (roi_size/base_size too large?)",
             )
+    return base, roi
 
-    def inside(rect, pts, field_name, what):
-        for x, y in pts:
-            x0, y0, rw, rh = rect
-            if not (x0 <= x < x0 + rw and y0 <= y < y0 + rh):
-                raise _err(field_name, f"{what} ({x}, {y}) does not fit in {rect}")
 
+def _inside(rect, pts, field_name: str, what: str) -> None:
+    for x, y in pts:
+        x0, y0, rw, rh = rect
+        if not (x0 <= x < x0 + rw and y0 <= y < y0 + rh):
+            raise _err(field_name, f"{what} ({x}, {y}) does not fit in {rect}")
+
+
+def _starts_and_targets(cfg: WorldConfig, base, roi, map_starts, map_targets) -> tuple:
+    """The map's A and T cells, or the formation's targets in the ROI and the start lattice (or the
+    explicit starts) in the base."""
     if map_targets and not map_starts:
         raise _err(
             "obstacle_map",
@@ -463,46 +482,43 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
             raise _err(
                 "obstacle_map", f"{len(map_starts)} starts (A) but {len(map_targets)} targets (T)"
             )
-        starts, targets = map_starts, map_targets
+        return map_starts, map_targets
+    K = cfg.agents
+    targets = formation_targets(cfg, roi, K)
+    if cfg.formation != "explicit":
+        _inside(
+            roi,
+            targets,
+            "formation",
+            f"the {cfg.formation} formation of {K} agents (spacing {cfg.spacing}) does not fit "
+            "the ROI (set a larger roi_size or roi, a smaller spacing, or fewer agents): target",
+        )
+    if len(targets) != K:
+        raise _err("targets", f"{len(targets)} targets for agents={K}")
+    if cfg.starts is not None:
+        starts = list(cfg.starts)
     else:
-        K = cfg.agents
-        targets = formation_targets(cfg, roi, K)
-        if cfg.formation != "explicit":
-            inside(
-                roi,
-                targets,
-                "formation",
-                f"the {cfg.formation} formation of {K} agents (spacing {cfg.spacing}) does not fit "
-                "the ROI (set a larger roi_size or roi, a smaller spacing, or fewer agents): target",
+        if K > base[2] * base[3]:
+            raise _err(
+                "agents", f"{K} agents but the base has only {base[2] * base[3]} start cells"
             )
-        if len(targets) != K:
-            raise _err("targets", f"{len(targets)} targets for agents={K}")
-        if cfg.starts is not None:
-            starts = list(cfg.starts)
-        else:
-            if K > base[2] * base[3]:
-                raise _err(
-                    "agents", f"{K} agents but the base has only {base[2] * base[3]} start cells"
-                )
-            starts = _lattice(K, cfg.start_spacing, (base[0], base[1]), +1)
-            inside(base, starts, "start_spacing", f"the start lattice of {K} agents needs cell")
-        if len(starts) != K:
-            raise _err("starts", f"{len(starts)} starts for agents={K}")
-    starts_a = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
-    targets_a = np.asarray(targets, dtype=np.int64).reshape(-1, 2)
+        starts = _lattice(K, cfg.start_spacing, (base[0], base[1]), +1)
+        _inside(base, starts, "start_spacing", f"the start lattice of {K} agents needs cell")
+    if len(starts) != K:
+        raise _err("starts", f"{len(starts)} starts for agents={K}")
+    return starts, targets
 
-    if obst_fixed is not None:
-        w = World(W, H, obst_fixed, starts_a, targets_a, tuple(base), tuple(roi), seed)
-        validate_world(w)
-        return w
 
+def _random_obstacles(cfg: WorldConfig, W, H, base, roi, starts_a, targets_a, seed) -> World:
+    """Draw obstacles outside the base, the ROI, the starts and the targets from ``seed`` until every
+    target is reachable (at most ``max_tries`` draws)."""
     free = np.ones((W, H), dtype=bool)
     xs, ys = np.meshgrid(np.arange(W), np.arange(H), indexing="ij")
     for rect in (base, roi):
         free &= ~(
             (xs >= rect[0]) & (xs < rect[0] + rect[2]) & (ys >= rect[1]) & (ys < rect[1] + rect[3])
         )
-    for x, y in list(starts) + list(targets):
+    for x, y in list(starts_a.tolist()) + list(targets_a.tolist()):
         if 0 <= x < W and 0 <= y < H:
             free[x, y] = False
     cand = np.flatnonzero(free.reshape(-1))  # flat index x * H + y == state index
@@ -518,17 +534,8 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
         perm = torch.randperm(cand.size, generator=gen).numpy()[:n_obst]
         obst = np.zeros(W * H, dtype=bool)
         obst[cand[perm]] = True
-        w = World(
-            W,
-            H,
-            obst.reshape(W, H),
-            starts_a,
-            targets_a,
-            tuple(base),
-            tuple(roi),
-            seed,
-            {"tries": attempt + 1},
-        )
+        w = World(W, H, obst.reshape(W, H), starts_a, targets_a, tuple(base), tuple(roi), seed,
+                  {"tries": attempt + 1})  # fmt: skip
         try:
             validate_world(w)
             return w

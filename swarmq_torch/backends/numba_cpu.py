@@ -185,11 +185,192 @@ if AVAILABLE:
         ks.step[b] = 0
         ks.ep_agent_steps[b] = 0
 
+    @njit(inline="always")
+    def _choose_targets(b, m, kc, km, ks, rmode, need):
+        """Eq. 5 for the agents inside the ROI that need a target (on entry, or theirs was taken)."""
+        K, Kt = ks.pos.shape[1], ks.qroi.shape[1]
+        for k in range(K):
+            rmode[k] = (not ks.finished[b, k]) and km.in_roi[m, ks.pos[b, k]]
+            if not rmode[k]:
+                ks.chosen[b, k] = -1
+        for k in range(K):
+            c = ks.chosen[b, k]
+            need[k] = rmode[k] and (c < 0 or ks.taken[b, max(c, 0)] or kc.reselect_every)
+        for k in range(K):
+            if not need[k]:
+                continue
+            loc = km.roi_local[m, ks.pos[b, k]]
+            best = np.float32(-np.inf)
+            bi = -1
+            bestr = np.float32(-np.inf)
+            bir = -1
+            for j in range(Kt):
+                if ks.taken[b, j]:
+                    continue
+                sc = _qmax(ks.qroi, b, j, loc)
+                if bi < 0 or sc > best:
+                    best = sc
+                    bi = j
+                if kc.roi_reserve:
+                    res = False
+                    for i in range(K):
+                        if i != k and rmode[i] and ks.chosen[b, i] == j:
+                            res = True
+                    if not res and (bir < 0 or sc > bestr):
+                        bestr = sc
+                        bir = j
+            if kc.roi_reserve and bir >= 0:
+                ks.chosen[b, k] = bir
+            else:
+                ks.chosen[b, k] = bi
+
+    @njit(inline="always")
+    def _decide(b, m, ekey, thr, stp, kc, km, ks, rmode, act, qrow):
+        """Phase 1: every agent's action from the state at the start of the step (epsilon-greedy on
+        its table, or greedy on the chosen ROI table)."""
+        K, A = ks.pos.shape[1], ks.q1.shape[3]
+        for k in range(K):
+            if ks.finished[b, k]:
+                act[k] = -1
+                continue
+            s = ks.pos[b, k]
+            if rmode[k]:
+                loc = km.roi_local[m, s]
+                for aa in range(A):
+                    qrow[aa] = ks.qroi[b, ks.chosen[b, k], loc, aa]
+            else:
+                for aa in range(A):
+                    qrow[aa] = ks.q1[b, k, s, aa]
+            u, v = _draws(ekey, stp * K + k)
+            if u < thr and ((not rmode[k]) or kc.roi_explore):
+                act[k] = (v * A) >> 24
+            else:
+                act[k] = _greedy(qrow, v, kc.tie_first)
+
+    @njit(inline="always")
+    def _move(b, m, kc, km, ks, act, cur, s2a, cola, tooka, ttg):
+        """Phase 2 (dynamics.step): moves, collisions and target taking, in agent index order."""
+        K = ks.pos.shape[1]
+        for k in range(K):
+            cur[k] = ks.pos[b, k]
+        for k in range(K):
+            tooka[k] = False
+            cola[k] = False
+            if act[k] < 0:
+                s2a[k] = ks.pos[b, k]
+                continue
+            s = ks.pos[b, k]
+            a = act[k]
+            s2 = km.next_state[m, s, a]
+            col = km.collide[m, s, a]
+            if kc.blocking and s2 != s:
+                for i in range(K):
+                    if i != k and cur[i] == s2:
+                        col = True
+                        s2 = s
+                        break
+            cur[k] = s2
+            s2a[k] = s2
+            cola[k] = col
+            c = km.target_of[m, s2]
+            ttg[k] = -1
+            if c >= 0 and not ks.taken[b, c]:
+                ks.taken[b, c] = True
+                tooka[k] = True
+                ttg[k] = c
+
+    @njit(inline="always")
+    def _learn(b, m, stp, kc, km, ks, act, rmode, s2a, cola, tooka):
+        """Phase 3 (dynamics.step_rewards, the TD update): rewards and updates of the agents' own
+        tables (order-free); returns the moves made."""
+        K = ks.pos.shape[1]
+        nact = 0
+        for k in range(K):
+            if act[k] < 0:
+                continue
+            nact += 1
+            s = ks.pos[b, k]
+            a = act[k]
+            s2 = s2a[k]
+            entered = (not km.in_roi[m, s]) and km.in_roi[m, s2]
+            r = np.float32(cola[k]) * kc.r_coll
+            if kc.r_target != 0:
+                r = r + np.float32(tooka[k]) * kc.r_target
+            if kc.r_roi != 0:
+                r = r + np.float32(entered) * kc.r_roi
+            if kc.r_step != 0:
+                r = r + kc.r_step
+            if kc.learn and not rmode[k]:
+                term = tooka[k] or (kc.decompose and entered)
+                ks.q1[b, k, s, a] = _td(
+                    ks.q1[b, k, s, a], r, _qmax(ks.q1, b, k, s2), term, kc.al, kc.g
+                )
+                if kc.share_within:
+                    ks.dirty[b, s] = True
+                ks.last_s[b, k] = s
+                ks.last_a[b, k] = a
+                ks.last_term[b, k] = term
+            ks.ret[b, k] += r
+            if cola[k]:
+                ks.coll[b, k] += 1
+            if tooka[k]:
+                ks.finish_step[b, k] = stp + 1
+        return nact
+
+    @njit(inline="always")
+    def _roi_learn(b, m, kc, km, ks, act, rmode, s2a, cola, tooka, ttg):
+        """Sub-task-2 learning (option roi_learn) of the shared ROI tables, in agent index order."""
+        K = ks.pos.shape[1]
+        for k in range(K):
+            if act[k] < 0 or not rmode[k]:
+                continue
+            c = max(ks.chosen[b, k], 0)
+            ls = max(km.roi_local[m, ks.pos[b, k]], 0)
+            ls2 = km.roi_local[m, s2a[k]]
+            hit = tooka[k] and ttg[k] == c
+            r = np.float32(cola[k]) * kc.r_coll + np.float32(hit) * kc.roi_target_reward
+            term = tooka[k] or ls2 < 0
+            a = act[k]
+            qn = _qmax(ks.qroi, b, c, max(ls2, 0))
+            ks.qroi[b, c, ls, a] = _td(ks.qroi[b, c, ls, a], r, qn, term, kc.al, kc.g)
+
+    @njit(inline="always")
+    def _sae_exchange(grp, kc, ks):
+        """SAE (qfunction.share_best / share_average) once every world of the group waits."""
+        W = kc.W
+        b0 = grp * W
+        for w in range(W):
+            if not ks.waiting[b0 + w]:
+                return
+        K, S, A = ks.q1.shape[1], ks.q1.shape[2], ks.q1.shape[3]
+        if kc.sae_average:
+            for k in range(K):
+                for s in range(S):
+                    for a in range(A):
+                        acc = ks.q1[b0, k, s, a]
+                        for w in range(1, W):
+                            acc = acc + ks.q1[b0 + w, k, s, a]
+                        acc = acc / np.float32(W)
+                        for w in range(W):
+                            ks.q1[b0 + w, k, s, a] = acc
+        else:
+            bw = 0
+            for w in range(1, W):
+                if ks.period_score[b0 + w] < ks.period_score[b0 + bw]:
+                    bw = w
+            for w in range(W):
+                if w != bw:
+                    ks.q1[b0 + w] = ks.q1[b0 + bw]
+        for w in range(W):
+            ks.waiting[b0 + w] = False
+            ks.period_score[b0 + w] = 0
+
     @njit(cache=True, nogil=True)
     def run_chunk(g0, g1, kc, km, ks):
-        B, K = ks.pos.shape
+        """Advance the worlds of groups ``g0 .. g1-1`` by up to ``kc.n_steps`` steps; returns the
+        agent moves made."""
+        K = ks.pos.shape[1]
         A = ks.q1.shape[3]
-        Kt = ks.qroi.shape[1]
         total = 0
         for grp in range(g0, g1):
             act = np.empty(K, dtype=np.int64)
@@ -201,7 +382,6 @@ if AVAILABLE:
             ttg = np.empty(K, dtype=np.int64)
             cur = np.empty(K, dtype=np.int64)
             qrow = np.empty(A, dtype=np.float32)
-            done_steps = 0
             wkeys = np.empty(kc.W, dtype=np.int64)
             for w in range(kc.W):
                 wkeys[w] = _mix(_mix(kc.seed & MASK) ^ ks.world_id[grp * kc.W + w])
@@ -220,153 +400,22 @@ if AVAILABLE:
                         thr = km.eps_thr[min(ks.steps_before[b] + stp, km.eps_thr.shape[0] - 1)]
                     else:
                         thr = km.eps_thr[e]
-                    # ---- phase 1: synchronous decisions
                     if kc.decompose:
-                        for k in range(K):
-                            rmode[k] = (not ks.finished[b, k]) and km.in_roi[m, ks.pos[b, k]]
-                            if not rmode[k]:
-                                ks.chosen[b, k] = -1
-                        for k in range(K):
-                            c = ks.chosen[b, k]
-                            need[k] = rmode[k] and (
-                                c < 0 or ks.taken[b, max(c, 0)] or kc.reselect_every
-                            )
-                        for k in range(K):
-                            if not need[k]:
-                                continue
-                            loc = km.roi_local[m, ks.pos[b, k]]
-                            best = np.float32(-np.inf)
-                            bi = -1
-                            bestr = np.float32(-np.inf)
-                            bir = -1
-                            for j in range(Kt):
-                                if ks.taken[b, j]:
-                                    continue
-                                sc = _qmax(ks.qroi, b, j, loc)
-                                if bi < 0 or sc > best:
-                                    best = sc
-                                    bi = j
-                                if kc.roi_reserve:
-                                    res = False
-                                    for i in range(K):
-                                        if i != k and rmode[i] and ks.chosen[b, i] == j:
-                                            res = True
-                                    if not res and (bir < 0 or sc > bestr):
-                                        bestr = sc
-                                        bir = j
-                            if kc.roi_reserve and bir >= 0:
-                                ks.chosen[b, k] = bir
-                            else:
-                                ks.chosen[b, k] = bi
+                        _choose_targets(b, m, kc, km, ks, rmode, need)
                     else:
                         for k in range(K):
                             rmode[k] = False
-                    for k in range(K):
-                        if ks.finished[b, k]:
-                            act[k] = -1
-                            continue
-                        s = ks.pos[b, k]
-                        if rmode[k]:
-                            loc = km.roi_local[m, s]
-                            for aa in range(A):
-                                qrow[aa] = ks.qroi[b, ks.chosen[b, k], loc, aa]
-                        else:
-                            for aa in range(A):
-                                qrow[aa] = ks.q1[b, k, s, aa]
-                        u, v = _draws(ekey, stp * K + k)
-                        if u < thr and ((not rmode[k]) or kc.roi_explore):
-                            act[k] = (v * A) >> 24
-                        else:
-                            act[k] = _greedy(qrow, v, kc.tie_first)
-                    # ---- phase 2: moves, collisions, target taking, in index order
-                    for k in range(K):
-                        cur[k] = ks.pos[b, k]
-                    for k in range(K):
-                        tooka[k] = False
-                        cola[k] = False
-                        if act[k] < 0:
-                            s2a[k] = ks.pos[b, k]
-                            continue
-                        s = ks.pos[b, k]
-                        a = act[k]
-                        s2 = km.next_state[m, s, a]
-                        col = km.collide[m, s, a]
-                        if kc.blocking and s2 != s:
-                            for i in range(K):
-                                if i != k and cur[i] == s2:
-                                    col = True
-                                    s2 = s
-                                    break
-                        cur[k] = s2
-                        s2a[k] = s2
-                        cola[k] = col
-                        c = km.target_of[m, s2]
-                        ttg[k] = -1
-                        if c >= 0 and not ks.taken[b, c]:
-                            ks.taken[b, c] = True
-                            tooka[k] = True
-                            ttg[k] = c
-                    # ---- phase 3: rewards and updates (own tables: order-free)
-                    nact = 0
-                    for k in range(K):
-                        if act[k] < 0:
-                            continue
-                        nact += 1
-                        s = ks.pos[b, k]
-                        a = act[k]
-                        s2 = s2a[k]
-                        entered = (not km.in_roi[m, s]) and km.in_roi[m, s2]
-                        r = np.float32(cola[k]) * kc.r_coll
-                        if kc.r_target != 0:
-                            r = r + np.float32(tooka[k]) * kc.r_target
-                        if kc.r_roi != 0:
-                            r = r + np.float32(entered) * kc.r_roi
-                        if kc.r_step != 0:
-                            r = r + kc.r_step
-                        if kc.learn and not rmode[k]:
-                            term = tooka[k] or (kc.decompose and entered)
-                            ks.q1[b, k, s, a] = _td(
-                                ks.q1[b, k, s, a], r, _qmax(ks.q1, b, k, s2), term, kc.al, kc.g
-                            )
-                            if kc.share_within:
-                                ks.dirty[b, s] = True
-                            ks.last_s[b, k] = s
-                            ks.last_a[b, k] = a
-                            ks.last_term[b, k] = term
-                        ks.ret[b, k] += r
-                        if cola[k]:
-                            ks.coll[b, k] += 1
-                        if tooka[k]:
-                            ks.finish_step[b, k] = stp + 1
+                    _decide(b, m, ekey, thr, stp, kc, km, ks, rmode, act, qrow)
+                    _move(b, m, kc, km, ks, act, cur, s2a, cola, tooka, ttg)
+                    nact = _learn(b, m, stp, kc, km, ks, act, rmode, s2a, cola, tooka)
                     if kc.learn and kc.decompose and kc.roi_learn:
-                        for k in range(K):
-                            if act[k] < 0 or not rmode[k]:
-                                continue
-                            c = ks.chosen[b, k]
-                            if c < 0:
-                                c = 0
-                            ls = km.roi_local[m, ks.pos[b, k]]
-                            if ls < 0:
-                                ls = 0
-                            s2 = s2a[k]
-                            ls2 = km.roi_local[m, s2]
-                            hit = tooka[k] and ttg[k] == c
-                            r = (
-                                np.float32(cola[k]) * kc.r_coll
-                                + np.float32(hit) * kc.roi_target_reward
-                            )
-                            term = tooka[k] or ls2 < 0
-                            a = act[k]
-                            qn = _qmax(ks.qroi, b, c, max(ls2, 0))
-                            ks.qroi[b, c, ls, a] = _td(
-                                ks.qroi[b, c, ls, a], r, qn, term, kc.al, kc.g
-                            )
+                        _roi_learn(b, m, kc, km, ks, act, rmode, s2a, cola, tooka, ttg)
                     for k in range(K):
                         if tooka[k]:
                             ks.finished[b, k] = True
                         ks.pos[b, k] = s2a[k]
                     ks.ep_agent_steps[b] += nact
-                    done_steps += nact
+                    total += nact
                     ks.step[b] = stp + 1
                     success = True
                     for j in range(K):
@@ -377,37 +426,9 @@ if AVAILABLE:
                         ks.steps_before[b] += stp + 1
                         _end_episode(b, success, wkeys[w], kc, km, ks)
                 if kc.learn and kc.share_across:
-                    ready = True
-                    for w in range(kc.W):
-                        if not ks.waiting[grp * kc.W + w]:
-                            ready = False
-                            break
-                    if ready:
-                        b0 = grp * kc.W
-                        if kc.sae_average:
-                            for k in range(K):
-                                for s in range(ks.q1.shape[2]):
-                                    for a in range(A):
-                                        acc = ks.q1[b0, k, s, a]
-                                        for w in range(1, kc.W):
-                                            acc = acc + ks.q1[b0 + w, k, s, a]
-                                        acc = acc / np.float32(kc.W)
-                                        for w in range(kc.W):
-                                            ks.q1[b0 + w, k, s, a] = acc
-                        else:
-                            bw = 0
-                            for w in range(1, kc.W):
-                                if ks.period_score[b0 + w] < ks.period_score[b0 + bw]:
-                                    bw = w
-                            for w in range(kc.W):
-                                if w != bw:
-                                    ks.q1[b0 + w] = ks.q1[b0 + bw]
-                        for w in range(kc.W):
-                            ks.waiting[b0 + w] = False
-                            ks.period_score[b0 + w] = 0
+                    _sae_exchange(grp, kc, ks)
                 if not any_run:
                     break
-            total += done_steps
         return total
 
 
