@@ -102,30 +102,34 @@ if AVAILABLE:
             for k in range(K):
                 q1[b, k, s, a] = mx
 
-    @njit(cache=True)
-    def _end_episode(b, success, wkey, kc, km, ks):
+    @njit(inline="always")
+    def _team_bonus(b, success, kc, ks):
+        """dynamics.team_bonus, and (bonus td | add) one more update of each agent's last pair."""
         K = ks.pos.shape[1]
-        S = ks.q1.shape[2]
-        if kc.bonus_mode != 0:
-            for k in range(K):
-                if success:
-                    rb = kc.sc_succ
-                elif ks.finished[b, k]:
-                    rb = kc.sc_on
+        for k in range(K):
+            if success:
+                rb = kc.sc_succ
+            elif ks.finished[b, k]:
+                rb = kc.sc_on
+            else:
+                rb = kc.sc_off
+            if kc.learn and ks.last_a[b, k] >= 0:
+                s = ks.last_s[b, k]
+                a = ks.last_a[b, k]
+                q = ks.q1[b, k, s, a]
+                if kc.share_within:
+                    ks.dirty[b, s] = True
+                if kc.bonus_mode == 2:
+                    ks.q1[b, k, s, a] = q + kc.al * rb
                 else:
-                    rb = kc.sc_off
-                if kc.learn and ks.last_a[b, k] >= 0:
-                    s = ks.last_s[b, k]
-                    a = ks.last_a[b, k]
-                    q = ks.q1[b, k, s, a]
-                    if kc.share_within:
-                        ks.dirty[b, s] = True
-                    if kc.bonus_mode == 2:
-                        ks.q1[b, k, s, a] = q + kc.al * rb
-                    else:
-                        qn = _qmax(ks.q1, b, k, ks.pos[b, k])
-                        ks.q1[b, k, s, a] = _td(q, rb, qn, ks.last_term[b, k], kc.al, kc.g)
-                ks.ret[b, k] += rb
+                    qn = _qmax(ks.q1, b, k, ks.pos[b, k])
+                    ks.q1[b, k, s, a] = _td(q, rb, qn, ks.last_term[b, k], kc.al, kc.g)
+            ks.ret[b, k] += rb
+
+    @njit(inline="always")
+    def _record(b, e, success, kc, ks):
+        """The episode's metrics (metrics.py) into the out_* rows; returns its team steps."""
+        K = ks.pos.shape[1]
         team = 0
         first = kc.max_steps
         last = 0
@@ -142,7 +146,6 @@ if AVAILABLE:
                 if f > last:
                     last = f
             csum += ks.coll[b, k]
-        e = ks.ep[b]
         ks.out_team[b, e] = team
         ks.out_first[b, e] = first
         ks.out_last[b, e] = last
@@ -152,21 +155,14 @@ if AVAILABLE:
         ks.out_steps[b, e] = ks.ep_agent_steps[b]
         for k in range(K):
             ks.out_ret[b, e, k] = ks.ret[b, k]
-        due = ((e + 1) % kc.share_period) == 0
-        if kc.learn and kc.share_within and due:
-            # Entries no agent updated since the last share are equal across agents already.
-            for s in range(S):
-                if ks.dirty[b, s]:
-                    ks.dirty[b, s] = False
-                    _share_cell(ks.q1, b, s)
-        if kc.learn and kc.share_across:
-            ks.period_score[b] += team
-            if due:
-                ks.waiting[b] = True
-        ks.ep[b] = e + 1
+        return team
+
+    @njit(inline="always")
+    def _reset_world(b, e, wkey, kc, km, ks):
+        """state.reset_worlds for world ``b``, whose episode ``e`` just ended."""
+        K = ks.pos.shape[1]
         m = ks.map_idx[b]
-        if kc.has_entry:
-            ekey = _mix(wkey ^ _mix((e + 1 + GOLDEN) & MASK))
+        ekey = _mix(wkey ^ _mix((e + 1 + GOLDEN) & MASK))
         for k in range(K):
             if kc.has_entry:
                 _, v = _draws(ekey, kc.max_steps * K + k)
@@ -184,6 +180,27 @@ if AVAILABLE:
             ks.coll[b, k] = 0
         ks.step[b] = 0
         ks.ep_agent_steps[b] = 0
+
+    @njit(cache=True)
+    def _end_episode(b, success, wkey, kc, km, ks):
+        """torch_ref.end_episodes for world ``b``: bonus, metrics, shares, reset."""
+        if kc.bonus_mode != 0:
+            _team_bonus(b, success, kc, ks)
+        e = ks.ep[b]
+        team = _record(b, e, success, kc, ks)
+        due = ((e + 1) % kc.share_period) == 0
+        if kc.learn and kc.share_within and due:
+            # Entries no agent updated since the last share are equal across agents already.
+            for s in range(ks.q1.shape[2]):
+                if ks.dirty[b, s]:
+                    ks.dirty[b, s] = False
+                    _share_cell(ks.q1, b, s)
+        if kc.learn and kc.share_across:
+            ks.period_score[b] += team
+            if due:
+                ks.waiting[b] = True
+        ks.ep[b] = e + 1
+        _reset_world(b, e, wkey, kc, km, ks)
 
     @njit(inline="always")
     def _choose_targets(b, m, kc, km, ks, rmode, need):
