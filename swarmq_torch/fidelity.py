@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .config import flatten
 from .io import atomic_write_text
 from .methods import METRIC_FAILED, METRIC_SUCCESS, METRIC_UNFINISHED, TrainConfig
 from .metrics import mean_std, per_trial, read_episodes
@@ -156,14 +157,9 @@ class Reading:
 def _config(
     base: TrainConfig, method: str, trials: int, overrides: dict, episodes: int
 ) -> TrainConfig:
-    over = overrides
-    d = base.replace(method=method, trials=trials, episodes=episodes).to_dict()
-    for k, v in copy.deepcopy(over).items():
-        if isinstance(v, dict) and isinstance(d.get(k), dict):
-            d[k].update(v)
-        else:
-            d[k] = v
-    return TrainConfig.from_dict(d)
+    """``base`` for one method under ``overrides`` (nested tables are set field by field)."""
+    dotted = flatten(copy.deepcopy(overrides), leaves=())
+    return base.replace({**dotted, "method": method, "trials": trials, "episodes": episodes})
 
 
 def attach_cells(readings, base: TrainConfig, trials: int, episodes: int, cells_dir: Path, pool):
@@ -293,22 +289,16 @@ def pair_readings(scored: list[dict], top: int = 3, per_choice: int = 2) -> list
         for x, y in itertools.product(va, vb):
             sa, sb = by_name[a], by_name[b]
             ov = {
-                m: _merge(sa.values[x] if m in sa.methods else {},
-                          sb.values[y] if m in sb.methods else {})
+                m: {**(_dotted(sa.values[x]) if m in sa.methods else {}),
+                    **(_dotted(sb.values[y]) if m in sb.methods else {})}
                 for m in METHODS3
             }  # fmt: skip
             out.append(Reading(f"{a} + {b}", f"{a}={x} + {b}={y}", ov, stage="pair"))
     return out
 
 
-def _merge(a: dict, b: dict) -> dict:
-    out = copy.deepcopy(a)
-    for k, v in b.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = {**out[k], **v}
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+def _dotted(overrides: dict) -> dict:
+    return flatten(copy.deepcopy(overrides), leaves=())
 
 
 def run_fidelity(

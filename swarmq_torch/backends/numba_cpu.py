@@ -26,7 +26,7 @@ except ImportError:  # pragma: no cover - exercised on machines without the [fas
 
 import torch
 
-from .state import Context, RunState
+from .state import Context, RunState, steps_so_far
 
 MASK = 0xFFFFFFFF
 MUL = 0x45D9F3B
@@ -509,12 +509,9 @@ def _aliases(ctx: Context, st: RunState, n: int) -> dict:
 
 
 def steps_before(ctx: Context, st: RunState) -> torch.Tensor:
-    """``[B]`` steps of each world's finished episodes (an episode lasts its team steps): where the
-    step schedule of epsilon stands (scratch for the kernel, rebuilt at every call)."""
-    if not ctx.eps_per_step:
-        return st.step.new_zeros(st.batch)
-    done = torch.arange(st.out_team.shape[1], device=st.ep.device)[None, :] < st.ep[:, None]
-    return (st.out_team * done).sum(1)
+    """``[B]`` :func:`~.state.steps_so_far` for the step schedule of epsilon (scratch for the kernel,
+    rebuilt at every call; zeros when unused)."""
+    return steps_so_far(st) if ctx.eps_per_step else st.step.new_zeros(st.batch)
 
 
 def _kernel_value(v):

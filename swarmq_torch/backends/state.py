@@ -200,6 +200,13 @@ def reset_worlds(ctx: Context, st: RunState, worlds: torch.Tensor) -> None:
         t.copy_(torch.where(worlds, torch.zeros_like(t), t))
 
 
+def steps_so_far(st: RunState) -> torch.Tensor:
+    """``[B]`` steps of each world's finished episodes (an episode lasts its team steps): where the
+    step schedule of epsilon stands, with ``st.step`` added."""
+    done = torch.arange(st.out_team.shape[1], device=st.ep.device)[None, :] < st.ep[:, None]
+    return (st.out_team * done).sum(1)
+
+
 def close_step(ctx: Context, st: RunState, out, r: torch.Tensor, running: torch.Tensor):
     """Book one step's outcome ``out`` (a :class:`~swarmq_torch.dynamics.StepOut`) with rewards ``r``
     ``[B, K]`` into ``st``; returns ``(success, end)`` ``[B]``: every target taken, and the worlds whose

@@ -11,7 +11,7 @@ import torch
 
 from .. import dynamics, rng
 from ..qfunction import QTable, Transitions, egreedy, share_within
-from .state import Context, RunState, close_step, episode_bonus, reset_worlds
+from .state import Context, RunState, close_step, episode_bonus, reset_worlds, steps_so_far
 
 
 def _coords(tables, cell):
@@ -120,9 +120,7 @@ def explore_thresholds(ctx: Context, st: RunState) -> torch.Tensor:
     """``[B]`` the epsilon threshold of each world's current step (by episode, or by step)."""
     if not ctx.eps_per_step:
         return ctx.eps_thr[st.ep.clamp(max=ctx.episodes - 1)]
-    T = st.out_team.shape[1]
-    done = torch.arange(T, device=st.ep.device)[None, :] < st.ep[:, None]
-    n = (st.out_team * done).sum(1) + st.step
+    n = steps_so_far(st) + st.step
     return ctx.eps_thr[n.clamp(max=ctx.eps_thr.shape[0] - 1)]
 
 

@@ -16,15 +16,10 @@ import time
 
 import numpy as np
 
-from ..rng import GOLDEN, MASK32, mix32
+from ..rng import draws, episode_key, world_key
 
 _UNSUPPORTED = ("share_across", "roi_explore", "roi_learn", "reselect_every", "roi_reserve",
                 "eps_per_step", "tie_first")  # fmt: skip
-
-
-def _draws(ekey: int, ctr: int) -> tuple[int, int]:
-    h1 = mix32(ekey ^ (ctr & MASK32))
-    return h1 >> 8, mix32(h1 ^ GOLDEN) >> 8
 
 
 class PlainRun:
@@ -50,7 +45,7 @@ class PlainRun:
             np.float32(x) for x in (sc.collision, sc.target, sc.roi)
         )
         self.r_step = np.float32(sc.step)
-        self.wkey = [mix32(mix32(ctx.seed & MASK32) ^ b) for b in range(n_worlds)]
+        self.wkey = [world_key(ctx.seed, b) for b in range(n_worlds)]
         self.ep = [0] * n_worlds
         self.team = [[] for _ in range(n_worlds)]
         self.worlds = [self._fresh() for _ in range(n_worlds)]
@@ -86,7 +81,7 @@ class PlainRun:
 
     def _world_step(self, b: int) -> int:
         ctx, w, Q, K = self.ctx, self.worlds[b], self.Q[b], self.K
-        ekey = mix32(self.wkey[b] ^ mix32((self.ep[b] + GOLDEN) & MASK32))
+        ekey = episode_key(self.wkey[b], self.ep[b])
         thr = self.thr[self.ep[b]]
         # Decisions first, all from the state at the start of the step.
         acts, roi = {}, {}
@@ -100,7 +95,7 @@ class PlainRun:
             if w["fin"][k]:
                 continue
             s = w["pos"][k]
-            u, v = _draws(ekey, w["step"] * K + k)
+            u, v = draws(ekey, w["step"] * K + k)
             q = self.qroi[w["chosen"][k], self.loc[s]] if roi[k] else Q[k, s]
             acts[k] = (v * 4) >> 24 if (u < thr and not roi[k]) else self._greedy(q, v)
         # Then moves in index order, rewards and updates.
