@@ -87,6 +87,12 @@ def read_episodes(
       takes the last arrival among the agents that did (``max_steps`` when none did).
     * ``success``: ``all`` targets taken, or ``all_but_one`` (at most one target free).
     * ``failed``: ``counted`` averages every episode, ``excluded`` the successful ones only."""
+    from .config import check_choice
+    from .methods import METRIC_FAILED, METRIC_SUCCESS, METRIC_UNFINISHED
+
+    check_choice("metric_unfinished", unfinished, METRIC_UNFINISHED)
+    check_choice("metric_failed", failed, METRIC_FAILED)
+    check_choice("metric_success", success, METRIC_SUCCESS)
     team = m["team_steps"].double()
     first = m["first_step"].double()
     if unfinished == "ignored":

@@ -164,6 +164,16 @@ def test_metric_readings_on_hand_made_episodes(reading, team, gap, success):
     assert r["success"][0].tolist() == success
 
 
+@pytest.mark.parametrize(
+    "kw,field",
+    [({"unfinished": "zero"}, "metric_unfinished"), ({"failed": "dropped"}, "metric_failed"),
+     ({"success": "most"}, "metric_success")],
+)  # fmt: skip
+def test_an_unknown_reading_is_refused_naming_it(kw, field):
+    with pytest.raises(ConfigError, match=field):
+        read_episodes(hand_metrics(), 4, 100, **kw)
+
+
 def test_ignored_refuses_runs_without_the_last_arrival():
     m = hand_metrics()
     m["last_arrival"] = torch.full((1, 3), -1)
