@@ -184,24 +184,49 @@ def _local(cells, max_parallel: int, logger, on_result):
     from .train import _sigterm_as_interrupt
 
     threads = max(1, (os.cpu_count() or 1) // max_parallel)
-    with (
-        _sigterm_as_interrupt(),
-        ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn")) as pool,
-    ):
-        futs = {
-            pool.submit(run_cell, _with_threads(c.config, threads), str(c.folder), logger): c
-            for c in cells
-        }
+    pool = ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn"))
+    with _sigterm_as_interrupt():
         try:
+            futs = {
+                pool.submit(
+                    _worker_cell, _with_threads(c.config, threads), str(c.folder), logger
+                ): c
+                for c in cells
+            }
             for f in as_completed(futs):
                 on_result(futs[f], f.result())
         except KeyboardInterrupt:
-            # Stop the workers too (each checkpoints its cell on SIGTERM): none is left running a
-            # cell after the sweep is gone, and a rerun resumes them.
-            for proc in list(getattr(pool, "_processes", {}).values()):
-                proc.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
+            _stop_workers(pool)
             raise
+    pool.shutdown(wait=True)
+
+
+def _worker_cell(config: dict, folder: str, logger: str | None) -> dict:
+    """:func:`run_cell` in a pool worker. A worker told to stop (SIGTERM) checkpoints its cell inside
+    ``train`` and then exits, instead of waiting for a next task."""
+    try:
+        return run_cell(config, folder, logger)
+    except KeyboardInterrupt:
+        os._exit(130)
+
+
+#: Seconds a stopped worker gets to checkpoint its cell before it is killed.
+STOP_GRACE_S = 60
+
+
+def _stop_workers(pool) -> None:
+    """Stop a local sweep's workers (each checkpoints its cell on SIGTERM), so none is left running
+    a cell after the sweep is gone; a rerun resumes them. Never waits on the pool itself, whose
+    shutdown can hang once a worker was terminated."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    for proc in procs:
+        proc.terminate()
+    # A worker that has checkpointed waits for its next task: the shutdown tells it there is none.
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.join(STOP_GRACE_S)
+        if proc.is_alive():
+            proc.kill()
 
 
 def _with_threads(config: dict, threads: int) -> dict:
