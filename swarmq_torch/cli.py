@@ -1,4 +1,4 @@
-"""``swarmq`` command line: ``train``, ``render``, ``reproduce``, ``bench``, ``world``.
+"""``swarmq`` command line: ``train``, ``evaluate``, ``render``, ``reproduce``, ``bench``, ``world``.
 
 Only argument handling lives here; the work is in :mod:`.train`, :mod:`.experiments` and :mod:`.bench`.
 """
@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import sys
 from pathlib import Path
 
 from . import presets
 from .config import apply_overrides, flatten, parse_assignment
+from .dqn import DQN_METHODS, DQNConfig
 from .methods import METHODS, TrainConfig, load_config
 from .runs import RESUME_FREE
 from .world import WorldConfig
@@ -92,6 +94,95 @@ def build_config(args, base: dict | None = None, **fixed) -> TrainConfig:
     return TrainConfig.from_dict(d)
 
 
+def _is_deep_run(args) -> bool:
+    """Whether ``train`` runs a deep method: ``--method``, else the resumed run's or the config
+    file's method."""
+    if args.method is not None:
+        return args.method in DQN_METHODS
+    cfg_file = Path(args.out) / "config.json"
+    if args.resume and cfg_file.is_file():
+        return load_config(cfg_file).get("method") in DQN_METHODS
+    if getattr(args, "config", None):
+        return load_config(args.config).get("method") in DQN_METHODS
+    return False
+
+
+def build_dqn_config(args, base: dict | None = None) -> DQNConfig:
+    """A deep run's config: ``base`` (a resumed run's), the ``--config`` file, the options, then
+    ``--set`` (dotted keys, e.g. ``maps.width=20``)."""
+    if getattr(args, "preset", None):
+        raise ValueError("preset: the presets hold tabular readings of the paper; a deep method "
+                         "takes --config and --set")  # fmt: skip
+    for name in ("trials", "episodes", "backend"):
+        if getattr(args, name, None) is not None:
+            raise ValueError(f"{name}: a tabular option; a deep run is sized by --frames "
+                             "(and --set num_envs=...)")  # fmt: skip
+    d: dict = copy.deepcopy(base) if base else {}
+    if getattr(args, "config", None):
+        apply_overrides(d, flatten(load_config(args.config)))
+    for name in ("method", "frames", "seed", "device", "threads"):
+        v = getattr(args, name, None)
+        if v is not None:
+            d[name] = v
+    if getattr(args, "agents", None) is not None:
+        d.setdefault("maps", {})
+        apply_overrides(d, {"maps.agents": args.agents})
+    apply_overrides(d, _sets(args))
+    return DQNConfig.from_dict(d)
+
+
+def cmd_train_deep(args) -> int:
+    from .dqn import read_dqn_checkpoint, train_dqn
+    from .runs import RunFolder, RunInterrupted
+
+    out = Path(args.out)
+    base = None
+    if args.resume:
+        if not out.is_dir():
+            raise FileNotFoundError(f"resume: no run folder {out}")
+        with RunFolder(out) as folder:  # refuse a folder another run holds
+            base, _ = read_dqn_checkpoint(folder)
+        base = base["config"]
+    cfg = build_dqn_config(args, base)
+    try:
+        res = train_dqn(cfg, out=out, resume=args.resume, force=args.force, progress=not args.quiet)
+    except RunInterrupted as e:
+        print(f"\ninterrupted: checkpoint saved in {e.checkpoint} (frame {e.episode}); "
+              f"continue with: swarmq train --resume --out {out}", file=sys.stderr)  # fmt: skip
+        return 130
+    s = res.summary
+    h = s.get("heldout") or {}
+    line = f"{s['method']}: {s['frames']} frames, {s['updates']} updates, {s['train_episodes']} episodes"
+    if h:
+        line += (f"; held-out ({h['n_maps']} maps): success {h['success_rate']['mean']:.3f}, "
+                 f"team steps {h['team_steps']['mean']:.1f} (lower bound "
+                 f"{h['lower_bound']['mean']:.1f})")  # fmt: skip
+    print(line)
+    print(f"wrote {out}/config.json, maps.json, episodes.csv, summary.json, learning_curve.png, "
+          "checkpoint.pt")  # fmt: skip
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluation import evaluate_run
+    from .io import atomic_write_text
+
+    rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
+                       True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
+    atomic_write_text(args.out, json.dumps(rep, indent=2))
+
+    def m(k):
+        d = rep[k]
+        return f"{d['mean']:.3f}" + ("" if d["std"] is None else f" +- {d['std']:.3f}")
+
+    print(
+        f"{rep['method']} on {rep['maps']} ({rep['success_rate']['n']} maps): success {m('success_rate')}, "
+        f"team steps {m('team_steps')}, lower bound {m('lower_bound')}, gap {m('optimality_gap')}"
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_train(args) -> int:
     from .runs import RunFolder, RunInterrupted
     from .train import train
@@ -99,6 +190,11 @@ def cmd_train(args) -> int:
     out = Path(args.out)
     if args.resume and args.force:
         raise ValueError("--resume and --force: give one (continue the run, or start it over)")
+    if _is_deep_run(args):
+        return cmd_train_deep(args)
+    if getattr(args, "frames", None) is not None:
+        raise ValueError("frames: a deep-method option (--method dqn, dqn-shared, dqn-sie); a "
+                         "tabular run is sized by --episodes")  # fmt: skip
     # On resume the options are laid over the run's own config; check_resume refuses any change
     # that is not allowed, naming each field.
     base = None
@@ -242,9 +338,15 @@ def make_parser() -> argparse.ArgumentParser:
         help="train one method; writes config.json, episodes.csv, summary.json, learning_curve.png, checkpoint.pt",
     )
     t.add_argument(
-        "--method", choices=list(METHODS), help="default sql-sie (or the --config file's)"
+        "--method",
+        choices=[*METHODS, *DQN_METHODS],
+        help="default sql-sie (or the --config file's); dqn, dqn-shared, dqn-sie are the deep "
+        "methods (docs/dqn.md)",
     )
     t.add_argument("--agents", type=_int_ge(1), help="K agents (default 16)")
+    t.add_argument(
+        "--frames", type=_int_ge(1), help="deep methods: world steps to collect (default 1000000)"
+    )
     _add_common(t)
     t.add_argument("--out", required=True, help="run folder")
     t.add_argument(
@@ -266,6 +368,35 @@ def make_parser() -> argparse.ArgumentParser:
         help="also log every trial's episodes through TorchRL's loggers under DIR/logs (wandb offline)",
     )
     t.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="greedy episodes of a trained run on maps: success, team steps, sum of costs, gap",
+    )
+    ev.add_argument("--run", required=True, help="run folder written by swarmq train")
+    ev.add_argument(
+        "--maps",
+        help="heldout (deep default) | train (the run's own maps; tabular default) | paper | PATH "
+        "(a folder of ASCII maps or a JSON list of maps)",
+    )
+    ev.add_argument("--n-maps", type=_int_ge(1), help="the first N maps (heldout default 100)")
+    ev.add_argument("--episodes", type=_int_ge(1), default=1, help="greedy episodes per map")
+    ev.add_argument(
+        "--agent-blocking",
+        action="store_true",
+        help="deep runs: evaluate with agents blocking each other (POGEMA's rule), whatever the "
+        "run was trained with",
+    )
+    ev.add_argument(
+        "--epsilon",
+        type=float,
+        default=0.0,
+        help="deep runs: act at random with this probability (0: greedy, the default); breaks the "
+        "deterministic loops of a greedy network (docs/dqn.md)",
+    )
+    ev.add_argument("--seed", type=_int_ge(0), default=0, help="seed of those random actions")
+    ev.add_argument("--out", required=True, help="FILE.json")
+    ev.set_defaults(func=cmd_evaluate)
 
     sw = sub.add_parser(
         "sweep",
@@ -346,8 +477,9 @@ def make_parser() -> argparse.ArgumentParser:
     )
     b.add_argument(
         "--only",
-        choices=["startup", "env"],
-        help="one part alone: startup (the README's main job, cold and warm) or env (FormationEnv)",
+        choices=["startup", "env", "dqn"],
+        help="one part alone: startup (the README's main job, cold and warm), env (FormationEnv) "
+        "or dqn (the deep loop, eager against compiled)",
     )
     b.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
     b.set_defaults(func=cmd_bench)

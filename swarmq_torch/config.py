@@ -258,6 +258,28 @@ class Table(Check):
         return [*super().bad_values(), 5, "x", [1]]
 
 
+@dataclasses.dataclass(frozen=True)
+class Nested(Check):
+    """A nested config: an instance of ``cls``, or a dict of its fields (``cls.from_dict(d, name)``,
+    so errors name the dotted field)."""
+
+    cls: type = object
+    what: str = "fields"
+
+    def describe(self) -> str:
+        return f"a table of {self.what}"
+
+    def check(self, name, v):
+        if isinstance(v, self.cls):
+            return v
+        if isinstance(v, dict):
+            return self.cls.from_dict(v, name)
+        raise err(name, f"expected {self.describe()}, got {v!r}")
+
+    def bad_values(self) -> list:
+        return [*super().bad_values(), 5, "x", [1]]
+
+
 def checked(default=dataclasses.MISSING, check: Check | None = None, factory=dataclasses.MISSING):
     """A dataclass field with its check in the metadata."""
     return dataclasses.field(default=default, default_factory=factory, metadata={"check": check})

@@ -14,6 +14,7 @@ The specs (``print(env.full_observation_spec)`` and friends)::
                  ("agents", "team_bonus")   Unbounded       [B, K, 1]   end-of-episode bonus, 0 before
                  "taken"                    Binary          [B, K]      targets taken
                  "step_index"               Unbounded int   [B, 1]      steps done this episode
+                 "map_index"                Unbounded int   [B, 1]      the map the world holds
     action       ("agents", "action")       Categorical(4)  [B, K]      0 up, 1 down, 2 left, 3 right
     reward       ("agents", "reward")       Unbounded       [B, K, 1]   the scheme's step reward
                  ("agents", "terminated")   Binary          [B, K, 1]   the agent is on a target
@@ -22,6 +23,11 @@ The specs (``print(env.full_observation_spec)`` and friends)::
     done         "terminated"               bool            [B, 1]      every target taken
                  "truncated"                bool            [B, 1]      step limit, not terminated
                  "done"                     bool            [B, 1]      terminated | truncated
+
+With ``resample_maps=True`` the worlds are a pool of ``M`` maps of one shape (any ``M``), and every
+reset gives each reset world a map drawn uniformly from the pool by the env's generator (the deep
+methods' training distribution, :mod:`swarmq_torch.maps`); ``env.map_idx`` says which map each
+world holds.
 
 A world whose episode is over stays still until it is reset. Resets follow the root ``done`` only (an
 agent on its target waits for its world), so the per-agent flags are observations, as in VMAS, and the
@@ -107,6 +113,7 @@ class FormationEnv(EnvBase):
         obs: str = "local",
         view_radius: int = 5,
         render_mode: str = "ansi",
+        resample_maps: bool = False,
     ):
         if world is None:
             world = WorldConfig()
@@ -114,8 +121,13 @@ class FormationEnv(EnvBase):
             world = make_world(world)
         worlds = [world] if isinstance(world, World) else list(world)
         B = _batch_dim(batch_size)
-        if len(worlds) not in (1, B):
-            raise ValueError(f"world: give one world or batch_size={B} worlds, got {len(worlds)}")
+        if not isinstance(resample_maps, bool):
+            raise ValueError(f"resample_maps: expected True or False, got {resample_maps!r}")
+        if len(worlds) not in (1, B) and not resample_maps:
+            raise ValueError(
+                f"world: give one world or batch_size={B} worlds (or a pool of maps with "
+                f"resample_maps=True), got {len(worlds)}"
+            )
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps: must be an integer >= 1, got {max_steps!r}")
         if render_mode not in RENDER_MODES:
@@ -128,6 +140,7 @@ class FormationEnv(EnvBase):
         self.scheme = rewards or dynamics.sql_rewards()
         self.max_steps = max_steps
         self.render_mode = render_mode
+        self.resample_maps = resample_maps
         self.tables = build_tables(
             worlds, roi_border=roi_border, agent_blocking=agent_blocking, device=self.device
         )
@@ -137,7 +150,7 @@ class FormationEnv(EnvBase):
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self._static_masks()
-        map_idx = torch.arange(B) if len(worlds) > 1 else torch.zeros(B, dtype=torch.int64)
+        map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
         self.ctx, self.st = self._episode_layer(map_idx)
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
@@ -235,6 +248,7 @@ class FormationEnv(EnvBase):
             agents=agents,
             taken=b1(K),
             step_index=Unbounded(shape=(1,), dtype=torch.int64),
+            map_index=Unbounded(shape=(1,), dtype=torch.int64),
             shape=(),
         )
         act = Composite(
@@ -299,6 +313,7 @@ class FormationEnv(EnvBase):
                 "agents": TensorDict(agents, batch_size=(B, K), device=self.device),
                 "taken": self.taken.clone(),
                 "step_index": self.steps[:, None].clone(),
+                "map_index": self.map_idx[:, None].clone(),
                 "terminated": term_w,
                 "truncated": trunc_w,
                 "done": term_w | trunc_w,
@@ -327,10 +342,19 @@ class FormationEnv(EnvBase):
         if mask is None:
             mask = torch.ones(B, dtype=torch.bool, device=self.device)
         mask = mask.to(self.device)
+        if self.resample_maps:
+            self._draw_maps(mask)
         reset_worlds(self.ctx, self.st, mask)
         self.over = self.over & ~mask
         self.trajectory = [self.pos.clone()]
         return self._obs(*self._zeros())
+
+    def _draw_maps(self, mask: torch.Tensor) -> None:
+        """A fresh map from the pool for every masked world, drawn from the env's generator (one draw
+        per world, masked or not, so the stream does not depend on which worlds reset)."""
+        B, M = self.batch_size[0], len(self.worlds)
+        draw = torch.randint(0, M, (B,), generator=self.rng).to(self.device)
+        self.st.map_idx.copy_(torch.where(mask, draw, self.st.map_idx))
 
     def _check_action(self, a) -> torch.Tensor:
         B, K = self.pos.shape

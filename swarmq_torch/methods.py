@@ -27,11 +27,11 @@ from pathlib import Path
 from .config import (
     SEED_MAX,
     Bool,
-    Check,
     Choice,
     Device,
     Float,
     Int,
+    Nested,
     Table,
     apply_overrides,
     checked,
@@ -75,24 +75,6 @@ METRIC_FAILED = ("counted", "excluded")
 METRIC_SUCCESS = ("all", "all_but_one")
 #: Longest per-step epsilon table (steps until the floor); a longer one is refused naming eps_decay.
 EPS_STEP_TABLE_MAX = 20_000_000
-
-
-@dataclasses.dataclass(frozen=True)
-class WorldTable(Check):
-    """The ``world`` field: a :class:`WorldConfig` or a dict of its fields."""
-
-    def describe(self) -> str:
-        return "a table of world fields"
-
-    def check(self, name, v):
-        if isinstance(v, WorldConfig):
-            return v
-        if isinstance(v, dict):
-            return WorldConfig.from_dict(v, name)
-        raise _err(name, f"expected {self.describe()}, got {v!r}")
-
-    def bad_values(self) -> list:
-        return [*super().bad_values(), 5, "x", [1]]
 
 
 @dataclass
@@ -194,7 +176,7 @@ class TrainConfig:
     """Steps per kernel call (does not change results)."""
     checkpoint_every: int = checked(1000, Int(1))
     """Write a checkpoint every this many episodes (per world) when training with an out dir."""
-    world: WorldConfig = checked(check=WorldTable(), factory=WorldConfig)
+    world: WorldConfig = checked(check=Nested(WorldConfig, "world fields"), factory=WorldConfig)
     """The environment."""
 
     def __post_init__(self) -> None:

@@ -48,6 +48,7 @@ RUN_FILES = (
     "summary.json",
     "roi_steps.csv",
     "learning_curve.png",
+    "maps.json",
 )
 LOCK_FILE = ".lock"
 

@@ -187,6 +187,16 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     }
 
 
+def measure_dqn(method: str, compile: bool, threads: int) -> dict:
+    """The deep loop of the default config (50 x 50, K = 16, 32 worlds): steady-state collection
+    agent-steps/s and learner updates/s, plain eager TorchRL or with the policy compiled."""
+    from ..dqn import DQNConfig, throughput
+
+    cfg = DQNConfig(method=method, compile=compile, threads=threads, eval_maps=0)
+    cfg = cfg.replace({"maps.n_train": 32})  # the pool's size does not change a step's cost
+    return {"method": method, "compile": compile, "threads": threads, **throughput(cfg)}
+
+
 #: The README's main job (its output is quoted there).
 MAIN_JOB = ("train", "--method", "sql-sie", "--trials", "10", "--episodes", "4000", "--quiet")
 
@@ -349,8 +359,20 @@ def run_bench(
                 f"observation {r['observation_ms']:.2f} ms of a {r['step_ms']:.2f} ms step",
                 flush=True,
             )
+    dqn_rows = []
+    for m in ("dqn-shared", "dqn") if (only in (None, "dqn") and not smoke) else ():
+        for comp in (False, True):
+            r = _sub({"kind": "dqn", "method": m, "compile": comp, "threads": thread_opts[-1]})
+            dqn_rows.append(r)
+            print(
+                f"{m:10s} {'compiled' if comp else 'eager':8s}: collection "
+                f"{r['collection_agent_steps_per_s']:,.0f} agent-steps/s, "
+                f"{r['updates_per_s']:.1f} updates/s (warm-up {r['warmup_s']:.1f} s)",
+                flush=True,
+            )
     result = {
         "machine": _machine(),
+        "dqn": dqn_rows,
         "quick": quick,
         "rows": rows,
         "env": env_rows,
@@ -432,6 +454,27 @@ def bench_md(r: dict) -> str:
             f"{e['step_ms']:.2f} | {e['observation_ms']:.2f} | {100 * e['observation_share']:.0f} % |"
             for e in r["env"]
         ]
+    if r.get("dqn"):
+        lines += [
+            "",
+            "The deep loop (default config: 50 x 50, K = 16, 32 worlds, batch 64 world transitions), "
+            "steady state after 5 warm-up iterations; 'eager' is the plain TorchRL loop, 'compiled' the "
+            "same with the collector's policy under torch.compile (ratio: compiled / eager):",
+            "",
+            "| method | policy | threads | collection agent-steps/s | updates/s | warm-up (s) | ratio (collection) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        eager = {x["method"]: x for x in r["dqn"] if not x["compile"]}
+        for x in r["dqn"]:
+            ratio = (
+                x["collection_agent_steps_per_s"]
+                / eager[x["method"]]["collection_agent_steps_per_s"]
+            )
+            lines.append(
+                f"| {x['method']} | {'compiled' if x['compile'] else 'eager'} | {x['threads']} | "
+                f"{x['collection_agent_steps_per_s']:,.0f} | {x['updates_per_s']:.1f} | "
+                f"{x['warmup_s']:.1f} | {ratio:.2f} |"
+            )
     if r.get("cold_start"):
         lines += [
             "",
@@ -481,6 +524,8 @@ def point_main(argv: list[str]) -> None:
     a = json.loads(argv[0])
     if a["kind"] == "baseline":
         res = measure_baseline(a["method"], a["worlds"], a["seconds"])
+    elif a["kind"] == "dqn":
+        res = measure_dqn(a["method"], a["compile"], a["threads"])
     elif a["kind"] == "env":
         res = measure_env(a["obs"], a["worlds"], a["seconds"])
     else:

@@ -1,0 +1,279 @@
+"""The deep methods: loss, target updates, the deep SIE rule, replay, determinism, resume, learning."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from swarmq_torch.config import ConfigError, field_checks
+from swarmq_torch.dqn import REPLAY_KEYS, DQNConfig, DQNRun, make_loss, train_dqn
+from swarmq_torch.maps import MapDistribution
+from swarmq_torch.networks import all_networks_on, policy_modules, share_max, value_network
+
+#: 8 x 8, 2 agents: small enough to learn in seconds.
+TINY_MAPS = dict(width=8, height=8, agents=2, density_min=0.0, density_max=0.1, n_train=32)
+
+
+def tiny(**kw) -> DQNConfig:
+    base = dict(frames=2048, num_envs=8, steps_per_batch=8, max_steps=40, eval_max_steps=40,
+                learning_starts=256, batch_size=16, buffer_size=2000, eps_frames=1000, hidden=32,
+                view_radius=2, eval_maps=4, threads=1, log_seconds=1e9, maps=TINY_MAPS,
+                checkpoint_every=10**9)  # fmt: skip
+    return DQNConfig(**{**base, **kw})
+
+
+def _spec(K):
+    from torchrl.data import Categorical, Composite
+
+    return Composite(agents=Composite(action=Categorical(4, shape=(K,)), shape=(K,)))
+
+
+def _batch(N, K, F, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    a = lambda *s: torch.rand(*s, generator=g)  # noqa: E731
+    term = a(N, K, 1) < 0.3
+    return TensorDict(
+        {
+            "agents": {"observation": a(N, K, F), "action": torch.randint(0, 4, (N, K), generator=g),
+                       "terminated": torch.zeros(N, K, 1, dtype=torch.bool)},
+            "next": {"agents": {"observation": a(N, K, F), "reward": a(N, K, 1) * 10 - 1,
+                                "terminated": term, "done": term}},
+        },
+        batch_size=[N],
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_loss_is_the_hand_computed_double_dqn_td_error(shared):
+    K, F, gamma = 3, 5, 0.9
+    cfg = DQNConfig(gamma=gamma, loss_function="l2", double_dqn=True)
+    value = value_network(F, K, shared, 8, 1)
+    policy, _, _ = policy_modules(value, _spec(K), 0.0, 0.0, 1)
+    loss, _ = make_loss(policy, _spec(K), cfg)
+    with torch.no_grad():  # a target network unlike the online one, so double DQN shows
+        for p in loss.target_value_network_params.values(True, True):
+            p.mul_(-0.5).add_(0.1)
+    batch = _batch(6, K, F)
+    got = loss(batch.clone())["loss"]
+    with torch.no_grad():
+        online = value.module
+        q = online(batch["agents", "observation"]).gather(-1, batch["agents", "action"][..., None])[
+            ..., 0
+        ]
+        a_star = online(batch["next", "agents", "observation"]).argmax(-1, keepdim=True)
+        nxt = TensorDict({"agents": {"observation": batch["next", "agents", "observation"]}}, [6])
+        with loss.target_value_network_params.to_module(loss.value_network):
+            q_next_all = loss.value_network(nxt)["agents", "action_value"]
+        q_next = q_next_all.gather(-1, a_star)[..., 0]
+        r = batch["next", "agents", "reward"][..., 0]
+        term = batch["next", "agents", "terminated"][..., 0]
+        target = r + gamma * q_next * (~term).float()
+    assert got.shape == (6, K)
+    torch.testing.assert_close(got, (q - target) ** 2, rtol=1e-5, atol=1e-6)
+
+
+def test_soft_and_hard_target_updates():
+    K, F = 2, 4
+    value = value_network(F, K, True, 8, 1)
+    policy, _, _ = policy_modules(value, _spec(K), 0.0, 0.0, 1)
+    loss, soft = make_loss(policy, _spec(K), DQNConfig(tau=0.25))
+    online = loss.value_network_params.clone().detach()
+    target0 = loss.target_value_network_params.clone().detach()
+    with torch.no_grad():
+        for p in loss.value_network_params.values(True, True):
+            p.add_(1.0)
+    soft.step()
+    for key, t in loss.target_value_network_params.items(True, True):
+        torch.testing.assert_close(t.detach(), 0.75 * target0[key] + 0.25 * (online[key] + 1.0))
+    loss, hard = make_loss(policy, _spec(K), DQNConfig(target_update="hard", hard_update_every=3))
+    before = loss.target_value_network_params.clone().detach()
+    with torch.no_grad():
+        for p in loss.value_network_params.values(True, True):
+            p.add_(1.0)
+    hard.step(), hard.step()
+    for key, t in loss.target_value_network_params.items(True, True):
+        assert torch.equal(t.detach(), before[key])  # not yet: 2 of 3 steps
+    hard.step()
+    for key, t in loss.target_value_network_params.items(True, True):
+        assert torch.equal(t.detach(), loss.value_network_params[key].detach())
+
+
+def test_sharing_lifts_every_network_to_the_max_on_the_shared_batch():
+    torch.manual_seed(1)
+    K, F = 3, 6
+    value = value_network(F, K, False, 64, 1)
+    obs = torch.rand(32, F)
+    with torch.no_grad():
+        before = all_networks_on(value, obs, K)
+    q_star = before.amax(1, keepdim=True)
+    assert bool((before < q_star - 0.05).any())  # the networks disagree before
+    opt = torch.optim.Adam(value.parameters(), lr=1e-2)
+    out = share_max(value, opt, obs, K, steps=500)
+    with torch.no_grad():
+        after = all_networks_on(value, obs, K)
+    # The regression's tolerance: 5 % of the largest value; the mean shortfall falls 20-fold.
+    tol = 0.05 * float(q_star.abs().max())
+    assert bool((after >= q_star - tol).all()), float((q_star - after).max())
+    assert out["gap_after"] < out["gap_before"] / 20 and out["max_gap_after"] <= tol
+
+
+def test_sharing_uses_each_agents_own_network():
+    """all_networks_on: network k on every observation is network k alone."""
+    K, F = 3, 4
+    value = value_network(F, K, False, 8, 1)
+    obs = torch.rand(5, F)
+    with torch.no_grad():
+        every = all_networks_on(value, obs, K)
+        x = torch.zeros(5, K, F)
+        for k in range(K):
+            x[:, k] = obs
+            assert torch.allclose(every[:, k], value.module(x)[:, k])
+
+
+def test_replay_holds_world_transitions_and_samples_what_was_written():
+    run = DQNRun(tiny())
+    from swarmq_torch.dqn import _collector
+
+    col = _collector(run, 64)
+    data = next(iter(col))
+    col.shutdown()
+    flat = data.reshape(-1).select(*REPLAY_KEYS)
+    run.buffer.extend(flat)
+    assert len(run.buffer) == 64
+    s = run.buffer.sample()
+    K, F = run.K, run.env.observer.size
+    assert s["agents", "observation"].shape == (16, K, F)
+    assert s["next", "agents", "reward"].shape == (16, K, 1)
+    written = {tuple(o.flatten().tolist()) for o in flat["agents", "observation"][:, 0]}
+    assert all(tuple(o.flatten().tolist()) in written for o in s["agents", "observation"][:, 0])
+    # The buffer is a ring: writing past capacity keeps the newest items.
+    small = DQNRun(tiny(buffer_size=50)).buffer
+    small.extend(flat)
+    assert len(small) == 50
+
+
+def _weights(res):
+    return {k: v.clone() for k, v in res.value.state_dict().items()}
+
+
+@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie"])
+def test_same_seed_same_weights(method):
+    cfg = tiny(method=method, share_period=1, share_steps=2, eval_maps=0)
+    a, b = _weights(train_dqn(cfg, progress=False)), _weights(train_dqn(cfg, progress=False))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    c = _weights(train_dqn(cfg.replace(seed=1), progress=False))
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+def test_sie_shares_and_dqn_does_not():
+    sie = train_dqn(
+        tiny(method="dqn-sie", share_period=1, share_steps=2, eval_maps=0), progress=False
+    )
+    plain = train_dqn(tiny(method="dqn", eval_maps=0), progress=False)
+    assert sie.summary["shares"] > 0 and plain.summary["shares"] == 0
+    assert sie.summary["last_share"]["observations"] > 0
+
+
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
+def test_resume_is_exact(tmp_path, method):
+    cfg = tiny(method=method, share_period=1, share_steps=2, eval_maps=2)
+    whole = train_dqn(cfg, out=tmp_path / "whole", progress=False)
+    part = tmp_path / "part"
+    train_dqn(cfg, out=part, progress=False, stop_after=3)
+    with pytest.raises(ConfigError, match="lr"):
+        train_dqn(cfg.replace(lr=1e-3), out=part, resume=True, progress=False)
+    resumed = train_dqn(cfg, out=part, resume=True, progress=False)
+    a, b = _weights(whole), _weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "whole" / "episodes.csv").read_text() == (part / "episodes.csv").read_text()
+    assert whole.summary["heldout"]["team_steps"] == resumed.summary["heldout"]["team_steps"]
+
+
+def test_run_folder_is_never_overwritten(tmp_path):
+    cfg = tiny(frames=256, eval_maps=1)
+    train_dqn(cfg, out=tmp_path, progress=False)
+    assert {"config.json", "maps.json", "episodes.csv", "summary.json", "checkpoint.pt"} <= {
+        p.name for p in tmp_path.iterdir()
+    }
+    with pytest.raises(ConfigError, match="not empty"):
+        train_dqn(cfg, out=tmp_path, progress=False)
+    maps = json.loads((tmp_path / "maps.json").read_text())
+    assert min(maps["heldout_seeds"]) >= 2**31 > max(maps["train_seeds"])
+
+
+def test_a_tampered_checkpoint_is_refused(tmp_path):
+    cfg = tiny(frames=256, eval_maps=0)
+    train_dqn(cfg, out=tmp_path, progress=False)
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    ck["env"]["state"]["pos"] = ck["env"]["state"]["pos"] + 10_000
+    torch.save(ck, tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="pos"):
+        train_dqn(cfg.replace(frames=512), out=tmp_path, resume=True, progress=False)
+
+
+def test_tiny_map_is_learned():
+    """8 x 8, 2 agents, held-out maps: greedy success >= 0.9 (about 20 s on 2 cores)."""
+    cfg = tiny(frames=50_000, num_envs=16, eps_frames=25_000, learning_starts=500, batch_size=32,
+               updates_per_batch=4, hidden=128, view_radius=3, max_steps=50, eval_max_steps=50,
+               eval_maps=50, threads=2)  # fmt: skip
+    h = train_dqn(cfg, progress=False).summary["heldout"]
+    assert h["success_rate"]["mean"] >= 0.9, h
+
+
+# --------------------------------------------------------------------------- bad input
+def _cases():
+    for prefix, cls in (("config", DQNConfig), ("maps", MapDistribution)):
+        for name, chk in field_checks(cls).items():
+            for i, bad in enumerate(chk.bad_values()):
+                yield pytest.param(prefix, name, bad, id=f"{prefix}.{name}-{i}")
+
+
+@pytest.mark.parametrize("prefix,name,bad", list(_cases()))
+def test_every_new_option_refuses_bad_values_naming_it(prefix, name, bad):
+    if prefix == "config":
+        build, where = (lambda v: DQNConfig.from_dict({name: v})), name
+    else:
+        build, where = (lambda v: DQNConfig.from_dict({"maps": {name: v}})), f"maps.{name}"
+    with pytest.raises(ConfigError) as e:
+        build(bad)
+    assert e.value.field == where and str(e.value).startswith(f"{where}: ")
+
+
+@pytest.mark.parametrize(
+    "d,field",
+    [
+        ({"eps_start": 0.1, "eps_end": 0.5}, "eps_end"),
+        ({"maps": {"density_min": 0.3, "density_max": 0.1}}, "maps.density_min"),
+        ({"rewards": {"target": "x"}}, "rewards.target"),
+        ({"rewards": {"nope": 1}}, "rewards.nope"),
+        ({"maps": {"nope": 1}}, "maps.nope"),
+        ({"nope": 1}, "nope"),
+    ],
+)
+def test_inconsistent_options_name_the_field(d, field):
+    with pytest.raises(ConfigError) as e:
+        DQNConfig.from_dict(d)
+    assert e.value.field == field
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_a_device_is_refused_naming_device(tmp_path):
+    with pytest.raises(ValueError, match="device"):
+        train_dqn(tiny(device="cuda"), out=tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
+def test_prioritized_replay_is_refused_where_torchrl_lacks_it():
+    from swarmq_torch.dqn import _check_prioritized
+
+    try:
+        _check_prioritized()
+    except ConfigError as e:
+        assert e.field == "prioritized"
+        with pytest.raises(ConfigError, match="prioritized"):
+            tiny(prioritized=True)
+    else:  # TorchRL's segment trees are there: prioritised replay runs
+        train_dqn(tiny(prioritized=True, eval_maps=0), progress=False)
