@@ -168,11 +168,6 @@ class DQNConfig:
         if self.prioritized:
             _check_prioritized()
 
-    # the attributes the run folder reads
-    @property
-    def trials(self) -> int:
-        return 1
-
     def reward_scheme(self) -> RewardScheme:
         d = dataclasses.asdict(RewardScheme())
         d.update(DQN_REWARDS)
