@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from .config import err as _err
-from .metrics import mean_std
+from .metrics import mean_std, optimality_gap
 
 METRICS = ("success_rate", "agent_success_rate", "team_steps", "sum_of_costs", "lower_bound",
            "optimality_gap")  # fmt: skip
@@ -38,7 +38,7 @@ def map_row(world, success: float, agent_success: float, team_steps: float, soc:
         "team_steps": team_steps,
         "sum_of_costs": soc,
         "lower_bound": float(lb),
-        "optimality_gap": team_steps / max(lb, 1) - 1.0,
+        "optimality_gap": float(optimality_gap(team_steps, lb)),
     }
 
 
@@ -67,22 +67,18 @@ def greedy_episodes(policy, worlds, max_steps: int, rewards, view_radius: int, a
         with set_exploration_type(mode):
             while not bool(env.over.all()):
                 td = env.step(policy(td))["next"]
-        rows += _rows(env, part, max_steps)
+        rows += _rows(env, part)
     return rows
 
 
-def _rows(env, worlds, max_steps: int) -> list[dict]:
+def _rows(env, worlds) -> list[dict]:
+    """The metrics of the episodes that just ended, from the run state's own counters: the steps of
+    the episode (the last arrival on success, the limit on a failure) and the agents' moves."""
     st = env.st
-    fin = st.finished.cpu()
-    step = torch.where(fin, st.finish_step.cpu(), torch.full_like(st.finish_step.cpu(), max_steps))
-    ok = st.taken.all(1).cpu()
-    out = []
-    for b, w in enumerate(worlds):
-        team = float(step[b].max()) if bool(ok[b]) else float(max_steps)
-        out.append(
-            map_row(w, float(ok[b]), float(fin[b].float().mean()), team, float(step[b].sum()))
-        )
-    return out
+    ok, fin = st.taken.all(1).cpu(), st.finished.cpu()
+    team, moves = st.step.cpu(), st.ep_agent_steps.cpu()
+    return [map_row(w, float(ok[b]), float(fin[b].float().mean()), float(team[b]), float(moves[b]))
+            for b, w in enumerate(worlds)]  # fmt: skip
 
 
 # --------------------------------------------------------------------------- run folders
@@ -176,7 +172,7 @@ def _evaluate_tabular(run: Path, spec: str, n_maps, episodes: int) -> dict:
     for b in range(cfg.batch):
         w = worlds[cfg.map_indices()[b]] if len(worlds) > 1 else worlds[0]
         ok = ev["success"][b].double()
-        team = torch.where(ev["success"][b], ev["last_arrival"][b], ev["team_steps"][b]).double()
+        team = ev["team_steps"][b].double()  # the last arrival on success, the limit otherwise
         rows.append(map_row(w, float(ok.mean()), float(ev["on_targets"][b].double().mean()) / w.n_agents,
                             float(team.mean()), float(ev["agent_steps"][b].double().mean())))  # fmt: skip
     if n_maps is not None:

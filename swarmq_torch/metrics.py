@@ -111,6 +111,13 @@ def read_episodes(
     return {"team_steps": team, "gap": gap, "success": ok.double()}
 
 
+def optimality_gap(team_steps, lower_bound) -> torch.Tensor:
+    """``(team steps - bound) / bound`` (the bound floored at 1), as float64: how far above the lower
+    bound a policy's team steps are."""
+    lb = torch.as_tensor(lower_bound, dtype=torch.float64)
+    return (torch.as_tensor(team_steps, dtype=torch.float64) - lb) / lb.clamp(min=1)
+
+
 def mean_std(x) -> dict:
     """``{"mean", "std", "n"}`` with the sample (n-1) std; std is None for a single value."""
     x = torch.as_tensor(x, dtype=torch.float64).reshape(-1)

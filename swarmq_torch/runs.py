@@ -34,7 +34,7 @@ from .config import changed_fields
 from .config import err as _err
 from .io import CHECKPOINT_FORMAT, atomic_torch_save, atomic_write_text, load_checkpoint
 from .methods import TrainConfig
-from .metrics import SCALARS, mean_std, per_trial, read_episodes
+from .metrics import SCALARS, mean_std, optimality_gap, per_trial, read_episodes
 from .world import N_ACTIONS, World
 
 RUN_FORMAT = "swarmq-run-v1"
@@ -139,7 +139,7 @@ class TrainResult:
             out["greedy_success"] = mean_std(per_trial(ev["success"], n, 0))
             lb = torch.tensor(self.lower_bound, dtype=torch.float64)
             gts = per_trial(ev["team_steps"], n, 0)
-            out["optimality_gap"] = mean_std((gts - lb) / lb.clamp(min=1))
+            out["optimality_gap"] = mean_std(optimality_gap(gts, lb))
         return out
 
 
