@@ -15,7 +15,7 @@ from . import presets
 from .config import apply_overrides, flatten, parse_assignment
 from .dqn import DQN_METHODS, DQNConfig
 from .methods import METHODS, TrainConfig, load_config
-from .runs import RESUME_FREE
+from .runs import RESUME_FREE, RUN_FILES
 from .world import WorldConfig
 
 
@@ -167,6 +167,11 @@ def cmd_evaluate(args) -> int:
     from .evaluation import evaluate_run
     from .io import atomic_write_text
 
+    out = Path(args.out)
+    if out.name in RUN_FILES and (out.parent / "run.json").is_file():
+        raise ValueError(
+            f"out: {out} is a file of the run in {out.parent}; write the report elsewhere"
+        )
     rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                        True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
     atomic_write_text(args.out, json.dumps(rep, indent=2))

@@ -371,6 +371,7 @@ class DQNRun:
             self.opt.load_state_dict(d["opt"])
             self.share_opt.load_state_dict(d["share_opt"])
             self.buffer.load_state_dict(d["buffer"])
+            _check_replay(self.buffer, self.K, self.env.observer.size)
             st = RunState.from_state_dict(d["env"]["state"])
             _check_like(st, self.env.st, len(self.worlds), self.env.tables.n_states)
             self.env.st = st.to(self.device)
@@ -453,6 +454,25 @@ def make_loss(policy, action_spec, cfg: DQNConfig):
     if cfg.target_update == "soft":
         return loss, SoftUpdate(loss, tau=cfg.tau)
     return loss, HardUpdate(loss, value_network_update_interval=cfg.hard_update_every)
+
+
+def _check_replay(buffer, K: int, F: int) -> None:
+    """A loaded replay buffer must hold world transitions of this run's shape, with actions in
+    0..3 and finite observations and rewards, before a loss reads them."""
+    n = len(buffer)
+    if n == 0:
+        return
+    items = buffer.storage[torch.arange(n)]
+    for key, shape in ((("agents", "observation"), (K, F)), (("next", "agents", "observation"), (K, F)),
+                       (("agents", "action"), (K,)), (("next", "agents", "reward"), (K, 1))):  # fmt: skip
+        t = items.get(key, None)
+        if t is None or tuple(t.shape[1:]) != shape:
+            raise ValueError(f"replay {'.'.join(key)}: expected [N, {', '.join(map(str, shape))}]")
+        if t.dtype.is_floating_point and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"replay {'.'.join(key)}: holds a value that is not finite")
+    a = items["agents", "action"]
+    if bool(((a < 0) | (a >= 4)).any()):
+        raise ValueError("replay agents.action: an action outside 0..3")
 
 
 def _check_like(st, ref, n_maps: int, n_states: int) -> None:

@@ -214,6 +214,17 @@ def test_a_tampered_checkpoint_is_refused(tmp_path):
         train_dqn(cfg.replace(frames=512), out=tmp_path, resume=True, progress=False)
 
 
+def test_a_tampered_replay_buffer_is_refused(tmp_path):
+    cfg = tiny(frames=256, eval_maps=0)
+    train_dqn(cfg, out=tmp_path, progress=False)
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    store = ck["buffer"]["_storage"]["_storage"]
+    store["agents.action"][0, 0] = 7
+    torch.save(ck, tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="action"):
+        train_dqn(cfg.replace(frames=512), out=tmp_path, resume=True, progress=False)
+
+
 def test_tiny_map_is_learned():
     """8 x 8, 2 agents, held-out maps: greedy success >= 0.9 (about 20 s on 2 cores)."""
     cfg = tiny(frames=50_000, num_envs=16, eps_frames=25_000, learning_starts=500, batch_size=32,

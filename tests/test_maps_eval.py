@@ -206,6 +206,10 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path):
                   "lower_bound", "optimality_gap"):  # fmt: skip
             assert set(d[k]) == {"mean", "std", "n"}
         assert len(d["per_map"]) == d["team_steps"]["n"]
+    # The report never replaces a file of a run folder.
+    before = (out / "summary.json").read_text()
+    p = _cli("evaluate", "--run", str(out), "--out", str(out / "summary.json"))
+    assert p.returncode == 2 and "out:" in p.stderr and (out / "summary.json").read_text() == before
     # The resumed run's method is read from its folder: no --method needed.
     p = _cli("train", "--resume", "--frames", "1024", "--out", str(out), "--quiet")
     assert p.returncode == 0, p.stderr
