@@ -17,10 +17,10 @@ from pathlib import Path
 
 import torch
 
-from swarmq_torch.dqn import DQN_METHODS, DQNConfig, train_dqn
-from swarmq_torch.evaluation import evaluate_run
-from swarmq_torch.maps import MapDistribution, heldout_maps
-from swarmq_torch.metrics import mean_std, welch_t
+from swarmq_torch.learn.deep.dqn import DQN_METHODS, DQNConfig, train_dqn
+from swarmq_torch.runs.evaluation import evaluate_run
+from swarmq_torch.sim.maps import MapDistribution, heldout_maps
+from swarmq_torch.sim.metrics import mean_std, welch_t
 
 #: The 20 x 20 setting of the issue: 10-20 % obstacles, 8 agents, held-out maps from the same range.
 SMALL = {"maps.width": 20, "maps.height": 20, "maps.agents": 8, "maps.density_min": 0.1,
@@ -150,7 +150,7 @@ def tabular(out: Path, n_maps: int = 5) -> dict:
     """SQL-SIE trained on each of the first held-out paper maps (1 trial): after how many episodes its
     greedy team steps (mean of 10 greedy episodes) reach each network's zero-shot team steps there."""
     from swarmq_torch import TrainConfig, evaluate, train
-    from swarmq_torch.maps import heldout_seed
+    from swarmq_torch.sim.maps import heldout_seed
 
     zero_shot = {
         m: evaluate_run(out / "paper" / m, "heldout", n_maps)["per_map"] for m in DQN_METHODS

@@ -29,7 +29,7 @@ def load_then(rev: str):
         ["git", "-C", str(ROOT), "show", f"{rev}:swarmq_torch/backends/numba_cpu.py"],
         capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
-    src = src.replace("from .state import", "from swarmq_torch.backends.state import")
+    src = src.replace("from .state import", "from swarmq_torch.learn.tabular.state import")
     folder = Path(tempfile.gettempdir()) / f"swarmq-kernel-{rev}"
     folder.mkdir(exist_ok=True)
     path = folder / "kernel_then.py"
@@ -42,7 +42,7 @@ def load_then(rev: str):
 
 def kernel(which: str, rev: str):
     if which == "now":
-        from swarmq_torch.backends import numba_cpu
+        from swarmq_torch.learn.tabular import numba_cpu
 
         return numba_cpu
     return load_then(rev)
@@ -52,8 +52,8 @@ def setup(B: int, episodes: int = 100_000):
     import torch
 
     from swarmq_torch import TrainConfig, WorldConfig
-    from swarmq_torch.backends.state import new_state
-    from swarmq_torch.train import _tables_for, make_context, trial_worlds
+    from swarmq_torch.learn.tabular.state import new_state
+    from swarmq_torch.learn.tabular.train import _tables_for, make_context, trial_worlds
 
     world = WorldConfig() if B else WorldConfig(width=4, height=4, agents=1)
     cfg = TrainConfig(method="sql", trials=max(B, 1), episodes=episodes, eps_decay=0.0, world=world)

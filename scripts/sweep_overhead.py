@@ -17,7 +17,7 @@ from pathlib import Path
 import ray
 
 from swarmq_torch import TrainConfig, train
-from swarmq_torch.sweep import execute, make_cells
+from swarmq_torch.study.sweep import execute, make_cells
 
 CELLS = {
     "small (12 x 12, 4 agents, sql-sie, 2 trials x 200 episodes)": {

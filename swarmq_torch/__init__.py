@@ -11,9 +11,9 @@ Quick start::
 command line and tabular training start faster.
 """
 
-from .methods import METHODS, TrainConfig
-from .train import TrainResult, evaluate, load_run, save_run, train
-from .world import World, WorldConfig, make_world
+from swarmq_torch.learn.tabular.config import METHODS, TrainConfig
+from swarmq_torch.learn.tabular.train import TrainResult, evaluate, load_run, save_run, train
+from swarmq_torch.sim.world import World, WorldConfig, make_world
 
 __version__ = "0.1.0"
 
@@ -34,7 +34,7 @@ __all__ = [
 
 def __getattr__(name):
     if name == "FormationEnv":
-        from .env import FormationEnv
+        from swarmq_torch.envs.formation import FormationEnv
 
         return FormationEnv
     raise AttributeError(f"module 'swarmq_torch' has no attribute {name!r}")

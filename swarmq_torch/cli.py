@@ -11,12 +11,12 @@ import json
 import sys
 from pathlib import Path
 
-from . import presets
-from .config import apply_overrides, flatten, parse_assignment
-from .dqn import DQN_METHODS, DQNConfig
-from .methods import METHODS, TrainConfig, load_config
-from .runs import RESUME_FREE, RUN_FILES
-from .world import WorldConfig
+from swarmq_torch.config import apply_overrides, flatten, parse_assignment
+from swarmq_torch.learn.deep.dqn import DQN_METHODS, DQNConfig
+from swarmq_torch.learn.tabular.config import METHODS, TrainConfig, load_config
+from swarmq_torch.runs.folder import RESUME_FREE, RUN_FILES
+from swarmq_torch.sim.world import WorldConfig
+from swarmq_torch.study import presets
 
 
 def _int_ge(lo):
@@ -132,8 +132,8 @@ def build_dqn_config(args, base: dict | None = None) -> DQNConfig:
 
 
 def cmd_train_deep(args) -> int:
-    from .dqn import read_dqn_checkpoint, train_dqn
-    from .runs import RunFolder, RunInterrupted
+    from swarmq_torch.learn.deep.dqn import read_dqn_checkpoint, train_dqn
+    from swarmq_torch.runs.folder import RunFolder, RunInterrupted
 
     out = Path(args.out)
     base = None
@@ -164,8 +164,8 @@ def cmd_train_deep(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from .evaluation import evaluate_run
-    from .io import atomic_write_text
+    from swarmq_torch.io import atomic_write_text
+    from swarmq_torch.runs.evaluation import evaluate_run
 
     out = Path(args.out)
     if out.name in RUN_FILES and (out.parent / "run.json").is_file():
@@ -189,8 +189,8 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .runs import RunFolder, RunInterrupted
-    from .train import train
+    from swarmq_torch.learn.tabular.train import train
+    from swarmq_torch.runs.folder import RunFolder, RunInterrupted
 
     out = Path(args.out)
     if args.resume and args.force:
@@ -258,7 +258,7 @@ def format_summary(s: dict) -> str:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import sweep
+    from swarmq_torch.study.sweep import sweep
 
     base = build_config(args).to_dict()
     rows = sweep(
@@ -280,7 +280,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .render import render_run
+    from swarmq_torch.envs.render import render_run
 
     path = render_run(args.run, args.out, trial=args.trial, max_frames=args.frames)
     print(f"wrote {path}")
@@ -288,7 +288,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_world(args) -> int:
-    from .world import make_world
+    from swarmq_torch.sim.world import make_world
 
     d = apply_overrides(load_config(args.config) if args.config else {}, _sets(args))
     out = Path(args.out) if args.out else None
@@ -307,7 +307,7 @@ def cmd_world(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from .experiments import reproduce
+    from swarmq_torch.study.experiments import reproduce
 
     cfg_base = build_config(args)
     reproduce(
@@ -317,7 +317,7 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench
+    from swarmq_torch.bench import run_bench
 
     run_bench(
         args.out,

@@ -47,7 +47,7 @@ CHECKPOINT_FORMAT = "swarmq-checkpoint-v2"
 
 def load_checkpoint(path, fmt: str = CHECKPOINT_FORMAT) -> dict:
     """Load one of our checkpoints without executing code from it (``weights_only=True``) and check
-    its format tag; the content is validated by :func:`swarmq_torch.runs.read_checkpoint`."""
+    its format tag; the content is validated by :func:`swarmq_torch.runs.folder.read_checkpoint`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint: no such file {path}")

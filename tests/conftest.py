@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from swarmq_torch.world import WorldConfig, make_world
+from swarmq_torch.sim.world import WorldConfig, make_world
 
 torch.set_num_threads(1)
 

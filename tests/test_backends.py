@@ -4,10 +4,16 @@ import pytest
 import torch
 
 from conftest import SMALL
-from swarmq_torch import backends
-from swarmq_torch.methods import TrainConfig
-from swarmq_torch.train import _tables_for, fresh_state, make_context, pretrain_roi, trial_worlds
-from swarmq_torch.world import WorldConfig
+from swarmq_torch.learn.tabular import backends
+from swarmq_torch.learn.tabular.config import TrainConfig
+from swarmq_torch.learn.tabular.train import (
+    _tables_for,
+    fresh_state,
+    make_context,
+    pretrain_roi,
+    trial_worlds,
+)
+from swarmq_torch.sim.world import WorldConfig
 
 pytestmark = pytest.mark.skipif(
     "numba" not in backends.available("cpu"), reason="numba not installed"
@@ -106,7 +112,7 @@ def test_the_kernel_arguments_are_packed_by_name():
     reordering the kernel's parameters cannot silently feed it the wrong tensor."""
     import numpy as np
 
-    from swarmq_torch.backends import numba_cpu
+    from swarmq_torch.learn.tabular import numba_cpu
 
     if not numba_cpu.AVAILABLE:
         pytest.skip("numba is not installed")

@@ -217,7 +217,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
     assert "checkpoint saved" in err
-    from swarmq_torch.runs import read_checkpoint
+    from swarmq_torch.runs.folder import read_checkpoint
 
     done = int(read_checkpoint(out / "checkpoint.pt").state.ep.min())
     assert 0 < done < 100000

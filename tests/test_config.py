@@ -15,9 +15,9 @@ from swarmq_torch.config import (
     load_file,
     parse_assignment,
 )
-from swarmq_torch.dynamics import RewardScheme
-from swarmq_torch.methods import TrainConfig, load_config
-from swarmq_torch.world import WorldConfig, make_world
+from swarmq_torch.learn.tabular.config import TrainConfig, load_config
+from swarmq_torch.sim.dynamics import RewardScheme
+from swarmq_torch.sim.world import WorldConfig, make_world
 
 CLASSES = {"config": TrainConfig, "world": WorldConfig, "rewards": RewardScheme}
 

@@ -9,9 +9,14 @@ import torch
 from tensordict import TensorDict
 
 from swarmq_torch.config import ConfigError, field_checks
-from swarmq_torch.dqn import REPLAY_KEYS, DQNConfig, DQNRun, make_loss, train_dqn
-from swarmq_torch.maps import MapDistribution
-from swarmq_torch.networks import all_networks_on, policy_modules, share_max, value_network
+from swarmq_torch.learn.deep.dqn import REPLAY_KEYS, DQNConfig, DQNRun, make_loss, train_dqn
+from swarmq_torch.learn.deep.networks import (
+    all_networks_on,
+    policy_modules,
+    share_max,
+    value_network,
+)
+from swarmq_torch.sim.maps import MapDistribution
 
 #: 8 x 8, 2 agents: small enough to learn in seconds.
 TINY_MAPS = dict(width=8, height=8, agents=2, density_min=0.0, density_max=0.1, n_train=32)
@@ -135,7 +140,7 @@ def test_sharing_uses_each_agents_own_network():
 
 def test_replay_holds_world_transitions_and_samples_what_was_written():
     run = DQNRun(tiny())
-    from swarmq_torch.dqn import _collector
+    from swarmq_torch.learn.deep.dqn import _collector
 
     col = _collector(run, 64)
     data = next(iter(col))
@@ -278,7 +283,7 @@ def test_cuda_without_a_device_is_refused_naming_device(tmp_path):
 
 
 def test_prioritized_replay_is_refused_where_torchrl_lacks_it():
-    from swarmq_torch.dqn import _check_prioritized
+    from swarmq_torch.learn.deep.dqn import _check_prioritized
 
     try:
         _check_prioritized()

@@ -3,9 +3,9 @@
 import torch
 
 from conftest import tiny_world
-from swarmq_torch import dynamics
-from swarmq_torch.dynamics import RewardScheme, build_tables, step, step_rewards, team_bonus
-from swarmq_torch.world import DOWN, LEFT, RIGHT, UP, WorldConfig, make_world
+from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.dynamics import RewardScheme, build_tables, step, step_rewards, team_bonus
+from swarmq_torch.sim.world import DOWN, LEFT, RIGHT, UP, WorldConfig, make_world
 
 # x:   0123        y
 W1 = [

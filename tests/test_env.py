@@ -5,9 +5,9 @@ from torchrl.envs import RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from conftest import SMALL, tiny_world
-from swarmq_torch import dynamics
-from swarmq_torch.env import FormationEnv
-from swarmq_torch.world import RIGHT, UP, WorldConfig, make_world
+from swarmq_torch.envs.formation import FormationEnv
+from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.world import RIGHT, UP, WorldConfig, make_world
 
 
 def small_env(B=3, **kw):
@@ -201,11 +201,16 @@ def test_the_env_and_the_training_loop_share_the_episode_layer(method):
     """Replaying the training loop's own actions in FormationEnv gives the same cells and step rewards,
     ends episodes at the same steps, and pays the team bonus that training applies."""
     from conftest import SMALL
-    from swarmq_torch.backends.torch_ref import step_once
-    from swarmq_torch.methods import TrainConfig
-    from swarmq_torch.roi import pretrain_roi
-    from swarmq_torch.train import _tables_for, fresh_state, make_context, trial_worlds
-    from swarmq_torch.world import WorldConfig
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.roi import pretrain_roi
+    from swarmq_torch.learn.tabular.torch_ref import step_once
+    from swarmq_torch.learn.tabular.train import (
+        _tables_for,
+        fresh_state,
+        make_context,
+        trial_worlds,
+    )
+    from swarmq_torch.sim.world import WorldConfig
 
     cfg = TrainConfig(method=method, trials=2, episodes=3, max_steps=40, eps_decay=0.3,
                       bonus="td", map_per_trial=True, world=WorldConfig(**SMALL))  # fmt: skip

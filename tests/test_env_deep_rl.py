@@ -15,9 +15,9 @@ from torchrl.modules import MLP, QValueModule
 from torchrl.record import PixelRenderTransform
 
 from conftest import SMALL, tiny_world
-from swarmq_torch.env import CELL_PX, COLOURS, FormationEnv
-from swarmq_torch.observations import LOCAL_CHANNELS, OBS_KINDS
-from swarmq_torch.world import WorldConfig, make_world
+from swarmq_torch.envs.formation import CELL_PX, COLOURS, FormationEnv
+from swarmq_torch.sim.observations import LOCAL_CHANNELS, OBS_KINDS
+from swarmq_torch.sim.world import WorldConfig, make_world
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -213,7 +213,7 @@ def test_env_to_cuda_moves_its_state():
 def test_pettingzoo_parallel_api(obs):
     from pettingzoo.test import parallel_api_test
 
-    from swarmq_torch.pettingzoo import FormationParallelEnv
+    from swarmq_torch.envs.pettingzoo import FormationParallelEnv
 
     env = FormationParallelEnv(WorldConfig(width=10, height=10, agents=4), obs=obs, max_steps=40)
     parallel_api_test(env, num_cycles=200)
@@ -245,7 +245,7 @@ def test_the_torchrl_recipe_learns(tmp_path):
 
 
 def test_env_from_a_train_config():
-    from swarmq_torch.methods import TrainConfig
+    from swarmq_torch.learn.tabular.config import TrainConfig
 
     cfg = TrainConfig(method="sql-sie", trials=3, obs="coords", view_radius=2, world=small())
     env = FormationEnv.from_config(cfg)

@@ -7,13 +7,14 @@ import pytest
 import torch
 
 from conftest import SMALL
-from swarmq_torch import TrainConfig, WorldConfig, dynamics, train
-from swarmq_torch.backends import torch_ref
-from swarmq_torch.backends.state import RunState
+from swarmq_torch import TrainConfig, WorldConfig, train
 from swarmq_torch.config import ConfigError
-from swarmq_torch.metrics import read_episodes
-from swarmq_torch.qfunction import initial_table
-from swarmq_torch.train import _tables_for, fresh_state, make_context, trial_worlds
+from swarmq_torch.learn.tabular import torch_ref
+from swarmq_torch.learn.tabular.rules import initial_table
+from swarmq_torch.learn.tabular.state import RunState
+from swarmq_torch.learn.tabular.train import _tables_for, fresh_state, make_context, trial_worlds
+from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.metrics import read_episodes
 
 
 def tiny(**kw) -> TrainConfig:
@@ -199,7 +200,7 @@ def test_the_summary_follows_the_metric_reading_and_learning_does_not():
 
 # --------------------------------------------------------------------------- objective and presets
 def test_objective_is_zero_at_the_paper_and_relative_otherwise():
-    from swarmq_torch.fidelity import PAPER, objective, within_targets
+    from swarmq_torch.study.fidelity import PAPER, objective, within_targets
 
     vals = {(k, m): v[0] for k, per in PAPER.items() for m, v in per.items()}
     assert objective(vals) == 0.0
@@ -213,7 +214,7 @@ def test_objective_is_zero_at_the_paper_and_relative_otherwise():
 
 
 def test_every_preset_resolves_to_its_documented_fields_and_cites_each():
-    from swarmq_torch.presets import PRESETS, apply_preset
+    from swarmq_torch.study.presets import PRESETS, apply_preset
 
     assert "paper-closest" in PRESETS
     for p in PRESETS.values():
@@ -229,7 +230,7 @@ def test_every_preset_resolves_to_its_documented_fields_and_cites_each():
 
 def test_a_set_after_a_preset_overrides_it_and_an_unknown_preset_is_named():
     from swarmq_torch.cli import build_config, make_parser
-    from swarmq_torch.presets import PRESETS
+    from swarmq_torch.study.presets import PRESETS
 
     p = PRESETS["paper-closest"]
     key, value = next(iter(p.fields.items()))
@@ -274,7 +275,7 @@ def test_the_help_lists_the_presets(capsys):
 
 # --------------------------------------------------------------------------- the study, small
 def test_a_small_fidelity_study_runs_scores_and_reports(tmp_path, monkeypatch):
-    from swarmq_torch import fidelity
+    from swarmq_torch.study import fidelity
 
     screens = [
         fidelity.Screen("q_init", "unstated", {"0.1": {"q_init": 0.1}, "-0.1": {"q_init": -0.1}},

@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from conftest import SMALL
-from swarmq_torch.methods import TrainConfig
-from swarmq_torch.train import train
-from swarmq_torch.world import WorldConfig
+from swarmq_torch.learn.tabular.config import TrainConfig
+from swarmq_torch.learn.tabular.train import train
+from swarmq_torch.sim.world import WorldConfig
 
 
 @pytest.mark.gpu
@@ -33,8 +33,8 @@ def test_cuda_matches_cpu(method):
 @pytest.mark.gpu
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
 def test_deep_methods_train_and_evaluate_on_cuda(tmp_path, method):
-    from swarmq_torch.dqn import DQNConfig, train_dqn
-    from swarmq_torch.evaluation import evaluate_run
+    from swarmq_torch.learn.deep.dqn import DQNConfig, train_dqn
+    from swarmq_torch.runs.evaluation import evaluate_run
 
     cfg = DQNConfig(method=method, device="cuda", frames=2048, num_envs=8, max_steps=40,
                     eval_max_steps=40, learning_starts=256, batch_size=16, hidden=32,

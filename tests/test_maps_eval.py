@@ -12,9 +12,9 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from swarmq_torch.config import ConfigError
-from swarmq_torch.dynamics import sql_rewards
-from swarmq_torch.evaluation import greedy_episodes, summarise
-from swarmq_torch.maps import (
+from swarmq_torch.runs.evaluation import greedy_episodes, summarise
+from swarmq_torch.sim.dynamics import sql_rewards
+from swarmq_torch.sim.maps import (
     MapDistribution,
     distance_fields,
     heldout_maps,
@@ -23,7 +23,7 @@ from swarmq_torch.maps import (
     train_maps,
     train_seed,
 )
-from swarmq_torch.world import bfs
+from swarmq_torch.sim.world import bfs
 
 SMALL = MapDistribution(width=12, height=12, agents=4, density_min=0.1, density_max=0.2, n_train=8)
 
@@ -104,7 +104,7 @@ def test_missing_maps_path_is_refused(tmp_path):
 def test_env_draws_a_map_from_the_pool_at_every_reset():
     from torchrl.envs.utils import check_env_specs
 
-    from swarmq_torch.env import FormationEnv
+    from swarmq_torch.envs.formation import FormationEnv
 
     ws = train_maps(SMALL)
     env = FormationEnv(ws, batch_size=3, resample_maps=True, seed=4, max_steps=5)
@@ -159,7 +159,7 @@ def test_evaluation_on_a_map_with_a_known_answer():
 
 
 def load_maps_rows(rows):
-    from swarmq_torch.maps import _world_from_rows
+    from swarmq_torch.sim.maps import _world_from_rows
 
     return [_world_from_rows(rows, "test")]
 
@@ -238,7 +238,7 @@ def test_cli_bad_input_names_the_field(tmp_path, args, match):
 
 def test_evaluate_a_tabular_run_on_its_own_maps(tmp_path):
     from swarmq_torch import TrainConfig, train
-    from swarmq_torch.evaluation import evaluate_run
+    from swarmq_torch.runs.evaluation import evaluate_run
 
     # A corridor the greedy tables learn at once: the answer is 3 steps for the one agent.
     cfg = TrainConfig(method="sql", trials=2, episodes=300, backend="torch",

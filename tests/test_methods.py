@@ -3,12 +3,12 @@
 import pytest
 import torch
 
-from swarmq_torch import backends
-from swarmq_torch.backends.state import new_state
-from swarmq_torch.dynamics import build_tables
-from swarmq_torch.methods import TrainConfig
-from swarmq_torch.train import make_context, trial_worlds
-from swarmq_torch.world import DOWN, RIGHT, UP, WorldConfig
+from swarmq_torch.learn.tabular import backends
+from swarmq_torch.learn.tabular.config import TrainConfig
+from swarmq_torch.learn.tabular.state import new_state
+from swarmq_torch.learn.tabular.train import make_context, trial_worlds
+from swarmq_torch.sim.dynamics import build_tables
+from swarmq_torch.sim.world import DOWN, RIGHT, UP, WorldConfig
 
 BACKENDS = backends.available("cpu")
 
@@ -127,9 +127,9 @@ def test_sie_shares_only_at_period_boundaries(period):
     """Eq. 6 runs after every ``share_period``-th episode of a world and at no other time: right after
     such an episode every agent holds the same table, in between the tables differ."""
     from conftest import SMALL
-    from swarmq_torch.backends.torch_ref import step_once
-    from swarmq_torch.roi import pretrain_roi
-    from swarmq_torch.train import _tables_for, fresh_state
+    from swarmq_torch.learn.tabular.roi import pretrain_roi
+    from swarmq_torch.learn.tabular.torch_ref import step_once
+    from swarmq_torch.learn.tabular.train import _tables_for, fresh_state
 
     cfg = TrainConfig(method="sql-sie", trials=1, episodes=7, max_steps=40, share_period=period,
                       roi_episodes=30, world=WorldConfig(**SMALL))  # fmt: skip

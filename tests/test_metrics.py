@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from swarmq_torch.metrics import area_under_curve, mean_std, per_trial, welch_t
+from swarmq_torch.sim.metrics import area_under_curve, mean_std, per_trial, welch_t
 
 
 def test_welch_t_known_values():
@@ -28,12 +28,12 @@ def test_area_under_curve():
 
 
 def test_team_steps_counts_unfinished_agents_as_the_step_limit():
-    from swarmq_torch import backends
-    from swarmq_torch.backends.state import new_state
-    from swarmq_torch.dynamics import build_tables
-    from swarmq_torch.methods import TrainConfig
-    from swarmq_torch.train import make_context, trial_worlds
-    from swarmq_torch.world import UP, WorldConfig
+    from swarmq_torch.learn.tabular import backends
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.state import new_state
+    from swarmq_torch.learn.tabular.train import make_context, trial_worlds
+    from swarmq_torch.sim.dynamics import build_tables
+    from swarmq_torch.sim.world import UP, WorldConfig
 
     # agent 0 reaches its target in 2 steps, agent 1 walks into the wall for the whole episode
     cfg = TrainConfig(

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from swarmq_torch import rng
-from swarmq_torch.methods import TrainConfig, epsilon_schedule
-from swarmq_torch.qfunction import (
+from swarmq_torch.learn.tabular.config import TrainConfig, epsilon_schedule
+from swarmq_torch.learn.tabular.rules import (
     QTable,
     egreedy,
     greedy_action,

@@ -7,12 +7,18 @@ import pytest
 import torch
 
 from conftest import SMALL
-from swarmq_torch import runs
 from swarmq_torch.config import ConfigError
-from swarmq_torch.methods import TrainConfig
-from swarmq_torch.runs import RunFolder, RunInterrupted, load_run, read_checkpoint, save_run
-from swarmq_torch.train import train
-from swarmq_torch.world import WorldConfig
+from swarmq_torch.learn.tabular.config import TrainConfig
+from swarmq_torch.learn.tabular.train import train
+from swarmq_torch.runs.folder import (
+    RunFolder,
+    RunInterrupted,
+    load_run,
+    read_checkpoint,
+    save_run,
+)
+from swarmq_torch.runs.folder import folder as runs
+from swarmq_torch.sim.world import WorldConfig
 
 
 def small(**kw):
@@ -61,7 +67,7 @@ def test_two_runs_cannot_share_a_folder(tmp_path):
 def test_interrupted_before_the_first_checkpoint(tmp_path, monkeypatch):
     import importlib
 
-    T = importlib.import_module("swarmq_torch.train")
+    T = importlib.import_module("swarmq_torch.learn.tabular.train")
 
     def ctrl_c(*a, **k):
         raise KeyboardInterrupt
@@ -283,9 +289,9 @@ def test_targets_outside_the_roi_are_refused_for_decomposed_methods():
 def test_an_interrupt_during_a_threaded_chunk_leaves_a_whole_chunk():
     import signal
 
-    from swarmq_torch.backends import numba_cpu
-    from swarmq_torch.backends.state import new_state
-    from swarmq_torch.train import _map_idx, _tables_for, make_context, trial_worlds
+    from swarmq_torch.learn.tabular import numba_cpu
+    from swarmq_torch.learn.tabular.state import new_state
+    from swarmq_torch.learn.tabular.train import _map_idx, _tables_for, make_context, trial_worlds
 
     cfg = small(method="sql", trials=4, episodes=100000, max_steps=1000)
     tables = _tables_for(cfg, trial_worlds(cfg), "cpu")
@@ -320,7 +326,7 @@ def test_a_checkpoint_from_before_the_last_arrival_metric_resumes(unfinished, tm
     fields take their defaults and the last arrival of the episodes already done is unknown (-1)."""
     import shutil
 
-    from swarmq_torch.metrics import read_episodes
+    from swarmq_torch.sim.metrics import read_episodes
 
     out = tmp_path / "run"
     shutil.copytree(unfinished, out)

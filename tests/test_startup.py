@@ -12,10 +12,10 @@ from test_regression import PINNED, run_hash
 
 from conftest import SMALL
 from swarmq_torch import TrainConfig, WorldConfig, train
-from swarmq_torch.backends.warmup import COMPILE_CMD as WARM
-from swarmq_torch.backends.warmup import BackendSwitch
+from swarmq_torch.learn.tabular.warmup import COMPILE_CMD as WARM
+from swarmq_torch.learn.tabular.warmup import BackendSwitch
 
-T = importlib.import_module("swarmq_torch.train")
+T = importlib.import_module("swarmq_torch.learn.tabular.train")
 
 
 def small(**kw):
@@ -70,7 +70,7 @@ def test_a_cold_cache_really_starts_on_torch_and_ends_on_numba(tmp_path):
     assert os.listdir(env["NUMBA_CACHE_DIR"]) == []  # the bench's cold runs start from nothing
     code = (
         "import json, sys; sys.path.insert(0, 'tests');"
-        "from swarmq_torch.backends.warmup import kernel_cached; cold = not kernel_cached();"
+        "from swarmq_torch.learn.tabular.warmup import kernel_cached; cold = not kernel_cached();"
         "from test_startup import small; from test_regression import run_hash;"
         "from swarmq_torch import train;"
         "r = train(small(method='sql-sie', episodes=3000));"

@@ -9,7 +9,7 @@ import pytest
 from conftest import SMALL
 from swarmq_torch.cli import main
 from swarmq_torch.config import ConfigError
-from swarmq_torch.sweep import METRICS, expand, sweep
+from swarmq_torch.study.sweep import METRICS, expand, sweep
 
 BASE = {
     "trials": 2,
@@ -78,9 +78,9 @@ def test_local_and_ray_give_the_same_results_and_reruns_skip(tmp_path, ray_clust
 
 
 def test_an_interrupted_cell_resumes_and_a_bad_cell_is_reported(tmp_path):
-    from swarmq_torch.methods import TrainConfig
-    from swarmq_torch.sweep import make_cells
-    from swarmq_torch.train import train
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.train import train
+    from swarmq_torch.study.sweep import make_cells
 
     grid = ["method=sql,sql-sie", "alpha=0.1,7"]  # alpha=7 is out of range: those cells fail
     cells = make_cells(BASE, expand(grid, []), tmp_path)
@@ -113,8 +113,8 @@ def test_tensorboard_events_have_the_expected_tags(tmp_path):
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from swarmq_torch.methods import TrainConfig
-    from swarmq_torch.train import train
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.train import train
 
     train(TrainConfig.from_dict({**BASE, "method": "sql"}), out=tmp_path, logger="tensorboard")
     events = list((tmp_path / "logs").rglob("events.out.tfevents*"))
@@ -129,8 +129,8 @@ def test_tensorboard_events_have_the_expected_tags(tmp_path):
 
 
 def test_csv_logger_and_a_missing_logger(tmp_path):
-    from swarmq_torch.methods import TrainConfig
-    from swarmq_torch.train import train
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.train import train
 
     train(TrainConfig.from_dict({**BASE, "method": "sql"}), out=tmp_path / "a", logger="csv")
     assert list((tmp_path / "a" / "logs").rglob("*team_steps*"))
@@ -145,7 +145,7 @@ def test_a_cell_killed_mid_run_is_resumed(tmp_path):
     import sys
     import time
 
-    from swarmq_torch.sweep import expand, make_cells, run_cell
+    from swarmq_torch.study.sweep import expand, make_cells, run_cell
 
     base = {**BASE, "episodes": 200000, "checkpoint_every": 50}
     cell = make_cells(base, expand(["method=sql"], []), tmp_path)[0]

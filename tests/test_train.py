@@ -5,10 +5,10 @@ import torch
 
 from conftest import SMALL
 from swarmq_torch.io import load_checkpoint
-from swarmq_torch.methods import TrainConfig
-from swarmq_torch.qfunction import QNetwork
-from swarmq_torch.train import load_run, save_run, train
-from swarmq_torch.world import WorldConfig
+from swarmq_torch.learn.tabular.config import TrainConfig
+from swarmq_torch.learn.tabular.rules import QNetwork
+from swarmq_torch.learn.tabular.train import load_run, save_run, train
+from swarmq_torch.sim.world import WorldConfig
 
 
 def small(**kw):
@@ -163,9 +163,9 @@ def test_agents_that_do_not_fit():
 
 
 def test_a_q_network_trains_through_the_same_loop_and_collector():
-    from swarmq_torch.backends.state import new_state
-    from swarmq_torch.collector import EpisodeCollector
-    from swarmq_torch.train import _map_idx, _tables_for, make_context, trial_worlds
+    from swarmq_torch.learn.tabular.collector import EpisodeCollector
+    from swarmq_torch.learn.tabular.state import new_state
+    from swarmq_torch.learn.tabular.train import _map_idx, _tables_for, make_context, trial_worlds
 
     cfg = small(method="sql", episodes=6, max_steps=40, trials=2, backend="torch")
     worlds = trial_worlds(cfg)
@@ -198,7 +198,7 @@ def test_torchrl_dqn_loss_reproduces_the_tabular_update():
     from torchrl.modules import QValueActor
     from torchrl.objectives import DQNLoss
 
-    from swarmq_torch.qfunction import q_update
+    from swarmq_torch.learn.tabular.rules import q_update
 
     torch.manual_seed(0)
     S, A, N = 6, 4, 5

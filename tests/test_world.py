@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from swarmq_torch.world import (
+from swarmq_torch.sim.world import (
     DOWN,
     LEFT,
     RIGHT,

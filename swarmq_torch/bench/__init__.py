@@ -23,7 +23,9 @@ def bench_episodes(B: int) -> int:
 
 
 def _baseline_module():
-    from . import plain_baseline  # inside the package, so the benchmark works from a wheel
+    from swarmq_torch.bench import (
+        plain_baseline,  # inside the package, so the benchmark works from a wheel
+    )
 
     return plain_baseline
 
@@ -31,11 +33,11 @@ def _baseline_module():
 def _setup(method: str, B: int, backend: str, threads: int, device: str):
     import torch
 
-    from .. import backends
-    from ..backends.state import new_state
-    from ..methods import TrainConfig
-    from ..roi import pretrain_roi
-    from ..train import _tables_for, make_context, trial_worlds
+    from swarmq_torch.learn.tabular import backends
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.roi import pretrain_roi
+    from swarmq_torch.learn.tabular.state import new_state
+    from swarmq_torch.learn.tabular.train import _tables_for, make_context, trial_worlds
 
     cfg = TrainConfig(
         method=method,
@@ -74,7 +76,7 @@ def measure_point(
     import torch
 
     torch.set_num_threads(threads)
-    from .. import backends as _b  # noqa: F401  (imports count in the floor, not the run)
+    from swarmq_torch.learn.tabular import backends as _b  # noqa: F401  (imports count in the floor, not the run)
 
     floor = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     cfg, ctx, st, backends, _ = _setup(method, B, backend, threads, device)
@@ -152,8 +154,8 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     step spent building the observation (the same observation call alone)."""
     import torch
 
-    from ..env import FormationEnv
-    from ..world import WorldConfig
+    from swarmq_torch.envs.formation import FormationEnv
+    from swarmq_torch.sim.world import WorldConfig
 
     torch.set_num_threads(1)
     env = FormationEnv(WorldConfig(), batch_size=B, obs=obs, max_steps=10**6)
@@ -190,7 +192,7 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
 def measure_dqn(method: str, compile: bool, threads: int) -> dict:
     """The deep loop of the default config (50 x 50, K = 16, 32 worlds): steady-state collection
     agent-steps/s and learner updates/s, plain eager TorchRL or with the policy compiled."""
-    from ..dqn import DQNConfig, throughput
+    from swarmq_torch.learn.deep.dqn import DQNConfig, throughput
 
     cfg = DQNConfig(method=method, compile=compile, threads=threads, eval_maps=0)
     cfg = cfg.replace({"maps.n_train": 32})  # the pool's size does not change a step's cost
@@ -217,7 +219,7 @@ def measure_main_job(args=MAIN_JOB) -> dict:
     evaluation) and the parts outside it."""
     import tempfile
 
-    from ..backends.warmup import COMPILE_CMD
+    from swarmq_torch.learn.tabular.warmup import COMPILE_CMD
 
     env = cold_cache_env()
     out = {}
@@ -271,8 +273,8 @@ def run_bench(
 ) -> dict:
     import torch
 
-    from .. import backends
-    from ..io import atomic_write_text
+    from swarmq_torch.io import atomic_write_text
+    from swarmq_torch.learn.tabular import backends
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -348,7 +350,7 @@ def run_bench(
                 flush=True,
             )
     env_rows = []
-    from ..observations import OBS_KINDS
+    from swarmq_torch.sim.observations import OBS_KINDS
 
     for obs in ("coords",) if smoke else (OBS_KINDS if only in (None, "env") else ()):
         for B in [1] if smoke else [1, 100]:
@@ -399,8 +401,8 @@ def run_bench(
 
 
 def time_exp1() -> dict:
-    from ..methods import TrainConfig
-    from ..train import train
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.train import train
 
     res = {}
     t0 = time.perf_counter()

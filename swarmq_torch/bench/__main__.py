@@ -2,6 +2,6 @@
 
 import sys
 
-from . import point_main
+from swarmq_torch.bench import point_main
 
 point_main(sys.argv[1:])

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from ..rng import draws, episode_key, world_key
+from swarmq_torch.rng import draws, episode_key, world_key
 
 _UNSUPPORTED = ("share_across", "roi_explore", "roi_learn", "reselect_every", "roi_reserve",
                 "eps_per_step", "tie_first")  # fmt: skip

@@ -1,0 +1,448 @@
+"""``FormationEnv``: the formation world as a batched TorchRL multi-agent environment over :mod:`.dynamics`.
+
+``B`` independent worlds (``batch_size=B``, ``[B]`` or ``torch.Size([B])``; they may hold different maps of
+one shape) of ``K`` agents, in one group ``"agents"`` (``env.group_map == {"agents": ["agent_0", ...]}``).
+The specs (``print(env.full_observation_spec)`` and friends)::
+
+    observation  ("agents", "observation")  float           [B, K, F]   the ``obs`` kind (observations.py)
+                 ("agents", "view")         float           [B, K, C, 2r+1, 2r+1]  (obs="local" only)
+                 ("agents", "vector")       float           [B, K, 5]   (obs="local" only)
+                 ("agents", "cell")         Categorical(S)  [B, K]      s = x * M2 + y
+                 ("agents", "coords")       Bounded [0, 1]  [B, K, 2]   (x / (M1-1), y / (M2-1))
+                 ("agents", "took_target")  Binary          [B, K, 1]   took a target this step
+                 ("agents", "entered_roi")  Binary          [B, K, 1]   entered the ROI this step
+                 ("agents", "team_bonus")   Unbounded       [B, K, 1]   end-of-episode bonus, 0 before
+                 "taken"                    Binary          [B, K]      targets taken
+                 "step_index"               Unbounded int   [B, 1]      steps done this episode
+                 "map_index"                Unbounded int   [B, 1]      the map the world holds
+    action       ("agents", "action")       Categorical(4)  [B, K]      0 up, 1 down, 2 left, 3 right
+    reward       ("agents", "reward")       Unbounded       [B, K, 1]   the scheme's step reward
+                 ("agents", "terminated")   Binary          [B, K, 1]   the agent is on a target
+                 ("agents", "truncated")    Binary          [B, K, 1]   step limit, agent not on a target
+                 ("agents", "done")         Binary          [B, K, 1]   terminated | truncated
+    done         "terminated"               bool            [B, 1]      every target taken
+                 "truncated"                bool            [B, 1]      step limit, not terminated
+                 "done"                     bool            [B, 1]      terminated | truncated
+
+With ``resample_maps=True`` the worlds are a pool of ``M`` maps of one shape (any ``M``), and every
+reset gives each reset world a map drawn uniformly from the pool by the env's generator (the deep
+methods' training distribution, :mod:`swarmq_torch.sim.maps`); ``env.map_idx`` says which map each
+world holds.
+
+A world whose episode is over stays still until it is reset. Resets follow the root ``done`` only (an
+agent on its target waits for its world), so the per-agent flags are observations, as in VMAS, and the
+env has one reset key, ``"_reset"`` ``[B, 1]``, which transforms such as ``TensorDictPrimer`` and
+``RewardSum`` infer; an ``("agents", "_reset")`` mask is still accepted and resets the worlds of the
+masked agents. Losses read the per-agent flags by key (``DQNLoss.set_keys(done=("agents", "done"),
+terminated=("agents", "terminated"))``). The team bonus is reported, not added to
+the reward: learners choose how to apply it (see ``RewardScheme.bonus``). The state (cells, flags,
+counters) is held as tensors that follow ``env.to(device)``.
+
+Rendering: ``render_mode="rgb_array"`` makes ``env.render()`` return every world's picture as one
+``uint8`` tensor ``[B, 8 * M2, 8 * M1, 3]`` (top row first), so ``PixelRenderTransform`` and
+``VideoRecorder`` record all worlds; ``"ansi"`` (the default) returns world ``world``'s ASCII map with
+agents as digits (``k mod 10``); ``"human"`` prints every world's map.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from swarmq_torch.learn.tabular.state import (
+    Context,
+    RunState,
+    close_step,
+    episode_bonus,
+    new_state,
+    reset_worlds,
+)
+from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.dynamics import RewardScheme, build_tables
+from swarmq_torch.sim.observations import Observer
+from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
+
+RENDER_MODES = ("ansi", "rgb_array", "human")
+#: Pixel colours of ``render("rgb_array")``.
+COLOURS = {
+    "free": (255, 255, 255),
+    "obstacle": (40, 40, 40),
+    "base": (214, 228, 250),
+    "roi": (212, 240, 212),
+    "free_target": (230, 80, 80),
+    "taken_target": (150, 150, 150),
+    "agent": (30, 90, 220),
+}
+CELL_PX = 8
+
+
+def _batch_dim(batch_size) -> int:
+    """``B`` from an int, ``[B]`` or ``torch.Size([B])``."""
+    b = batch_size
+    if isinstance(b, (list, tuple, torch.Size)) and len(b) == 1:
+        b = b[0]
+    if isinstance(b, bool) or not isinstance(b, int) or b < 1:
+        raise ValueError(
+            f"batch_size: expected B >= 1 as an int, [B] or torch.Size([B]), got {batch_size!r}"
+        )
+    return b
+
+
+def _check_device(device) -> torch.device:
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device: got {device!r}, expected 'cpu' or 'cuda[:N]'") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {device!r} requested but CUDA is not available on this machine")
+    return dev
+
+
+class FormationEnv(EnvBase):
+    """Batched formation env. Give a ``World``, a list of ``World`` (one per batch entry, or one for all),
+    or a ``WorldConfig``; ``rewards`` defaults to SQL's scheme; ``obs`` is ``local`` (default),
+    ``coords`` or ``cell`` (see :mod:`swarmq_torch.sim.observations`)."""
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        world: World | list[World] | WorldConfig | None = None,
+        batch_size=1,
+        rewards: RewardScheme | None = None,
+        max_steps: int = 1000,
+        roi_border: str = "free",
+        agent_blocking: bool = False,
+        device="cpu",
+        seed: int | None = None,
+        obs: str = "local",
+        view_radius: int = 5,
+        render_mode: str = "ansi",
+        resample_maps: bool = False,
+    ):
+        if world is None:
+            world = WorldConfig()
+        if isinstance(world, WorldConfig):
+            world = make_world(world)
+        worlds = [world] if isinstance(world, World) else list(world)
+        B = _batch_dim(batch_size)
+        if not isinstance(resample_maps, bool):
+            raise ValueError(f"resample_maps: expected True or False, got {resample_maps!r}")
+        if len(worlds) not in (1, B) and not resample_maps:
+            raise ValueError(
+                f"world: give one world or batch_size={B} worlds (or a pool of maps with "
+                f"resample_maps=True), got {len(worlds)}"
+            )
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps: must be an integer >= 1, got {max_steps!r}")
+        if render_mode not in RENDER_MODES:
+            raise ValueError(
+                f"render_mode: got {render_mode!r}, allowed values are {', '.join(map(repr, RENDER_MODES))}"
+            )
+        dev = _check_device(device)
+        super().__init__(device=dev, batch_size=torch.Size([B]))
+        self.worlds = worlds
+        self.scheme = rewards or dynamics.sql_rewards()
+        self.max_steps = max_steps
+        self.render_mode = render_mode
+        self.resample_maps = resample_maps
+        self.tables = build_tables(
+            worlds, roi_border=roi_border, agent_blocking=agent_blocking, device=self.device
+        )
+        K = self.tables.n_agents
+        self.n_agents = K
+        self.agent_names = [f"agent_{k}" for k in range(K)]
+        self.group_map = {"agents": list(self.agent_names)}
+        self.observer = Observer(obs, self.tables, max_steps, view_radius)
+        self._static_masks()
+        map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
+        self._make_spec()
+        self.ctx, self.st = self._episode_layer(map_idx)
+        self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
+        self.trajectory: list[torch.Tensor] = []
+        self.rng = torch.Generator(device="cpu")
+        self._set_seed(0 if seed is None else seed)
+
+    def _episode_layer(self, map_idx: torch.Tensor) -> tuple[Context, RunState]:
+        """The training loop's context and run state (no tables to learn), so the env steps, ends and
+        resets episodes with the same functions (:mod:`swarmq_torch.learn.tabular.state`)."""
+        B, K, dev = self.batch_size[0], self.n_agents, self.device
+        ctx = Context(
+            tables=self.tables, scheme=self.scheme, n_agents=K, episodes=1,
+            max_steps=self.max_steps, seed=0, group=1, alpha=0.0, gamma=0.0,
+            eps_thr=torch.zeros(1, dtype=torch.int64, device=dev), learn=False,
+        )  # fmt: skip
+        none = torch.zeros(B, 1, 1, N_ACTIONS, device=dev)
+        return ctx, new_state(ctx, B, none.expand(B, K, 1, N_ACTIONS).clone(), none, map_idx,
+                              torch.arange(B), dev)  # fmt: skip
+
+    #: The world's state, as the env exposes it: views of the run state ``st``, and ``over``.
+    STATE = ("pos", "finished", "taken", "steps", "over", "map_idx")
+
+    # The world's state is the run state's (a view, not a copy).
+    pos = property(lambda self: self.st.pos)
+    finished = property(lambda self: self.st.finished)
+    taken = property(lambda self: self.st.taken)
+    steps = property(lambda self: self.st.step)
+    map_idx = property(lambda self: self.st.map_idx)
+
+    @classmethod
+    def from_config(cls, cfg, batch_size=None, **kw) -> FormationEnv:
+        """The env of a :class:`~swarmq_torch.learn.tabular.config.TrainConfig`: its worlds (one per trial with
+        ``map_per_trial``), the method's reward scheme, step limit, ROI border, blocking, ``obs`` and
+        ``view_radius``; ``batch_size`` defaults to the trials."""
+        from swarmq_torch.learn.tabular.train import trial_worlds
+
+        worlds = trial_worlds(cfg)
+        B = cfg.trials if batch_size is None else batch_size
+        return cls(
+            worlds if len(worlds) > 1 else worlds[0],
+            batch_size=B,
+            rewards=cfg.reward_scheme(),
+            max_steps=cfg.max_steps,
+            roi_border=cfg.resolved_roi_border(),
+            agent_blocking=cfg.agent_blocking,
+            obs=cfg.obs,
+            view_radius=cfg.view_radius,
+            device=cfg.device,
+            **kw,
+        )
+
+    def _static_masks(self) -> None:
+        """``[M, S]`` obstacle and base masks of the maps, on the env's device."""
+        W, H = self.tables.width, self.tables.height
+        xs, ys = torch.meshgrid(torch.arange(W), torch.arange(H), indexing="ij")
+        obst = torch.stack([torch.as_tensor(w.obstacles) for w in self.worlds])
+        base = torch.stack([torch.as_tensor(w.in_rect(w.base, xs, ys)) for w in self.worlds])
+        self.obstacle_mask = obst.reshape(len(self.worlds), -1).to(self.device)
+        self.base_mask = base.reshape(len(self.worlds), -1).to(self.device)
+        self.observer.set_obstacles(obst)
+
+    def to(self, device) -> FormationEnv:
+        dev = _check_device(device)
+        super().to(dev)
+        self.tables = self.tables.to(dev)
+        self.observer.to(self.tables)
+        self._static_masks()
+        self.ctx.tables = self.tables
+        self.ctx.eps_thr = self.ctx.eps_thr.to(dev)
+        self.st = self.st.to(dev)
+        self.over = self.over.to(dev)
+        return self
+
+    # ------------------------------------------------------------------ specs
+    def _make_spec(self) -> None:
+        """Every spec, built once unbatched (``[K, ...]``) and expanded to ``[B, K, ...]``."""
+        B, K, S = self.batch_size[0], self.n_agents, self.tables.n_states
+        b1 = lambda *s: Binary(n=s[-1], shape=s, dtype=torch.bool)  # noqa: E731
+        agents = Composite(
+            cell=Categorical(n=S, shape=(K,), dtype=torch.int64),
+            coords=Bounded(low=0.0, high=1.0, shape=(K, 2), dtype=torch.float32),
+            took_target=b1(K, 1),
+            entered_roi=b1(K, 1),
+            team_bonus=Unbounded(shape=(K, 1), dtype=torch.float32),
+            # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
+            # the env has one reset key, "_reset", that transforms infer.
+            terminated=b1(K, 1),
+            truncated=b1(K, 1),
+            done=b1(K, 1),
+            **self.observer.specs(),
+            shape=(K,),
+        )
+        obs = Composite(
+            agents=agents,
+            taken=b1(K),
+            step_index=Unbounded(shape=(1,), dtype=torch.int64),
+            map_index=Unbounded(shape=(1,), dtype=torch.int64),
+            shape=(),
+        )
+        act = Composite(
+            agents=Composite(
+                action=Categorical(n=N_ACTIONS, shape=(K,), dtype=torch.int64), shape=(K,)
+            ),
+            shape=(),
+        )
+        rew = Composite(
+            agents=Composite(reward=Unbounded(shape=(K, 1), dtype=torch.float32), shape=(K,)),
+            shape=(),
+        )
+        d = lambda *s: Categorical(n=2, shape=s, dtype=torch.bool)  # noqa: E731
+        done = Composite(done=d(1), terminated=d(1), truncated=d(1), shape=())
+        dev = self.device
+        self.observation_spec = obs.expand(B).to(dev)
+        self.action_spec = act.expand(B).to(dev)
+        self.reward_spec = rew.expand(B).to(dev)
+        self.done_spec = done.expand(B).to(dev)
+
+    def _set_seed(self, seed: int | None):
+        self.rng.manual_seed(int(seed) if seed is not None else 0)
+        return seed
+
+    def rand_action(self, tensordict: TensorDictBase | None = None):
+        """Uniform random actions from the env's own generator (reproducible under ``set_seed``)."""
+        B, K = self.batch_size[0], self.n_agents
+        a = torch.randint(0, N_ACTIONS, (B, K), generator=self.rng).to(self.device)
+        if tensordict is None:
+            tensordict = TensorDict({}, batch_size=self.batch_size, device=self.device)
+        tensordict.set(("agents", "action"), a)
+        return tensordict
+
+    # ------------------------------------------------------------------ helpers
+    def coords(self, cell: torch.Tensor) -> torch.Tensor:
+        W, H = self.tables.width, self.tables.height
+        return torch.stack(
+            [(cell // H).float() / max(W - 1, 1), (cell % H).float() / max(H - 1, 1)], dim=-1
+        )
+
+    def _obs(self, took, entered, bonus, reward=None) -> TensorDict:
+        B, K = self.pos.shape
+        term_w = self.taken.all(1, keepdim=True)
+        trunc_w = (self.steps[:, None] >= self.max_steps) & ~term_w
+        a_term = self.finished[..., None]
+        a_trunc = trunc_w[:, None, :].expand(B, K, 1) & ~a_term
+        agents = {
+            **self.observer(self.map_idx, self.pos, self.taken, self.steps),
+            "cell": self.pos.clone(),
+            "coords": self.coords(self.pos),
+            "took_target": took[..., None],
+            "entered_roi": entered[..., None],
+            "team_bonus": bonus[..., None],
+            "terminated": a_term.clone(),
+            "truncated": a_trunc,
+            "done": a_term | a_trunc,
+        }
+        if reward is not None:
+            agents["reward"] = reward[..., None]
+        return TensorDict(
+            {
+                "agents": TensorDict(agents, batch_size=(B, K), device=self.device),
+                "taken": self.taken.clone(),
+                "step_index": self.steps[:, None].clone(),
+                "map_index": self.map_idx[:, None].clone(),
+                "terminated": term_w,
+                "truncated": trunc_w,
+                "done": term_w | trunc_w,
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _zeros(self):
+        B, K = self.pos.shape
+        f = torch.zeros(B, K, dtype=torch.bool, device=self.device)
+        return f, f.clone(), torch.zeros(B, K, dtype=torch.float32, device=self.device)
+
+    # ------------------------------------------------------------------ EnvBase
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.batch_size[0]
+        mask = None
+        if tensordict is not None:
+            r = tensordict.get("_reset", None)
+            if r is not None:
+                mask = r.reshape(B, -1).any(-1)
+            ra = tensordict.get(("agents", "_reset"), None)
+            if ra is not None:
+                ma = ra.reshape(B, -1).any(-1)
+                mask = ma if mask is None else (mask | ma)
+        if mask is None:
+            mask = torch.ones(B, dtype=torch.bool, device=self.device)
+        mask = mask.to(self.device)
+        if self.resample_maps:
+            self._draw_maps(mask)
+        reset_worlds(self.ctx, self.st, mask)
+        self.over = self.over & ~mask
+        self.trajectory = [self.pos.clone()]
+        return self._obs(*self._zeros())
+
+    def _draw_maps(self, mask: torch.Tensor) -> None:
+        """A fresh map from the pool for every masked world, drawn from the env's generator (one draw
+        per world, masked or not, so the stream does not depend on which worlds reset)."""
+        B, M = self.batch_size[0], len(self.worlds)
+        draw = torch.randint(0, M, (B,), generator=self.rng).to(self.device)
+        self.st.map_idx.copy_(torch.where(mask, draw, self.st.map_idx))
+
+    def _check_action(self, a) -> torch.Tensor:
+        B, K = self.pos.shape
+        if a is None:
+            raise ValueError("action: missing ('agents', 'action') in the input tensordict")
+        if not isinstance(a, torch.Tensor):
+            raise ValueError(f"action: expected a tensor, got {type(a).__name__}")
+        if a.dtype.is_floating_point or a.dtype == torch.bool or a.dtype.is_complex:
+            raise ValueError(f"action: expected an integer tensor, got dtype {a.dtype}")
+        if a.shape == (B, K, 1):
+            a = a.squeeze(-1)
+        if tuple(a.shape) != (B, K):
+            raise ValueError(f"action: expected shape [B, K] = [{B}, {K}], got {list(a.shape)}")
+        if bool(((a < 0) | (a >= N_ACTIONS)).any()):
+            bad = a[(a < 0) | (a >= N_ACTIONS)][0].item()
+            raise ValueError(
+                f"action: got {bad}, allowed values are 0 (up), 1 (down), 2 (left), 3 (right)"
+            )
+        return a.to(torch.int64)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        a = self._check_action(tensordict.get(("agents", "action"), None))
+        running = ~self.over
+        st = self.st
+        out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
+        r = dynamics.step_rewards(self.scheme, out)
+        success, end = close_step(self.ctx, st, out, r, running)
+        self.over = self.over | end
+        bonus = episode_bonus(self.scheme, st, end, success)
+        self.trajectory.append(self.pos.clone())
+        return self._obs(out.took, out.entered_roi, bonus, r)
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, mode: str | None = None, world: int = 0, trajectories: bool = False):
+        """``rgb_array``: every world as a ``uint8`` tensor ``[B, 8 * M2, 8 * M1, 3]``; ``ansi`` (or
+        ``ascii``): world ``world``'s map with agents as digits (k mod 10); ``human``: print every world;
+        ``rgb``: a matplotlib picture ``[H, W, 3]`` of world ``world`` (with ``trajectories``)."""
+        mode = self.render_mode if mode is None else mode
+        if mode == "rgb_array":
+            return self.pixels()
+        if mode == "human":
+            for b in range(self.batch_size[0]):
+                print(f"world {b}, step {int(self.steps[b])}:\n{self._ascii(b)}\n")
+            return None
+        if mode in ("ansi", "ascii"):
+            return self._ascii(world)
+        if mode == "rgb":
+            from swarmq_torch.envs.render import world_rgb
+
+            w, xy = self.worlds[int(self.map_idx[world])], self._xy(world)
+            traj = None
+            if trajectories and self.trajectory:
+                traj = torch.stack([t[world] for t in self.trajectory]).cpu()
+            return world_rgb(w, agents=xy, trajectories=traj)
+        raise ValueError(
+            f"mode: got {mode!r}, allowed values are 'rgb_array', 'ansi', 'human', 'ascii', 'rgb'"
+        )
+
+    def _xy(self, b: int) -> list:
+        H = self.tables.height
+        return [(int(s) // H, int(s) % H) for s in self.pos[b]]
+
+    def _ascii(self, b: int) -> str:
+        return self.worlds[int(self.map_idx[b])].to_ascii(mark_areas=True, agents=self._xy(b))
+
+    def pixels(self, cell_px: int = CELL_PX) -> torch.Tensor:
+        """``[B, cell_px * M2, cell_px * M1, 3]`` uint8 pictures of every world, top row first."""
+        B, K = self.pos.shape
+        W, H, S = self.tables.width, self.tables.height, self.tables.n_states
+        col = {
+            k: torch.tensor(v, dtype=torch.uint8, device=self.device) for k, v in COLOURS.items()
+        }
+        m = self.map_idx
+        img = col["free"].expand(B, S, 3).clone()
+        img[self.base_mask[m]] = col["base"]
+        img[self.tables.in_roi[m]] = col["roi"]
+        img[self.obstacle_mask[m]] = col["obstacle"]
+        rows = torch.arange(B, device=self.device)[:, None].expand(B, K)
+        tg = self.tables.targets[m]
+        img[rows[~self.taken], tg[~self.taken]] = col["free_target"]
+        img[rows[self.taken], tg[self.taken]] = col["taken_target"]
+        img[rows, self.pos] = col["agent"]
+        img = img.reshape(B, W, H, 3).transpose(1, 2).flip(1)  # [B, H, W, 3], top row first
+        return img.repeat_interleave(cell_px, 1).repeat_interleave(cell_px, 2).contiguous()

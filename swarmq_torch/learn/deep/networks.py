@@ -1,0 +1,106 @@
+"""Q-networks for the deep methods, built from TorchRL's parts, and the deep SIE sharing rule.
+
+``value_network`` is a :class:`~torchrl.modules.MultiAgentMLP` over ``("agents", "observation")``
+``[*, K, F]`` giving ``("agents", "action_value")`` ``[*, K, A]``:
+
+* ``dqn`` and ``dqn-sie``: ``K`` independent networks (``share_params=False``; agent ``k``'s
+  observations only ever pass through network ``k``);
+* ``dqn-shared``: one network for every agent (``share_params=True``). Agents are interchangeable in
+  this task (any agent may take any target), so the shared network gets no agent id.
+
+``policy`` adds :class:`~torchrl.modules.QValueModule` (greedy action, its value) and ``explorer``
+:class:`~torchrl.modules.EGreedyModule` (epsilon annealed linearly by ``explorer.step(frames)``).
+
+Deep SIE (:func:`share_max`), the counterpart of Eq. 6: on a batch of recently visited observations
+``o`` (every agent's), each network ``k`` is regressed toward ``Q*(o, a) = max_j Q_j(o, a)``, the
+element-wise maximum over the agents' networks, by ``steps`` Adam steps on
+``mean_k,o,a (Q_k(o, a) - Q*(o, a))**2`` with ``Q*`` fixed before the first step. In the table, Eq. 6
+copies each agent's best-known value of a state-action pair to every agent; here the same copy is done
+where a network can be written to: on observations the team has seen. What it guarantees (tested):
+each network's values on the shared batch end within the regression's tolerance of ``Q*``, so at
+least ``Q* - tol``. The table's "non-zero" clause (a zero entry is "never updated") has no network
+counterpart: every output of a network is an estimate, so the maximum is over all of them.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+
+from swarmq_torch.sim.world import N_ACTIONS
+
+OBS_KEY = ("agents", "observation")
+VALUE_KEY = ("agents", "action_value")
+ACTION_KEY = ("agents", "action")
+
+
+def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth: int, device=None):
+    """``[*, K, F] -> [*, K, A]`` Q-values: ``K`` MLPs (or one, ``shared``) of ``depth`` hidden layers
+    of ``hidden`` units with ReLU."""
+    from torchrl.modules import MultiAgentMLP
+
+    net = MultiAgentMLP(
+        n_agent_inputs=n_inputs,
+        n_agent_outputs=N_ACTIONS,
+        n_agents=n_agents,
+        centralised=False,
+        share_params=shared,
+        depth=depth,
+        num_cells=hidden,
+        activation_class=torch.nn.ReLU,
+        device=device,
+    )
+    return TensorDictModule(net, in_keys=[OBS_KEY], out_keys=[VALUE_KEY])
+
+
+def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_end: float,
+                   eps_frames: int):  # fmt: skip
+    """``(policy, explorer, egreedy)``: the greedy Q-value policy, the same with epsilon-greedy
+    exploration, and the exploration module (call ``egreedy.step(frames)`` to anneal it)."""
+    from torchrl.modules import EGreedyModule, QValueModule
+
+    qvalue = QValueModule(
+        spec=action_spec,
+        action_value_key=VALUE_KEY,
+        out_keys=[ACTION_KEY, VALUE_KEY, ("agents", "chosen_action_value")],
+    )
+    policy = TensorDictSequential(value, qvalue)
+    egreedy = EGreedyModule(
+        spec=action_spec,
+        eps_init=eps_start,
+        eps_end=eps_end,
+        annealing_num_steps=eps_frames,
+        action_key=ACTION_KEY,
+    )
+    return policy, TensorDictSequential(policy, egreedy), egreedy
+
+
+def all_networks_on(value: TensorDictModule, obs: torch.Tensor, n_agents: int) -> torch.Tensor:
+    """``obs [N, F]`` -> ``[N, K, A]``: every agent's network on every observation."""
+    x = obs[:, None, :].expand(obs.shape[0], n_agents, obs.shape[1])
+    return value.module(x)
+
+
+def share_max(value: TensorDictModule, opt: torch.optim.Optimizer, obs: torch.Tensor,
+              n_agents: int, steps: int) -> dict:  # fmt: skip
+    """Deep SIE: regress every network toward the element-wise max over the networks on ``obs [N, F]``
+    (see the module docstring). Returns the mean and largest shortfall ``max(Q* - Q_k, 0)`` before
+    and after, and the final loss."""
+    with torch.no_grad():
+        q0 = all_networks_on(value, obs, n_agents)
+        target = q0.amax(1, keepdim=True).expand_as(q0)
+    loss = torch.zeros(())
+    for _ in range(steps):
+        loss = (all_networks_on(value, obs, n_agents) - target).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        gap1 = (target - all_networks_on(value, obs, n_agents)).clamp(min=0)
+    gap0 = target - q0
+    return {
+        "gap_before": float(gap0.mean()),
+        "gap_after": float(gap1.mean()),
+        "max_gap_after": float(gap1.max()),
+        "loss": float(loss.detach()),
+    }
