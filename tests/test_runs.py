@@ -17,7 +17,7 @@ from swarmq_torch.runs.folder import (
     read_checkpoint,
     save_run,
 )
-from swarmq_torch.runs.folder import folder as runs
+from swarmq_torch.runs import folder as runs
 from swarmq_torch.sim.world import WorldConfig
 
 
