@@ -17,16 +17,17 @@ from pathlib import Path
 
 import torch
 
-from swarmq_torch.learn.deep.dqn import DQN_METHODS, DQNConfig, train_dqn
+from swarmq_torch.learn.deep.config import DQN_METHODS, DQNConfig
 from swarmq_torch.runs.evaluation import evaluate_run
-from swarmq_torch.sim.maps import MapDistribution, heldout_maps
+from swarmq_torch.runs.lifecycle import train
+from swarmq_torch.sim.maps import heldout_maps
 from swarmq_torch.sim.metrics import mean_std, welch_t
 
 #: The 20 x 20 setting of the issue: 10-20 % obstacles, 8 agents, held-out maps from the same range.
-SMALL = {"maps.width": 20, "maps.height": 20, "maps.agents": 8, "maps.density_min": 0.1,
-         "maps.density_max": 0.2, "maps.heldout_density_min": None,
-         "maps.heldout_density_max": None, "max_steps": 150, "frames": 250_000,
-         "eps_frames": 125_000}  # fmt: skip
+SMALL = {"task.world.width": 20, "task.world.height": 20, "task.world.agents": 8,
+         "task.maps.density_min": 0.1, "task.maps.density_max": 0.2,
+         "task.maps.heldout_density_min": None, "task.maps.heldout_density_max": None,
+         "task.max_steps": 150, "frames": 250_000, "eps_frames": 125_000}  # fmt: skip
 SEEDS = (0, 1, 2)
 #: Fields every run of this script sets (``--threads``): two parts can then run side by side.
 COMMON: dict = {}
@@ -41,12 +42,14 @@ def _train(cfg: DQNConfig, out: Path) -> dict:
         s = json.loads(done.read_text())
         return {**s, "wall_seconds": s["collect_seconds"] + s["learn_seconds"]}
     t = time.perf_counter()
-    s = train_dqn(cfg, out=out, force=True, progress=True).summary
+    s = train(cfg, out=out, force=True, progress=True).summary()
     return {**s, "wall_seconds": time.perf_counter() - t}
 
 
-def _maps_file(path: Path, dist: MapDistribution, n: int) -> str:
-    path.write_text(json.dumps([w.to_dict() for w in heldout_maps(dist, n)]))
+def _maps_file(path: Path, cfg: DQNConfig, n: int) -> str:
+    path.write_text(
+        json.dumps([w.to_dict() for w in heldout_maps(cfg.task.world, cfg.task.maps, n)])
+    )
     return str(path)
 
 
@@ -59,10 +62,10 @@ def paper(out: Path) -> dict:
     res = {}
     base = DQNConfig()
     scale = {
-        "K=4": MapDistribution(agents=4),
-        "K=9": MapDistribution(agents=9),
-        "30x30, K=16": MapDistribution(width=30, height=30),
-        "20x20, K=16": MapDistribution(width=20, height=20),
+        "K=4": base.replace({"task.world.agents": 4}),
+        "K=9": base.replace({"task.world.agents": 9}),
+        "30x30, K=16": base.replace({"task.world.width": 30, "task.world.height": 30}),
+        "20x20, K=16": base.replace({"task.world.width": 20, "task.world.height": 20}),
     }
     files = {
         k: _maps_file(out / f"heldout_{i}.json", d, 50) for i, (k, d) in enumerate(scale.items())
@@ -149,7 +152,7 @@ TABULAR_EPISODES = (100, 200, 500, 1000, 1500, 2000, 3000, 4000)
 def tabular(out: Path, n_maps: int = 5) -> dict:
     """SQL-SIE trained on each of the first held-out paper maps (1 trial): after how many episodes its
     greedy team steps (mean of 10 greedy episodes) reach each network's zero-shot team steps there."""
-    from swarmq_torch import TrainConfig, evaluate, train
+    from swarmq_torch import TrainConfig, evaluate
     from swarmq_torch.sim.maps import heldout_seed
 
     zero_shot = {
@@ -159,9 +162,8 @@ def tabular(out: Path, n_maps: int = 5) -> dict:
     for i in range(n_maps):
         curve = []
         for E in TABULAR_EPISODES:
-            cfg = TrainConfig(
-                method="sql-sie", trials=1, episodes=E, world={"seed": heldout_seed(i)}
-            )
+            cfg = TrainConfig.from_dict({"method": "sql-sie", "trials": 1, "episodes": E,
+                                         "task": {"world": {"seed": heldout_seed(i)}}})  # fmt: skip
             t = time.perf_counter()
             r = train(cfg, progress=False)
             wall = time.perf_counter() - t

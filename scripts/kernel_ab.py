@@ -25,9 +25,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def load_then(rev: str):
     """The kernel module of commit ``rev``, importable next to the current package."""
+    path = "swarmq_torch/learn/tabular/numba_cpu.py"
+    old = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", f"{rev}:{path}"]).returncode
+    if old:  # before the layered layout
+        path = "swarmq_torch/backends/numba_cpu.py"
     src = subprocess.run(
-        ["git", "-C", str(ROOT), "show", f"{rev}:swarmq_torch/backends/numba_cpu.py"],
-        capture_output=True, text=True, check=True,
+        ["git", "-C", str(ROOT), "show", f"{rev}:{path}"], capture_output=True, text=True, check=True,
     ).stdout  # fmt: skip
     src = src.replace("from .state import", "from swarmq_torch.learn.tabular.state import")
     folder = Path(tempfile.gettempdir()) / f"swarmq-kernel-{rev}"
@@ -49,20 +52,14 @@ def kernel(which: str, rev: str):
 
 
 def setup(B: int, episodes: int = 100_000):
-    import torch
+    from swarmq_torch import TrainConfig
+    from swarmq_torch.learn.tabular.build import build_run
 
-    from swarmq_torch import TrainConfig, WorldConfig
-    from swarmq_torch.learn.tabular.state import new_state
-    from swarmq_torch.learn.tabular.train import _tables_for, make_context, trial_worlds
-
-    world = WorldConfig() if B else WorldConfig(width=4, height=4, agents=1)
-    cfg = TrainConfig(method="sql", trials=max(B, 1), episodes=episodes, eps_decay=0.0, world=world)
-    tables = _tables_for(cfg, trial_worlds(cfg), "cpu")
-    ctx = make_context(cfg, tables)
-    n = cfg.batch
-    q1 = torch.zeros(n, tables.n_agents, tables.n_states, 4)
-    st = new_state(ctx, n, q1, torch.zeros(n, 1, 1, 4), cfg.map_indices(), torch.arange(n), "cpu")
-    return ctx, st
+    world = {} if B else {"width": 4, "height": 4, "agents": 1}
+    cfg = TrainConfig.from_dict({"method": "sql", "trials": max(B, 1), "episodes": episodes,
+                                 "eps_decay": 0.0, "task": {"world": world}})  # fmt: skip
+    run = build_run(cfg, device="cpu")
+    return run.ctx, run.st
 
 
 def compile_seconds(which: str, rev: str) -> float:

@@ -85,7 +85,10 @@ class Int(Check):
 
     def check(self, name, v):
         if not _is_int(v) or not (self.lo <= v <= self.hi):
-            raise err(name, f"must be {self.describe()}, got {v!r}")
+            shown = (
+                f"an integer of {len(str(v))} digits" if _is_int(v) and abs(v) > 10**30 else repr(v)
+            )
+            raise err(name, f"must be {self.describe()}, got {shown}")
         return v
 
     def bad_values(self) -> list:
@@ -106,7 +109,12 @@ class Float(Check):
         return f"a finite number in {lb}{self.lo}, {self.hi}{rb}"
 
     def check(self, name, v):
-        ok = _is_real(v) and math.isfinite(v)
+        try:
+            ok = _is_real(v) and math.isfinite(v)
+        except OverflowError:  # an integer too large for a float (e.g. 400 digits)
+            raise err(
+                name, f"must be {self.describe()}, got an integer of {len(str(v))} digits"
+            ) from None
         if ok:
             ok = (v > self.lo if self.lo_open else v >= self.lo) and (
                 v < self.hi if self.hi_open else v <= self.hi
@@ -261,10 +269,13 @@ class Table(Check):
 @dataclasses.dataclass(frozen=True)
 class Nested(Check):
     """A nested config: an instance of ``cls``, or a dict of its fields (``cls.from_dict(d, name)``,
-    so errors name the dotted field)."""
+    so errors name the dotted field). With ``default`` (a factory), a dict is laid over the default
+    instance's fields, so a family that nests ``cls`` with other defaults keeps them for the keys a
+    dict leaves out (``{"world": {"width": 20}}`` keeps the family's other task fields)."""
 
     cls: type = object
     what: str = "fields"
+    default: Any = None
 
     def describe(self) -> str:
         return f"a table of {self.what}"
@@ -273,11 +284,23 @@ class Nested(Check):
         if isinstance(v, self.cls):
             return v
         if isinstance(v, dict):
+            if self.default is not None:
+                v = deep_merge(dataclasses.asdict(self.default()), v)
             return self.cls.from_dict(v, name)
         raise err(name, f"expected {self.describe()}, got {v!r}")
 
     def bad_values(self) -> list:
         return [*super().bad_values(), 5, "x", [1]]
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """``over`` laid on ``base``: tables merge key by key, any other value replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = (
+            deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        )
+    return out
 
 
 def checked(default=dataclasses.MISSING, check: Check | None = None, factory=dataclasses.MISSING):
@@ -298,6 +321,133 @@ def validate_fields(obj) -> None:
     """Run every field's check on ``obj`` and store the normalised values."""
     for name, chk in field_checks(type(obj)).items():
         object.__setattr__(obj, name, chk(name, getattr(obj, name)))
+
+
+def field_docs(cls) -> dict[str, str]:
+    """``{name: docstring}`` of a dataclass's fields: the string literal written under each field
+    (its attribute docstring), read from the source of ``cls`` and its bases, first line joined."""
+    import ast
+    import inspect
+    import textwrap
+
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object or not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for a, b in zip(body, body[1:]):
+            if (
+                isinstance(a, ast.AnnAssign)
+                and isinstance(a.target, ast.Name)
+                and isinstance(b, ast.Expr)
+                and isinstance(getattr(b, "value", None), ast.Constant)
+                and isinstance(b.value.value, str)
+            ):
+                out[a.target.id] = " ".join(b.value.value.split())
+    return out
+
+
+class ConfigBase:
+    """The plumbing every config dataclass shares: dicts, files, dotted overrides, re-validation,
+    and the renames of older versions (``RENAMED``: old dotted key -> new dotted key, applied when a
+    dict is read, so old config files and run folders still load)."""
+
+    #: ``{old dotted key: new dotted key}``: fields renamed since an earlier version.
+    RENAMED: dict[str, str] = {}
+    #: ``{old dotted key: what to write instead}``: fields whose meaning changed (refused).
+    RETIRED: dict[str, str] = {}
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, prefix: str = ""):
+        if isinstance(d, dict):
+            refuse_retired(flatten(d), cls.RETIRED)
+            d = migrate(d, cls.RENAMED)
+        return from_dict(cls, d, prefix)
+
+    def replace(self, overrides: dict | None = None, **kw):
+        """A copy with fields replaced; keys may be dotted (``{"task.world.width": 20}``). The one
+        override path of the CLI, the experiments and the sweeps."""
+        import copy
+
+        d = copy.deepcopy(self.to_dict())
+        over = {**(overrides or {}), **kw}
+        refuse_retired(over, type(self).RETIRED)
+        apply_overrides(d, migrate(over, type(self).RENAMED, flat=True))
+        return type(self).from_dict(d)
+
+    def checked(self):
+        """The same config validated again (a field set after construction is checked here), or a
+        :class:`ConfigError` naming the field: what every entry point runs first."""
+        return type(self).from_dict(self.to_dict())
+
+    def save(self, path) -> None:
+        from swarmq_torch.io import atomic_write_text
+
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=2))
+
+
+def refuse_retired(flat: dict, retired: dict[str, str]) -> None:
+    for key in flat:
+        for old, why in retired.items():
+            if key == old or key.startswith(old + "."):
+                raise err(old, f"no longer a field: {why}")
+
+
+#: Renames applied so far in this process (old key -> new key), reported once each by the CLI.
+RENAMES_SEEN: dict[str, str] = {}
+
+
+def migrate(d: dict, renamed: dict[str, str], flat: bool = False) -> dict:
+    """``d`` with every renamed key moved to its new place (``flat``: ``d`` holds dotted keys).
+    A value given under both names is refused, naming both."""
+    if not renamed:
+        return d
+    import copy
+
+    if flat:
+        out, late = {}, {}
+        for k, v in d.items():
+            new = _renamed_key(k, renamed)
+            if new != k:
+                RENAMES_SEEN[k] = new
+            if new in out or new in late:
+                raise err(new, f"given twice (also as {k!r}, its old name)")
+            # An old key that now lies inside another given key's table (bonus ->
+            # task.rewards.bonus beside rewards) is applied after that table, as it was before.
+            inside = new != k and any(new.startswith(o + ".") for o in map(_new_of(renamed), d))
+            (late if inside else out)[new] = v
+        return {**out, **late}
+    flat_d = flatten(d)
+    if not any(_renamed_key(k, renamed) != k for k in flat_d):
+        return d
+    return apply_overrides({}, copy.deepcopy(migrate(flat_d, renamed, flat=True)))
+
+
+def _new_of(renamed):
+    return lambda key: _renamed_key(key, renamed)
+
+
+def _renamed_key(key: str, renamed: dict[str, str]) -> str:
+    for old in sorted(renamed, key=len, reverse=True):
+        if key == old or key.startswith(old + "."):
+            return renamed[old] + key[len(old) :]
+    return key
+
+
+def get_dotted(d: dict, key: str):
+    """``d["a"]["b"]`` for ``key = "a.b"``; ``KeyError`` when a part is missing."""
+    for part in key.split("."):
+        if not isinstance(d, dict) or part not in d:
+            raise KeyError(key)
+        d = d[part]
+    return d
 
 
 # --------------------------------------------------------------------------- dicts and files
@@ -336,9 +486,18 @@ def load_file(path, what: str = "config") -> Any:
         except tomllib.TOMLDecodeError as e:
             raise err(what, f"{p} is not valid TOML: {e}") from None
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_no_duplicate_keys)
     except json.JSONDecodeError as e:
         raise err(what, f"{p} is not valid JSON: {e}") from None
+
+
+def _no_duplicate_keys(pairs):
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise err("config", f"key {k!r} is given twice in one table")
+        d[k] = v
+    return d
 
 
 def parse_assignment(item: str, option: str = "--set") -> tuple[str, Any]:

@@ -26,3 +26,20 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip)
+
+
+def tabular(**kw):
+    """A tabular config from keyword arguments, those of the task (``max_steps``, ``world``,
+    ``rewards``, ``agent_blocking``, ...) gathered into ``task``; ``bonus`` is ``rewards.bonus``."""
+    import dataclasses
+
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.sim.task import TaskConfig
+
+    names = {f.name for f in dataclasses.fields(TaskConfig)}
+    task = {k: kw.pop(k) for k in list(kw) if k in names}
+    if "bonus" in kw:
+        task["rewards"] = {**(task.get("rewards") or {}), "bonus": kw.pop("bonus")}
+    if isinstance(task.get("world"), WorldConfig):
+        task["world"] = dataclasses.asdict(task["world"])
+    return TrainConfig.from_dict({**kw, "task": task})

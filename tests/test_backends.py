@@ -3,16 +3,12 @@
 import pytest
 import torch
 
-from conftest import SMALL
+from conftest import SMALL, tabular
 from swarmq_torch.learn.tabular import backends
+from swarmq_torch.learn.tabular.build import fresh_state, make_context, tables_for, trial_worlds
 from swarmq_torch.learn.tabular.config import TrainConfig
-from swarmq_torch.learn.tabular.train import (
-    _tables_for,
-    fresh_state,
-    make_context,
-    pretrain_roi,
-    trial_worlds,
-)
+from swarmq_torch.learn.tabular.roi import pretrain_roi
+from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import WorldConfig
 
 pytestmark = pytest.mark.skipif(
@@ -46,7 +42,7 @@ CASES = [
 
 
 def make(kw, backend):
-    cfg = TrainConfig(
+    cfg = tabular(
         **{
             "trials": 3,
             "episodes": 12,
@@ -60,7 +56,7 @@ def make(kw, backend):
         }
     )
     worlds = trial_worlds(cfg)
-    tb = _tables_for(cfg, worlds, "cpu")
+    tb = tables_for(cfg, worlds, "cpu")
     ctx = make_context(cfg, tb)
     B = cfg.batch
     if cfg.spec.decompose:
@@ -92,9 +88,11 @@ def test_numba_equals_torch_step_for_step(kw):
 
 
 def test_roi_pretraining_equal_across_backends():
-    cfg = TrainConfig(method="sql-sie", trials=2, roi_episodes=80, world=WorldConfig(**SMALL))
-    a = pretrain_roi(TrainConfig(**{**cfg.__dict__, "backend": "torch"}), trial_worlds(cfg))
-    b = pretrain_roi(TrainConfig(**{**cfg.__dict__, "backend": "numba"}), trial_worlds(cfg))
+    cfg = TrainConfig(
+        method="sql-sie", trials=2, roi_episodes=80, task=TaskConfig(world=WorldConfig(**SMALL))
+    )
+    a = pretrain_roi(cfg.replace(backend="torch"), trial_worlds(cfg))
+    b = pretrain_roi(cfg.replace(backend="numba"), trial_worlds(cfg))
     assert torch.equal(a.qroi, b.qroi) and torch.equal(a.steps, b.steps)
 
 
@@ -116,9 +114,11 @@ def test_the_kernel_arguments_are_packed_by_name():
 
     if not numba_cpu.AVAILABLE:
         pytest.skip("numba is not installed")
-    cfg = TrainConfig(method="sql-sie", trials=2, episodes=3, world=WorldConfig(**SMALL))
+    cfg = TrainConfig(
+        method="sql-sie", trials=2, episodes=3, task=TaskConfig(world=WorldConfig(**SMALL))
+    )
     worlds = trial_worlds(cfg)
-    tables = _tables_for(cfg, worlds, "cpu")
+    tables = tables_for(cfg, worlds, "cpu")
     ctx = make_context(cfg, tables)
     st = fresh_state(cfg, ctx, torch.zeros(2, 1, 1, 4), "cpu")
     names = numba_cpu.kernel_params()

@@ -9,15 +9,15 @@ import pytest
 
 SMALLW = [
     "--set",
-    "world.width=12",
+    "task.world.width=12",
     "--set",
-    "world.height=12",
+    "task.world.height=12",
     "--set",
-    "world.roi_size=4",
+    "task.world.roi_size=4",
     "--set",
-    "world.base_size=4",
+    "task.world.base_size=4",
     "--set",
-    "max_steps=120",
+    "task.max_steps=120",
 ]
 
 
@@ -89,7 +89,7 @@ def test_reproduce_parts(tmp_path, what):
         "--quiet",
         *SMALLW,
         "--set",
-        "world.agents=4",
+        "task.world.agents=4",
         "--set",
         "roi_episodes=60",
         "--out",
@@ -98,7 +98,7 @@ def test_reproduce_parts(tmp_path, what):
     if what == "sensitivity":  # the fidelity sweeps: tests/test_fidelity.py
         args.append("--no-fidelity")
     if what == "exp3":  # a 5x5 ROI holds the 3x3 box of K = 9 but not the 4x4 of K = 16
-        args[-2:-2] = ["--set", "world.roi_size=5", "--set", "world.base_size=5"]
+        args[-2:-2] = ["--set", "task.world.roi_size=5", "--set", "task.world.base_size=5"]
     t0 = time.perf_counter()
     swarmq(*args)
     elapsed = time.perf_counter() - t0
@@ -217,9 +217,9 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err
     assert "checkpoint saved" in err
-    from swarmq_torch.runs.folder import read_checkpoint
+    from swarmq_torch.runs.checkpoint import read_checkpoint
 
-    done = int(read_checkpoint(out / "checkpoint.pt").state.ep.min())
+    done = int(read_checkpoint(out / "checkpoint.pt").payload["state"]["ep"].min())
     assert 0 < done < 100000
     # Resume and finish: the saved episodes are kept and the run completes (episodes may change).
     p = swarmq("train", "--resume", "--quiet", "--episodes", str(done + 20), "--out", str(out))
@@ -230,21 +230,44 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(tmp_path):
 def test_toml_config_file(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text(
-        'method = "sql-d"\ntrials = 1\nepisodes = 20\nmax_steps = 80\n'
+        'method = "sql-d"\ntrials = 1\nepisodes = 20\n[task]\nmax_steps = 80\n'
+        "[task.world]\nwidth = 12\nheight = 12\nagents = 4\nroi_size = 4\nbase_size = 4\n"
+    )
+    out = tmp_path / "run"
+    p = swarmq("train", "--config", str(cfg), "--quiet", "--out", str(out))
+    assert "note:" not in p.stderr
+    saved = json.loads((out / "config.json").read_text())["task"]
+    assert saved["world"]["width"] == 12 and saved["max_steps"] == 80
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[task.world]\nwidht = 12\n")
+    p = swarmq("train", "--config", str(bad), "--out", str(out), check=False)
+    assert p.returncode == 2 and "task.world.widht" in p.stderr
+
+
+def test_a_config_file_of_the_previous_version_still_trains_with_a_note(tmp_path):
+    cfg = tmp_path / "old.toml"
+    cfg.write_text(
+        'method = "sql-d"\ntrials = 1\nepisodes = 20\nmax_steps = 80\nbonus = "none"\n'
         "[world]\nwidth = 12\nheight = 12\nagents = 4\nroi_size = 4\nbase_size = 4\n"
     )
     out = tmp_path / "run"
-    swarmq("train", "--config", str(cfg), "--quiet", "--out", str(out))
-    saved = json.loads((out / "config.json").read_text())
-    assert saved["method"] == "sql-d" and saved["world"]["width"] == 12 and saved["max_steps"] == 80
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[world]\nwidht = 12\n")
-    p = swarmq("train", "--config", str(bad), "--out", str(out), check=False)
-    assert p.returncode == 2 and "world.widht" in p.stderr
+    p = swarmq("train", "--config", str(cfg), "--quiet", "--out", str(out))
+    assert "note: 'world.width' is now 'task.world.width'" in p.stderr
+    saved = json.loads((out / "config.json").read_text())["task"]
+    assert saved["world"]["width"] == 12 and saved["max_steps"] == 80
 
 
 # --------------------------------------------------------------------------- bad input, in process
-SMALL_RUN = ["--trials", "2", "--episodes", "20", "--quiet", *SMALLW, "--set", "world.agents=4"]
+SMALL_RUN = [
+    "--trials",
+    "2",
+    "--episodes",
+    "20",
+    "--quiet",
+    *SMALLW,
+    "--set",
+    "task.world.agents=4",
+]
 
 
 def run_main(capsys, *args):
@@ -312,10 +335,22 @@ def test_cli_refuses_a_non_empty_folder_and_force_starts_over(finished_run, caps
         (["train", *SMALL_RUN, "--out", "FILE/sub"], "out: "),
         (["train", "--config", "LIST", "--out", "OUT"], "holds a list"),
         (["train", "--config", "BROKEN", "--out", "OUT"], "broken.json is not valid JSON: "),
-        (["train", "--set", "world=5", "--set", "world.width=3", "--out", "OUT"], "world: is 5"),
-        (["train", "--set", "world.seed=1.5", "--out", "OUT"], "world.seed: must be an integer"),
-        (["train", "--set", 'world.seed="x"', "--out", "OUT"], "world.seed: must be an integer"),
-        (["train", "--set", "world.ascii_map=5", "--out", "OUT"], "world.ascii_map: expected"),
+        (
+            ["train", "--set", "task.world=5", "--set", "task.world.width=3", "--out", "OUT"],
+            "task.world: is 5",
+        ),
+        (
+            ["train", "--set", "task.world.seed=1.5", "--out", "OUT"],
+            "task.world.seed: must be an integer",
+        ),
+        (
+            ["train", "--set", 'world.seed="x"', "--out", "OUT"],
+            "task.world.seed: must be an integer",
+        ),
+        (
+            ["train", "--set", "task.world.ascii_map=5", "--out", "OUT"],
+            "task.world.ascii_map: expected",
+        ),
         (["train", "--set", 'agent_blocking="false"', "--out", "OUT"], "agent_blocking: must be"),
         (
             ["train", "--set", 'rewards={"collision": -Infinity}', "--out", "OUT"],
@@ -395,7 +430,7 @@ def test_two_trainings_into_one_folder_at_once(tmp_path, capsys):
 def test_sweep_command_smoke(tmp_path):
     out = tmp_path / "sweep"
     swarmq("sweep", "--engine", "local", "--grid", "method=sql,sql-sie", "--trials", "1",
-           "--episodes", "10", "--quiet", *SMALLW, "--set", "world.agents=4",
+           "--episodes", "10", "--quiet", *SMALLW, "--set", "task.world.agents=4",
            "--set", "roi_episodes=20", "--out", str(out))  # fmt: skip
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert [r["status"] for r in rows] == ["done", "done"] and (out / "report.md").is_file()
@@ -405,7 +440,7 @@ def test_train_with_a_preset_and_a_set_after_it(tmp_path):
     out = tmp_path / "run"
     swarmq("train", "--method", "sql-d", "--trials", "1", "--episodes", "20", "--quiet",
            "--preset", "paper-closest", "--set", "q_init=0.002", *SMALLW,
-           "--set", "world.agents=4", "--set", "roi_episodes=20", "--out", str(out))  # fmt: skip
+           "--set", "task.world.agents=4", "--set", "roi_episodes=20", "--out", str(out))  # fmt: skip
     saved = json.loads((out / "config.json").read_text())
     assert saved["q_init"] == 0.002 and saved["metric_failed"] == "excluded"
     summary = json.loads((out / "summary.json").read_text())

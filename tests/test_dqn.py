@@ -9,25 +9,30 @@ import torch
 from tensordict import TensorDict
 
 from swarmq_torch.config import ConfigError, field_checks
-from swarmq_torch.learn.deep.dqn import REPLAY_KEYS, DQNConfig, DQNRun, make_loss, train_dqn
+from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.networks import (
     all_networks_on,
     policy_modules,
     share_max,
     value_network,
 )
+from swarmq_torch.learn.deep.run import REPLAY_KEYS, DeepRun, make_loss
+from swarmq_torch.runs.lifecycle import train
 from swarmq_torch.sim.maps import MapDistribution
 
 #: 8 x 8, 2 agents: small enough to learn in seconds.
-TINY_MAPS = dict(width=8, height=8, agents=2, density_min=0.0, density_max=0.1, n_train=32)
+TINY_TASK = dict(max_steps=40, view_radius=2, world=dict(width=8, height=8, agents=2),
+                 maps=dict(density_min=0.0, density_max=0.1, n_train=32))  # fmt: skip
+#: Frames of one collection of ``tiny()``.
+BATCH = 64
 
 
-def tiny(**kw) -> DQNConfig:
-    base = dict(frames=2048, num_envs=8, steps_per_batch=8, max_steps=40, eval_max_steps=40,
+def tiny(task=None, **kw) -> DQNConfig:
+    base = dict(frames=2048, num_envs=8, steps_per_batch=8, eval_max_steps=40,
                 learning_starts=256, batch_size=16, buffer_size=2000, eps_frames=1000, hidden=32,
-                view_radius=2, eval_maps=4, threads=1, log_seconds=1e9, maps=TINY_MAPS,
-                checkpoint_every=10**9)  # fmt: skip
-    return DQNConfig(**{**base, **kw})
+                eval_maps=4, threads=1, log_seconds=1e9, checkpoint_frames=10**9)  # fmt: skip
+    t = {**TINY_TASK, **(task or {})}
+    return DQNConfig.from_dict({**base, **kw, "task": t})
 
 
 def _spec(K):
@@ -139,12 +144,9 @@ def test_sharing_uses_each_agents_own_network():
 
 
 def test_replay_holds_world_transitions_and_samples_what_was_written():
-    run = DQNRun(tiny())
-    from swarmq_torch.learn.deep.dqn import _collector
-
-    col = _collector(run, 64)
-    data = next(iter(col))
-    col.shutdown()
+    run = DeepRun(tiny())
+    data = next(iter(run.collector))
+    run.collector.shutdown()
     flat = data.reshape(-1).select(*REPLAY_KEYS)
     run.buffer.extend(flat)
     assert len(run.buffer) == 64
@@ -155,7 +157,9 @@ def test_replay_holds_world_transitions_and_samples_what_was_written():
     written = {tuple(o.flatten().tolist()) for o in flat["agents", "observation"][:, 0]}
     assert all(tuple(o.flatten().tolist()) in written for o in s["agents", "observation"][:, 0])
     # The buffer is a ring: writing past capacity keeps the newest items.
-    small = DQNRun(tiny(buffer_size=50)).buffer
+    other = DeepRun(tiny(buffer_size=50))
+    other.collector.shutdown()
+    small = other.buffer
     small.extend(flat)
     assert len(small) == 50
 
@@ -166,82 +170,96 @@ def _weights(res):
 
 @pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie"])
 def test_same_seed_same_weights(method):
-    cfg = tiny(method=method, share_period=1, share_steps=2, eval_maps=0)
-    a, b = _weights(train_dqn(cfg, progress=False)), _weights(train_dqn(cfg, progress=False))
+    cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=0)
+    a, b = _weights(train(cfg)), _weights(train(cfg))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    c = _weights(train_dqn(cfg.replace(seed=1), progress=False))
+    c = _weights(train(cfg.replace(seed=1)))
     assert any(not torch.equal(a[k], c[k]) for k in a)
 
 
 def test_sie_shares_and_dqn_does_not():
-    sie = train_dqn(
-        tiny(method="dqn-sie", share_period=1, share_steps=2, eval_maps=0), progress=False
-    )
-    plain = train_dqn(tiny(method="dqn", eval_maps=0), progress=False)
-    assert sie.summary["shares"] > 0 and plain.summary["shares"] == 0
-    assert sie.summary["last_share"]["observations"] > 0
+    sie = train(tiny(method="dqn-sie", distill_every=8, distill_steps=2, eval_maps=0))
+    plain = train(tiny(method="dqn", eval_maps=0))
+    assert sie.summary()["shares"] > 0 and plain.summary()["shares"] == 0
+    assert sie.summary()["last_share"]["observations"] > 0
 
 
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
 def test_resume_is_exact(tmp_path, method):
-    cfg = tiny(method=method, share_period=1, share_steps=2, eval_maps=2)
-    whole = train_dqn(cfg, out=tmp_path / "whole", progress=False)
+    cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2)
+    whole = train(cfg, out=tmp_path / "whole")
     part = tmp_path / "part"
-    train_dqn(cfg, out=part, progress=False, stop_after=3)
+    train(cfg, out=part, stop_after=3 * BATCH)
     with pytest.raises(ConfigError, match="lr"):
-        train_dqn(cfg.replace(lr=1e-3), out=part, resume=True, progress=False)
-    resumed = train_dqn(cfg, out=part, resume=True, progress=False)
+        train(cfg.replace(lr=1e-3), out=part, resume=True)
+    with pytest.raises(ConfigError, match="^frames: 128 is below the 192 frames"):
+        train(cfg.replace(frames=128), out=part, resume=True)
+    resumed = train(cfg, out=part, resume=True)
     a, b = _weights(whole), _weights(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "whole" / "episodes.csv").read_text() == (part / "episodes.csv").read_text()
-    assert whole.summary["heldout"]["team_steps"] == resumed.summary["heldout"]["team_steps"]
+    assert whole.summary()["heldout"]["team_steps"] == resumed.summary()["heldout"]["team_steps"]
 
 
 def test_run_folder_is_never_overwritten(tmp_path):
     cfg = tiny(frames=256, eval_maps=1)
-    train_dqn(cfg, out=tmp_path, progress=False)
+    train(cfg, out=tmp_path)
     assert {"config.json", "maps.json", "episodes.csv", "summary.json", "checkpoint.pt"} <= {
         p.name for p in tmp_path.iterdir()
     }
     with pytest.raises(ConfigError, match="not empty"):
-        train_dqn(cfg, out=tmp_path, progress=False)
+        train(cfg, out=tmp_path)
     maps = json.loads((tmp_path / "maps.json").read_text())
     assert min(maps["heldout_seeds"]) >= 2**31 > max(maps["train_seeds"])
 
 
+def _forge(path, edit):
+    """Edit a checkpoint's payload and give it a matching content hash (a deliberate forgery)."""
+    from swarmq_torch.runs.checkpoint import digest
+
+    ck = torch.load(path, weights_only=True)
+    edit(ck)
+    ck["digest"] = digest({k: v for k, v in ck.items() if k != "digest"})
+    torch.save(ck, path)
+
+
 def test_a_tampered_checkpoint_is_refused(tmp_path):
     cfg = tiny(frames=256, eval_maps=0)
-    train_dqn(cfg, out=tmp_path, progress=False)
-    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    ck["env"]["state"]["pos"] = ck["env"]["state"]["pos"] + 10_000
-    torch.save(ck, tmp_path / "checkpoint.pt")
+    train(cfg, out=tmp_path)
+
+    def far(ck):
+        ep = ck["payload"]["env"]["episode"]
+        ep["pos"] = ep["pos"] + 10_000
+
+    _forge(tmp_path / "checkpoint.pt", far)
     with pytest.raises(ValueError, match="pos"):
-        train_dqn(cfg.replace(frames=512), out=tmp_path, resume=True, progress=False)
+        train(cfg.replace(frames=512), out=tmp_path, resume=True)
 
 
 def test_a_tampered_replay_buffer_is_refused(tmp_path):
     cfg = tiny(frames=256, eval_maps=0)
-    train_dqn(cfg, out=tmp_path, progress=False)
-    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    store = ck["buffer"]["_storage"]["_storage"]
-    store["agents.action"][0, 0] = 7
-    torch.save(ck, tmp_path / "checkpoint.pt")
+    train(cfg, out=tmp_path)
+
+    def bad_action(ck):
+        ck["payload"]["buffer"]["_storage"]["_storage"]["agents.action"][0, 0] = 7
+
+    _forge(tmp_path / "checkpoint.pt", bad_action)
     with pytest.raises(ValueError, match="action"):
-        train_dqn(cfg.replace(frames=512), out=tmp_path, resume=True, progress=False)
+        train(cfg.replace(frames=512), out=tmp_path, resume=True)
 
 
 def test_tiny_map_is_learned():
     """8 x 8, 2 agents, held-out maps: greedy success >= 0.9 (about 20 s on 2 cores)."""
-    cfg = tiny(frames=50_000, num_envs=16, eps_frames=25_000, learning_starts=500, batch_size=32,
-               updates_per_batch=4, hidden=128, view_radius=3, max_steps=50, eval_max_steps=50,
-               eval_maps=50, threads=2)  # fmt: skip
-    h = train_dqn(cfg, progress=False).summary["heldout"]
+    cfg = tiny({"view_radius": 3, "max_steps": 50}, frames=50_000, num_envs=16, eps_frames=25_000,
+               learning_starts=500, batch_size=32, updates_per_batch=4, hidden=128,
+               eval_max_steps=50, eval_maps=50, threads=2)  # fmt: skip
+    h = train(cfg).summary()["heldout"]
     assert h["success_rate"]["mean"] >= 0.9, h
 
 
 # --------------------------------------------------------------------------- bad input
 def _cases():
-    for prefix, cls in (("config", DQNConfig), ("maps", MapDistribution)):
+    for prefix, cls in (("config", DQNConfig), ("task.maps", MapDistribution)):
         for name, chk in field_checks(cls).items():
             for i, bad in enumerate(chk.bad_values()):
                 yield pytest.param(prefix, name, bad, id=f"{prefix}.{name}-{i}")
@@ -252,7 +270,8 @@ def test_every_new_option_refuses_bad_values_naming_it(prefix, name, bad):
     if prefix == "config":
         build, where = (lambda v: DQNConfig.from_dict({name: v})), name
     else:
-        build, where = (lambda v: DQNConfig.from_dict({"maps": {name: v}})), f"maps.{name}"
+        build = lambda v: DQNConfig.from_dict({"task": {"maps": {name: v}}})  # noqa: E731
+        where = f"task.maps.{name}"
     with pytest.raises(ConfigError) as e:
         build(bad)
     assert e.value.field == where and str(e.value).startswith(f"{where}: ")
@@ -261,11 +280,12 @@ def test_every_new_option_refuses_bad_values_naming_it(prefix, name, bad):
 @pytest.mark.parametrize(
     "d,field",
     [
-        ({"eps_start": 0.1, "eps_end": 0.5}, "eps_end"),
-        ({"maps": {"density_min": 0.3, "density_max": 0.1}}, "maps.density_min"),
-        ({"rewards": {"target": "x"}}, "rewards.target"),
-        ({"rewards": {"nope": 1}}, "rewards.nope"),
-        ({"maps": {"nope": 1}}, "maps.nope"),
+        ({"eps0": 0.1, "eps_min": 0.5}, "eps_min"),
+        ({"task": {"maps": {"density_min": 0.3, "density_max": 0.1}}}, "task.maps.density_min"),
+        ({"task": {"rewards": {"target": "x"}}}, "task.rewards.target"),
+        ({"task": {"rewards": {"nope": 1}}}, "task.rewards.nope"),
+        ({"task": {"maps": {"nope": 1}}}, "task.maps.nope"),
+        ({"task": {"maps": None}}, "task.maps"),
         ({"nope": 1}, "nope"),
     ],
 )
@@ -278,12 +298,12 @@ def test_inconsistent_options_name_the_field(d, field):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_cuda_without_a_device_is_refused_naming_device(tmp_path):
     with pytest.raises(ValueError, match="device"):
-        train_dqn(tiny(device="cuda"), out=tmp_path / "run", progress=False)
+        train(tiny(device="cuda"), out=tmp_path / "run")
     assert not (tmp_path / "run" / "config.json").exists()
 
 
 def test_prioritized_replay_is_refused_where_torchrl_lacks_it():
-    from swarmq_torch.learn.deep.dqn import _check_prioritized
+    from swarmq_torch.learn.deep.config import _check_prioritized
 
     try:
         _check_prioritized()
@@ -292,4 +312,4 @@ def test_prioritized_replay_is_refused_where_torchrl_lacks_it():
         with pytest.raises(ConfigError, match="prioritized"):
             tiny(prioritized=True)
     else:  # TorchRL's segment trees are there: prioritised replay runs
-        train_dqn(tiny(prioritized=True, eval_maps=0), progress=False)
+        train(tiny(prioritized=True, eval_maps=0))

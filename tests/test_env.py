@@ -7,6 +7,7 @@ from torchrl.envs.utils import check_env_specs
 from conftest import SMALL, tiny_world
 from swarmq_torch.envs.formation import FormationEnv
 from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import RIGHT, UP, WorldConfig, make_world
 
 
@@ -201,24 +202,24 @@ def test_the_env_and_the_training_loop_share_the_episode_layer(method):
     """Replaying the training loop's own actions in FormationEnv gives the same cells and step rewards,
     ends episodes at the same steps, and pays the team bonus that training applies."""
     from conftest import SMALL
+    from swarmq_torch.learn.tabular.build import (
+        env_for,
+        fresh_state,
+        make_context,
+        tables_for,
+        trial_worlds,
+    )
     from swarmq_torch.learn.tabular.config import TrainConfig
     from swarmq_torch.learn.tabular.roi import pretrain_roi
     from swarmq_torch.learn.tabular.torch_ref import step_once
-    from swarmq_torch.learn.tabular.train import (
-        _tables_for,
-        fresh_state,
-        make_context,
-        trial_worlds,
-    )
     from swarmq_torch.sim.world import WorldConfig
 
-    cfg = TrainConfig(method=method, trials=2, episodes=3, max_steps=40, eps_decay=0.3,
-                      bonus="td", map_per_trial=True, world=WorldConfig(**SMALL))  # fmt: skip
+    cfg = TrainConfig(method=method, trials=2, episodes=3, eps_decay=0.3, map_per_trial=True, task=TaskConfig(max_steps=40, world=WorldConfig(**SMALL), rewards={'bonus': 'td'}))  # fmt: skip
     worlds = trial_worlds(cfg)
-    ctx = make_context(cfg, _tables_for(cfg, worlds, "cpu"))
+    ctx = make_context(cfg, tables_for(cfg, worlds, "cpu"))
     qroi = pretrain_roi(cfg, worlds).qroi if cfg.spec.decompose else torch.zeros(2, 1, 1, 4)
     st = fresh_state(cfg, ctx, qroi, "cpu")
-    env = FormationEnv.from_config(cfg.replace(obs="cell"))
+    env = env_for(cfg.replace({"task.obs": "cell"}))
     td = env.reset()
     ends = 0
     while int(st.ep.min()) < cfg.episodes and int(st.ep.max()) < cfg.episodes:

@@ -17,6 +17,7 @@ from torchrl.record import PixelRenderTransform
 from conftest import SMALL, tiny_world
 from swarmq_torch.envs.formation import CELL_PX, COLOURS, FormationEnv
 from swarmq_torch.sim.observations import LOCAL_CHANNELS, OBS_KINDS
+from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import WorldConfig, make_world
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -244,13 +245,18 @@ def test_the_torchrl_recipe_learns(tmp_path):
     assert json.loads(out.read_text())["success_rate"] >= 0.9
 
 
-def test_env_from_a_train_config():
+def test_env_from_a_task_and_from_a_train_config():
+    from swarmq_torch.learn.tabular.build import env_for
     from swarmq_torch.learn.tabular.config import TrainConfig
 
-    cfg = TrainConfig(method="sql-sie", trials=3, obs="coords", view_radius=2, world=small())
-    env = FormationEnv.from_config(cfg)
+    cfg = TrainConfig(
+        method="sql-sie", trials=3, task=TaskConfig(obs="coords", view_radius=2, world=small())
+    )
+    env = env_for(cfg)
     assert env.batch_size == torch.Size([3]) and env.observer.kind == "coords"
     assert env.tables.roi_border == "wall" and env.scheme == cfg.reward_scheme()
-    per_trial = FormationEnv.from_config(cfg.replace(map_per_trial=True, obs="local"))
+    bare = FormationEnv.from_config(cfg.task, batch_size=2)  # the task alone: SQL's rewards
+    assert bare.tables.roi_border == "free" and bare.scheme.roi == 0.0
+    per_trial = env_for(cfg.replace({"map_per_trial": True, "task.obs": "local"}))
     assert len(per_trial.worlds) == 3 and per_trial.observer.r == 2
     check_env_specs(per_trial)

@@ -6,20 +6,21 @@ import math
 import pytest
 import torch
 
-from conftest import SMALL
+from conftest import SMALL, tabular
 from swarmq_torch import TrainConfig, WorldConfig, train
 from swarmq_torch.config import ConfigError
 from swarmq_torch.learn.tabular import torch_ref
+from swarmq_torch.learn.tabular.build import fresh_state, make_context, tables_for, trial_worlds
 from swarmq_torch.learn.tabular.rules import initial_table
 from swarmq_torch.learn.tabular.state import RunState
-from swarmq_torch.learn.tabular.train import _tables_for, fresh_state, make_context, trial_worlds
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim.metrics import read_episodes
+from swarmq_torch.sim.task import TaskConfig
 
 
 def tiny(**kw) -> TrainConfig:
     base = dict(trials=2, episodes=30, max_steps=80, roi_episodes=30, world=WorldConfig(**SMALL))
-    return TrainConfig(**{**base, **kw})
+    return tabular(**{**base, **kw})
 
 
 # --------------------------------------------------------------------------- initial tables
@@ -56,7 +57,7 @@ def test_noise_reaches_the_training_tables_and_the_first_share_covers_every_cell
 def test_step_reward_is_added_to_every_move_of_an_active_agent():
     cfg = tiny(method="sql", rewards={"step": -0.25})
     worlds = trial_worlds(cfg)
-    tb = _tables_for(cfg, worlds, "cpu")
+    tb = tables_for(cfg, worlds, "cpu")
     scheme = cfg.reward_scheme()
     B, K = 1, tb.n_agents
     pos = tb.starts[:1].clone()
@@ -102,7 +103,7 @@ def test_step_schedule_decays_per_step_of_the_world():
     assert eps[0] == 1.0 and eps[1] == pytest.approx(0.99) and eps[-1] == pytest.approx(0.05)
     assert math.isnan(float(cfg.epsilon()[0]))  # no single epsilon per episode
     worlds = trial_worlds(cfg)
-    ctx = make_context(cfg, _tables_for(cfg, worlds, "cpu"))
+    ctx = make_context(cfg, tables_for(cfg, worlds, "cpu"))
     st: RunState = fresh_state(cfg, ctx, torch.zeros(cfg.batch, 1, 1, 4), "cpu")
     for _ in range(200):
         torch_ref.step_once(ctx, st)
@@ -128,7 +129,7 @@ def test_bad_values_of_the_new_options_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         TrainConfig(**{field: value})
     with pytest.raises(ConfigError, match="rewards.step"):
-        TrainConfig(rewards={"step": float("nan")})
+        TrainConfig(task=TaskConfig(rewards={"step": float("nan")}))
 
 
 # --------------------------------------------------------------------------- metric readings
@@ -285,7 +286,10 @@ def test_a_small_fidelity_study_runs_scores_and_reports(tmp_path, monkeypatch):
     ]  # fmt: skip
     monkeypatch.setattr(fidelity, "SCREENS", screens)
     base = TrainConfig(
-        episodes=20, max_steps=60, roi_episodes=20, floor_episode=10, world=WorldConfig(**SMALL)
+        episodes=20,
+        roi_episodes=20,
+        floor_episode=10,
+        task=TaskConfig(max_steps=60, world=WorldConfig(**SMALL)),
     )
     res = fidelity.run_fidelity(base, tmp_path, screen_trials=1, final_trials=2, finalists=2, max_parallel=1,
                                 quiet=True)  # fmt: skip

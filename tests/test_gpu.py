@@ -3,9 +3,8 @@
 import pytest
 import torch
 
-from conftest import SMALL
-from swarmq_torch.learn.tabular.config import TrainConfig
-from swarmq_torch.learn.tabular.train import train
+from conftest import SMALL, tabular
+from swarmq_torch.runs.lifecycle import train
 from swarmq_torch.sim.world import WorldConfig
 
 
@@ -23,8 +22,8 @@ def test_cuda_matches_cpu(method):
         backend="torch",
         world=WorldConfig(**SMALL),
     )
-    cpu = train(TrainConfig(**kw))
-    gpu = train(TrainConfig(device="cuda", **kw))
+    cpu = train(tabular(**kw))
+    gpu = train(tabular(device="cuda", **kw))
     # Trajectories are integer-exact; tables may differ by float rounding only.
     assert torch.equal(cpu.metrics["team_steps"], gpu.metrics["team_steps"].cpu())
     assert torch.allclose(cpu.q1, gpu.q1.cpu(), atol=1e-5)

@@ -12,8 +12,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from swarmq_torch.config import ConfigError
-from swarmq_torch.runs.evaluation import greedy_episodes, summarise
-from swarmq_torch.sim.dynamics import sql_rewards
+from swarmq_torch.envs.rollout import greedy_episodes
 from swarmq_torch.sim.maps import (
     MapDistribution,
     distance_fields,
@@ -23,9 +22,12 @@ from swarmq_torch.sim.maps import (
     train_maps,
     train_seed,
 )
-from swarmq_torch.sim.world import bfs
+from swarmq_torch.sim.metrics import summarise
+from swarmq_torch.sim.task import TaskConfig
+from swarmq_torch.sim.world import WorldConfig, bfs
 
-SMALL = MapDistribution(width=12, height=12, agents=4, density_min=0.1, density_max=0.2, n_train=8)
+LAYOUT = WorldConfig(width=12, height=12, agents=4)
+SMALL = MapDistribution(density_min=0.1, density_max=0.2, n_train=8)
 
 
 def test_train_and_heldout_seeds_are_disjoint_and_fixed():
@@ -34,27 +36,27 @@ def test_train_and_heldout_seeds_are_disjoint_and_fixed():
     assert len(ho) == 2000 and not tr & ho
     assert max(tr) < 2**31 <= min(ho)
     a, b = (
-        heldout_maps(SMALL, 3),
-        heldout_maps(SMALL.__class__(**{**SMALL.to_dict(), "seed": 9}), 3),
+        heldout_maps(LAYOUT, SMALL, 3),
+        heldout_maps(LAYOUT, SMALL.__class__(**{**SMALL.to_dict(), "seed": 9}), 3),
     )
     assert a == b  # held-out maps do not depend on the training seed
 
 
 def test_densities_and_starts_follow_the_distribution():
     d = MapDistribution(**{**SMALL.to_dict(), "starts": "mixed", "anywhere_fraction": 0.5})
-    ws = train_maps(d)
+    ws = train_maps(LAYOUT, d)
     free_cells = 12 * 12
     dens = [w.obstacles.sum() / free_cells for w in ws]
     assert all(0.1 - 1e-9 <= x <= 0.2 + 1e-9 for x in dens)
     anywhere = [w.meta.get("starts") == "anywhere" for w in ws]
     assert sum(anywhere) == 4
-    for w in heldout_maps(d, 4):  # held-out: the layout's starts, in the base
+    for w in heldout_maps(LAYOUT, d, 4):  # held-out: the layout's starts, in the base
         x0, y0, bw, bh = w.base
         assert all(x0 <= x < x0 + bw and y0 <= y < y0 + bh for x, y in w.starts)
 
 
 def test_distance_fields_are_bfs():
-    ws = train_maps(SMALL)
+    ws = train_maps(LAYOUT, SMALL)
     f = distance_fields(ws)
     for m in (0, 5):
         w = ws[m]
@@ -106,7 +108,7 @@ def test_env_draws_a_map_from_the_pool_at_every_reset():
 
     from swarmq_torch.envs.formation import FormationEnv
 
-    ws = train_maps(SMALL)
+    ws = train_maps(LAYOUT, SMALL)
     env = FormationEnv(ws, batch_size=3, resample_maps=True, seed=4, max_steps=5)
     check_env_specs(env)
     seen = set()
@@ -147,12 +149,13 @@ def _policy(a):
 def test_evaluation_on_a_map_with_a_known_answer():
     # Row 0 (top): agent 0 walks right 3 cells to T; row 1: agent 1 walks right 1 cell.
     ws = load_maps_rows(["A..T", "..AT"])
-    rows = greedy_episodes(_policy(3), ws, 20, sql_rewards(), 2, False)
+    task = TaskConfig(max_steps=20, view_radius=2)
+    rows = greedy_episodes(_policy(3), ws, task)
     r = rows[0]
     assert r == {"success_rate": 1.0, "agent_success_rate": 1.0, "team_steps": 3.0,
                  "sum_of_costs": 4.0, "lower_bound": 3.0, "optimality_gap": 0.0}  # fmt: skip
     # Always up: nobody arrives; team steps is the limit, every agent costs the limit.
-    r = greedy_episodes(_policy(0), ws, 20, sql_rewards(), 2, False)[0]
+    r = greedy_episodes(_policy(0), ws, task)[0]
     assert r["success_rate"] == 0.0 and r["team_steps"] == 20.0 and r["sum_of_costs"] == 40.0
     s = summarise(rows + rows)
     assert s["team_steps"] == {"mean": 3.0, "std": 0.0, "n": 2}
@@ -169,16 +172,17 @@ def _cli(*args, cwd=None):
                           text=True, cwd=cwd, timeout=600)  # fmt: skip
 
 
-TINY_SETS = ["--set", "maps.width=8", "--set", "maps.height=8", "--set", "maps.n_train=8",
-             "--set", "num_envs=4", "--set", "max_steps=20", "--set", "eval_max_steps=20",
-             "--set", "learning_starts=64", "--set", "batch_size=8", "--set", "hidden=16",
-             "--set", "view_radius=2", "--set", "eval_maps=2", "--set", "threads=1"]  # fmt: skip
+TINY_SETS = ["--set", "task.world.width=8", "--set", "task.world.height=8",
+             "--set", "task.maps.n_train=8", "--set", "num_envs=4", "--set", "task.max_steps=20",
+             "--set", "eval_max_steps=20", "--set", "learning_starts=64", "--set", "batch_size=8",
+             "--set", "hidden=16", "--set", "task.view_radius=2", "--set", "eval_maps=2",
+             "--set", "threads=1"]  # fmt: skip
 
 
 def test_cli_train_and_evaluate_a_deep_run(tmp_path):
     out = tmp_path / "run"
     p = _cli("train", "--method", "dqn-sie", "--agents", "2", "--frames", "512", *TINY_SETS,
-             "--set", "share_period=1", "--out", str(out), "--quiet")  # fmt: skip
+             "--set", "distill_every=4", "--out", str(out), "--quiet")  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "held-out (2 maps)" in p.stdout
     (tmp_path / "m").mkdir()
@@ -219,10 +223,12 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path):
 @pytest.mark.parametrize(
     "args,match",
     [
-        (["train", "--method", "dqn", "--episodes", "5"], "episodes: a tabular option"),
+        (["train", "--method", "dqn", "--episodes", "5"], "episodes: an option of the tabular"),
         (["train", "--method", "dqn", "--preset", "paper-closest"], "preset"),
-        (["train", "--method", "sql", "--frames", "5"], "frames: a deep-method option"),
-        (["train", "--method", "dqn", "--set", "maps.density_max=2"], "maps.density_max"),
+        (["train", "--method", "sql", "--frames", "5"], "frames: an option of the deep"),
+        (["train", "--method", "dqn", "--set", "task.maps.density_max=2"], "task.maps.density_max"),
+        (["train", "--method", "dqn", "--set", "maps.density_max=2"], "task.maps.density_max"),
+        (["train", "--method", "dqn", "--set", "share_period=2"], "share_period: no longer"),
         (["train", "--method", "dqn", "--set", "gamma=-1"], "gamma"),
         (["evaluate", "--run", "NOPE", "--out", "x.json"], "run"),
     ],
@@ -241,9 +247,7 @@ def test_evaluate_a_tabular_run_on_its_own_maps(tmp_path):
     from swarmq_torch.runs.evaluation import evaluate_run
 
     # A corridor the greedy tables learn at once: the answer is 3 steps for the one agent.
-    cfg = TrainConfig(method="sql", trials=2, episodes=300, backend="torch",
-                      world={"ascii_map": ["A..T", "...."], "roi": [3, 1, 1, 1],
-                             "base": [0, 1, 1, 1]})  # fmt: skip
+    cfg = TrainConfig(method='sql', trials=2, episodes=300, backend='torch', task=TaskConfig(world={'ascii_map': ['A..T', '....'], 'roi': [3, 1, 1, 1], 'base': [0, 1, 1, 1]}))  # fmt: skip
     train(cfg, out=tmp_path / "run", progress=False)
     rep = evaluate_run(tmp_path / "run", episodes=3)
     assert rep["maps"] == "train" and len(rep["per_map"]) == 2

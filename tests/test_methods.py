@@ -3,27 +3,23 @@
 import pytest
 import torch
 
+from conftest import tabular
 from swarmq_torch.learn.tabular import backends
+from swarmq_torch.learn.tabular.build import make_context, trial_worlds
 from swarmq_torch.learn.tabular.config import TrainConfig
 from swarmq_torch.learn.tabular.state import new_state
-from swarmq_torch.learn.tabular.train import make_context, trial_worlds
 from swarmq_torch.sim.dynamics import build_tables
+from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import DOWN, RIGHT, UP, WorldConfig
 
 BACKENDS = backends.available("cpu")
 
 
 def setup(method, rows, roi, base, max_steps=50, **kw):
-    cfg = TrainConfig(
-        method=method,
-        trials=1,
-        episodes=1,
-        max_steps=max_steps,
-        eps0=0.0,
-        eps_min=0.0,
-        world=WorldConfig(ascii_map=rows, roi=roi, base=base, obstacle_density=0.0),
-        **kw,
-    )
+    cfg = tabular(
+        method=method, trials=1, episodes=1, eps0=0.0, eps_min=0.0, max_steps=max_steps,
+        world=WorldConfig(ascii_map=rows, roi=roi, base=base, obstacle_density=0.0), **kw,
+    )  # fmt: skip
     w = trial_worlds(cfg)[0]
     tb = build_tables(w, roi_border=cfg.resolved_roi_border())
     ctx = make_context(cfg, tb)
@@ -127,14 +123,13 @@ def test_sie_shares_only_at_period_boundaries(period):
     """Eq. 6 runs after every ``share_period``-th episode of a world and at no other time: right after
     such an episode every agent holds the same table, in between the tables differ."""
     from conftest import SMALL
+    from swarmq_torch.learn.tabular.build import fresh_state, tables_for
     from swarmq_torch.learn.tabular.roi import pretrain_roi
     from swarmq_torch.learn.tabular.torch_ref import step_once
-    from swarmq_torch.learn.tabular.train import _tables_for, fresh_state
 
-    cfg = TrainConfig(method="sql-sie", trials=1, episodes=7, max_steps=40, share_period=period,
-                      roi_episodes=30, world=WorldConfig(**SMALL))  # fmt: skip
+    cfg = TrainConfig(method='sql-sie', trials=1, episodes=7, share_period=period, roi_episodes=30, task=TaskConfig(max_steps=40, world=WorldConfig(**SMALL)))  # fmt: skip
     worlds = trial_worlds(cfg)
-    ctx = make_context(cfg, _tables_for(cfg, worlds, "cpu"))
+    ctx = make_context(cfg, tables_for(cfg, worlds, "cpu"))
     st = fresh_state(cfg, ctx, pretrain_roi(cfg, worlds).qroi, "cpu")
     seen = []
     while int(st.ep[0]) < cfg.episodes:

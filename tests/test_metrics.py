@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from swarmq_torch.sim.metrics import area_under_curve, mean_std, per_trial, welch_t
+from swarmq_torch.sim.task import TaskConfig
 
 
 def test_welch_t_known_values():
@@ -29,9 +30,9 @@ def test_area_under_curve():
 
 def test_team_steps_counts_unfinished_agents_as_the_step_limit():
     from swarmq_torch.learn.tabular import backends
+    from swarmq_torch.learn.tabular.build import make_context, trial_worlds
     from swarmq_torch.learn.tabular.config import TrainConfig
     from swarmq_torch.learn.tabular.state import new_state
-    from swarmq_torch.learn.tabular.train import make_context, trial_worlds
     from swarmq_torch.sim.dynamics import build_tables
     from swarmq_torch.sim.world import UP, WorldConfig
 
@@ -40,14 +41,16 @@ def test_team_steps_counts_unfinished_agents_as_the_step_limit():
         method="sql",
         trials=1,
         episodes=1,
-        max_steps=7,
         eps0=0,
         eps_min=0,
-        world=WorldConfig(
-            ascii_map=["T..", "...", "A.A", "..T"],
-            roi=[0, 3, 1, 1],
-            base=[0, 1, 1, 1],
-            obstacle_density=0,
+        task=TaskConfig(
+            max_steps=7,
+            world=WorldConfig(
+                ascii_map=["T..", "...", "A.A", "..T"],
+                roi=[0, 3, 1, 1],
+                base=[0, 1, 1, 1],
+                obstacle_density=0,
+            ),
         ),
     )
     w = trial_worlds(cfg)[0]

@@ -8,13 +8,14 @@ import torch
 from swarmq_torch import rng
 from swarmq_torch.learn.tabular.config import TrainConfig, epsilon_schedule
 from swarmq_torch.learn.tabular.rules import (
-    QTable,
     egreedy,
     greedy_action,
     q_update,
+    share_across_groups,
     share_average,
     share_best,
     share_within,
+    share_within_worlds,
 )
 
 f32 = torch.float32
@@ -79,10 +80,10 @@ def test_sie_sharing_nonzero_max_over_agents():
 
 
 def test_sie_share_selected_worlds_only():
-    q = QTable(torch.zeros(2, 2, 1, 4), 0.1, 0.9)
-    q.q[:, 0, 0, 0] = 1.0
-    q.share_within(torch.tensor([True, False]))
-    assert q.q[0, 1, 0, 0] == 1.0 and q.q[1, 1, 0, 0] == 0.0
+    q = torch.zeros(2, 2, 1, 4)
+    q[:, 0, 0, 0] = 1.0
+    share_within_worlds(q, torch.tensor([True, False]))
+    assert q[0, 1, 0, 0] == 1.0 and q[1, 1, 0, 0] == 0.0
 
 
 def test_sae_best_and_average():
@@ -93,10 +94,10 @@ def test_sae_best_and_average():
     assert torch.equal(B[1], Q[1, 0].expand(3, 2))
     Avg = share_average(Q)
     assert torch.allclose(Avg[0], Q[0].mean(0).expand(3, 2))
-    qt = QTable(Q.reshape(6, 1, 1, 2).clone(), 0.1, 0.9)
-    qt.share_across(torch.tensor([False, True]), 3, "best", score.reshape(-1))
-    assert torch.equal(qt.q.reshape(2, 3, 2)[0], Q[0]) and torch.equal(
-        qt.q.reshape(2, 3, 2)[1], Q[1, 0].expand(3, 2)
+    qt = Q.reshape(6, 1, 1, 2).clone()
+    share_across_groups(qt, torch.tensor([False, True]), 3, "best", score.reshape(-1))
+    assert torch.equal(qt.reshape(2, 3, 2)[0], Q[0]) and torch.equal(
+        qt.reshape(2, 3, 2)[1], Q[1, 0].expand(3, 2)
     )
 
 

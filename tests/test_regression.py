@@ -1,4 +1,4 @@
-"""Pinned outputs of small runs: any change of behaviour (a rule, a draw, an order of float operations)
+"""Pinned outputs of small runs (tabular and deep): any change of behaviour (a rule, a draw, an order of float operations)
 changes these hashes and must be deliberate. The hashes cover every per-episode metric, the final
 tables and the greedy evaluation; both backends give the same ones."""
 
@@ -9,6 +9,7 @@ import torch
 
 from conftest import SMALL
 from swarmq_torch import TrainConfig, WorldConfig, train
+from swarmq_torch.sim.task import TaskConfig
 
 PINNED = {
     "sql": "84d81e2150956b5f",
@@ -53,11 +54,45 @@ def test_pinned_small_runs(method, backend):
         method=method,
         trials=2,
         episodes=40,
-        max_steps=120,
         roi_episodes=50,
         backend=backend,
         sae_worlds=2,
-        world=WorldConfig(**SMALL),
+        task=TaskConfig(max_steps=120, world=WorldConfig(**SMALL)),
     )
     torch.set_num_threads(1)
     assert run_hash(train(cfg)) == PINNED[method]
+
+
+#: Final weights, updates, training episodes and held-out evaluation of small deep runs, pinned on
+#: the code before the one run lifecycle (``dqn.py``) and unchanged by it.
+DEEP_PINNED = {
+    "dqn": ("00c37e876d46c233", 180, 72),
+    "dqn-shared": ("4f0f4928f6f3d1c9", 180, 73),
+    "dqn-sie": ("984ac3a57dedab8e", 180, 72),
+}
+
+
+@pytest.mark.parametrize("method", list(DEEP_PINNED))
+def test_pinned_small_deep_runs(method):
+    from swarmq_torch import DQNConfig
+
+    cfg = DQNConfig.from_dict(dict(
+        method=method, frames=3072, num_envs=8, steps_per_batch=8, eval_max_steps=40,
+        learning_starts=256, batch_size=16, buffer_size=2000, eps_frames=1000, hidden=32,
+        eval_maps=8, threads=1, log_seconds=1e9, checkpoint_frames=10**9, distill_every=16,
+        distill_batch=64, distill_steps=3,
+        task=dict(max_steps=40, view_radius=2, world=dict(width=8, height=8, agents=2),
+                  maps=dict(density_min=0.0, density_max=0.1, n_train=32)),
+    ))  # fmt: skip
+    torch.set_num_threads(1)
+    res = train(cfg)
+    h = hashlib.sha256()
+    for k, v in sorted(res.value.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().contiguous().numpy().tobytes())
+    s = res.summary()
+    assert (h.hexdigest()[:16], s["updates"], s["train_episodes"]) == DEEP_PINNED[method]
+    ev = s["heldout"]
+    assert (ev["success_rate"]["mean"], ev["team_steps"]["mean"], ev["sum_of_costs"]["mean"]) == (
+        0.0, 40.0, 80.0,
+    )  # fmt: skip

@@ -9,6 +9,7 @@ import torch
 from swarmq_torch import rng
 from swarmq_torch.learn.tabular import numba_cpu as nb
 from swarmq_torch.learn.tabular.rules import greedy_action, q_update_, share_within
+from swarmq_torch.sim.task import TaskConfig
 
 pytestmark = pytest.mark.skipif(not nb.AVAILABLE, reason="numba not installed")
 G = torch.Generator().manual_seed(1234)
@@ -78,23 +79,17 @@ def test_share_at_a_cell_is_eq6():
 def test_the_plain_baseline_does_the_reference_work(kw):
     """The benchmark's plain loop follows the library's rules (sharing period included): the same
     tables and team steps as the torch reference, bit for bit."""
-    from conftest import SMALL
+    from conftest import SMALL, tabular
     from swarmq_torch.bench.plain_baseline import PlainRun
     from swarmq_torch.learn.tabular import backends
-    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn.tabular.build import fresh_state, make_context, tables_for, trial_worlds
     from swarmq_torch.learn.tabular.roi import pretrain_roi
-    from swarmq_torch.learn.tabular.train import (
-        _tables_for,
-        fresh_state,
-        make_context,
-        trial_worlds,
-    )
     from swarmq_torch.sim.world import WorldConfig
 
-    cfg = TrainConfig(trials=3, episodes=8, max_steps=60, eps_decay=0.2, roi_episodes=40,
-                      world=WorldConfig(**SMALL), **kw)  # fmt: skip
+    cfg = tabular(trials=3, episodes=8, eps_decay=0.2, roi_episodes=40, max_steps=60,
+                  world=WorldConfig(**SMALL), **kw)  # fmt: skip
     worlds = trial_worlds(cfg)
-    ctx = make_context(cfg, _tables_for(cfg, worlds, "cpu"))
+    ctx = make_context(cfg, tables_for(cfg, worlds, "cpu"))
     qroi = None
     if cfg.spec.decompose:
         one = pretrain_roi(cfg.replace(trials=1), worlds).qroi
@@ -115,11 +110,11 @@ def test_the_plain_baseline_does_the_reference_work(kw):
 def test_the_plain_baseline_refuses_options_it_does_not_cover():
     from conftest import SMALL
     from swarmq_torch.bench.plain_baseline import PlainRun
+    from swarmq_torch.learn.tabular.build import make_context, tables_for, trial_worlds
     from swarmq_torch.learn.tabular.config import TrainConfig
-    from swarmq_torch.learn.tabular.train import _tables_for, make_context, trial_worlds
     from swarmq_torch.sim.world import WorldConfig
 
-    cfg = TrainConfig(trials=1, method="sql-sae", world=WorldConfig(**SMALL))
-    ctx = make_context(cfg, _tables_for(cfg, trial_worlds(cfg), "cpu"))
+    cfg = TrainConfig(trials=1, method="sql-sae", task=TaskConfig(world=WorldConfig(**SMALL)))
+    ctx = make_context(cfg, tables_for(cfg, trial_worlds(cfg), "cpu"))
     with pytest.raises(ValueError, match="share_across"):
         PlainRun(ctx, 1)

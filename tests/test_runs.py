@@ -9,30 +9,24 @@ import torch
 from conftest import SMALL
 from swarmq_torch.config import ConfigError
 from swarmq_torch.learn.tabular.config import TrainConfig
-from swarmq_torch.learn.tabular.train import train
-from swarmq_torch.runs.folder import (
-    RunFolder,
-    RunInterrupted,
-    load_run,
-    read_checkpoint,
-    save_run,
-)
-from swarmq_torch.runs import folder as runs
-from swarmq_torch.sim.world import WorldConfig
+from swarmq_torch.runs.checkpoint import TABULAR_V2, _digest_v2, digest, read_checkpoint
+from swarmq_torch.runs.folder import RunFolder
+from swarmq_torch.runs.lifecycle import RunInterrupted, train
+from swarmq_torch.runs.results import load_run, save_run
 
 
-def small(**kw):
+def small(task=None, **kw):
+    """A small tabular run; ``task`` overrides the task's fields."""
     base = dict(
         trials=2,
         episodes=40,
-        max_steps=60,
         roi_episodes=30,
         checkpoint_every=10,
         chunk_steps=120,  # small kernel calls, so that stop_after stops early (no effect on results)
-        world=WorldConfig(**SMALL),
+        task={"max_steps": 60, "world": dict(SMALL), **(task or {})},
     )
     base.update(kw)
-    return TrainConfig(**base)
+    return TrainConfig.from_dict(base)
 
 
 def same(a, b):
@@ -64,24 +58,27 @@ def test_two_runs_cannot_share_a_folder(tmp_path):
     train(small(), out=tmp_path)  # the lock is gone with its holder
 
 
-def test_interrupted_before_the_first_checkpoint(tmp_path, monkeypatch):
-    import importlib
+def test_interrupted_before_the_first_checkpoint_starts_again_on_resume(tmp_path, monkeypatch):
+    """A run stopped during ROI pre-training has no checkpoint: --resume starts it again under its
+    own run id (the pre-training is deterministic, so it is the same run)."""
+    from swarmq_torch.learn.tabular import roi
 
-    T = importlib.import_module("swarmq_torch.learn.tabular.train")
+    real = roi.pretrain_roi
 
-    def ctrl_c(*a, **k):
-        raise KeyboardInterrupt
+    def stop_at_once(cfg, worlds, device, switch, should_stop):
+        return real(cfg, worlds, device, switch, lambda: True)
 
-    monkeypatch.setattr(T, "pretrain_roi", ctrl_c)
+    monkeypatch.setattr("swarmq_torch.learn.tabular.trainer.pretrain_roi", stop_at_once)
     with pytest.raises(RunInterrupted) as e:
         train(small(method="sql-d"), out=tmp_path)
     assert e.value.checkpoint is None and not (tmp_path / "checkpoint.pt").exists()
+    run_id = json.loads((tmp_path / "run.json").read_text())["run_id"]
     monkeypatch.undo()
-    with pytest.raises(ConfigError, match="interrupted before its first checkpoint"):
+    with pytest.raises(ConfigError, match="stopped before its first checkpoint"):
         train(small(method="sql-d"), out=tmp_path)
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        train(small(method="sql-d"), out=tmp_path, resume=True)
-    train(small(method="sql-d"), out=tmp_path, force=True)
+    res = train(small(method="sql-d"), out=tmp_path, resume=True)
+    assert json.loads((tmp_path / "run.json").read_text())["run_id"] == run_id
+    same(res, train(small(method="sql-d")))
 
 
 def test_an_unfinished_run_is_not_discarded_without_force(tmp_path):
@@ -122,12 +119,14 @@ def test_resume_names_every_changed_field(tmp_path):
     train(small(), out=tmp_path, stop_after=10)
     with pytest.raises(ConfigError) as e:
         train(
-            small(alpha=0.5, seed=7, world=WorldConfig(**{**SMALL, "agents": 2})),
+            small({"world": {**SMALL, "agents": 2}}, alpha=0.5, seed=7),
             out=tmp_path,
             resume=True,
         )
     msg = str(e.value)
-    assert msg.startswith("resume: ") and all(f in msg for f in ("alpha", "seed", "world.agents"))
+    assert msg.startswith("resume: ") and all(
+        f in msg for f in ("alpha", "seed", "task.world.agents")
+    )
 
 
 @pytest.mark.parametrize("method", ["sql-sie", "sql-sae"])
@@ -144,11 +143,11 @@ def test_an_edited_map_file_is_refused_and_render_uses_the_saved_worlds(tmp_path
     m = tmp_path / "map.txt"
     rows = ["....T.", ".....T", "..#...", "......", "......", "A.A..."]
     m.write_text("\n".join(rows))
-    wc = WorldConfig(obstacle_map=str(m), roi=[4, 4, 2, 2], base=[0, 0, 3, 1])
-    cfg = small(method="sql", world=wc, max_steps=30)
+    wc = {"obstacle_map": str(m), "roi": [4, 4, 2, 2], "base": [0, 0, 3, 1]}
+    cfg = small({"world": wc, "max_steps": 30}, method="sql")
     train(cfg, out=tmp_path / "run", stop_after=10)
     m.write_text("\n".join(["#...T."] + rows[1:]))
-    with pytest.raises(ConfigError, match="^world: the maps this config builds differ"):
+    with pytest.raises(ConfigError, match="^task.world: the maps this config builds differ"):
         train(cfg, out=tmp_path / "run", resume=True)
     m.unlink()
     monkeypatch.chdir("/")
@@ -158,10 +157,15 @@ def test_an_edited_map_file_is_refused_and_render_uses_the_saved_worlds(tmp_path
 
 # --------------------------------------------------------------------------- crafted checkpoints
 def _rewrite(path, edit, fix_digest=True):
+    """Edit a checkpoint's payload and config (``edit`` sees both in one dict), and, unless told
+    otherwise, give it a content hash that matches: what only a deliberate forgery would do."""
     raw = torch.load(path, weights_only=True)
-    edit(raw)
-    if fix_digest and all(isinstance(v, torch.Tensor) for v in raw["state"].values()):
-        raw["digest"] = runs._digest(raw)
+    view = {**raw["payload"], "config": raw["config"]}
+    edit(view)
+    raw["config"] = view.pop("config")
+    raw["payload"] = view
+    if fix_digest:
+        raw["digest"] = digest({k: v for k, v in raw.items() if k != "digest"})
     torch.save(raw, path)
 
 
@@ -225,11 +229,14 @@ def test_pos_on_an_obstacle_is_refused(unfinished, tmp_path):
 
     out = tmp_path / "run"
     shutil.copytree(unfinished, out)
+    from swarmq_torch.learn.tabular.trainer import validated_payload
+
     ck = read_checkpoint(out / "checkpoint.pt")
-    x, y = (int(v[0]) for v in ck.worlds[0].obstacles.nonzero())
+    worlds, _ = validated_payload(ck.payload, ck.config, ck.where)
+    x, y = (int(v[0]) for v in worlds[0].obstacles.nonzero())
     _rewrite(out / "checkpoint.pt", _state("pos", lambda t: t.fill_(x * SMALL["height"] + y)))
     with pytest.raises(ValueError, match="on an obstacle"):
-        read_checkpoint(out / "checkpoint.pt")
+        train(small(method="sql-d"), out=out, resume=True)
 
 
 def test_an_edited_checkpoint_fails_its_content_hash(unfinished, tmp_path):
@@ -278,28 +285,30 @@ def test_a_run_too_large_for_memory_is_refused_naming_the_field():
 
 
 def test_targets_outside_the_roi_are_refused_for_decomposed_methods():
-    w = WorldConfig(
-        **{**SMALL, "agents": 2, "formation": "explicit", "targets": [[11, 11], [5, 5]]}
-    )
-    with pytest.raises(ConfigError, match=r"^world.targets: target \(5, 5\) lies outside the ROI"):
-        train(small(method="sql-sie", world=w))
-    train(small(method="sql", world=w, episodes=5))  # fine without the decomposition
+    w = {**SMALL, "agents": 2, "formation": "explicit", "targets": [[11, 11], [5, 5]]}
+    with pytest.raises(
+        ConfigError, match=r"^task.world.targets: target \(5, 5\) lies outside the ROI"
+    ):
+        train(small({"world": w}, method="sql-sie"))
+    train(small({"world": w}, method="sql", episodes=5))  # fine without the decomposition
 
 
 def test_an_interrupt_during_a_threaded_chunk_leaves_a_whole_chunk():
     import signal
 
     from swarmq_torch.learn.tabular import numba_cpu
+    from swarmq_torch.learn.tabular.build import make_context, tables_for, trial_worlds
     from swarmq_torch.learn.tabular.state import new_state
-    from swarmq_torch.learn.tabular.train import _map_idx, _tables_for, make_context, trial_worlds
 
-    cfg = small(method="sql", trials=4, episodes=100000, max_steps=1000)
-    tables = _tables_for(cfg, trial_worlds(cfg), "cpu")
+    cfg = small({"max_steps": 1000}, method="sql", trials=4, episodes=100000)
+    tables = tables_for(cfg, trial_worlds(cfg), "cpu")
     ctx = make_context(cfg, tables)
 
     def fresh():
         q1 = torch.zeros(4, tables.n_agents, tables.n_states, 4)
-        return new_state(ctx, 4, q1, torch.zeros(4, 1, 1, 4), _map_idx(cfg), torch.arange(4), "cpu")
+        return new_state(
+            ctx, 4, q1, torch.zeros(4, 1, 1, 4), cfg.map_indices(), torch.arange(4), "cpu"
+        )
 
     a, b = fresh(), fresh()
     numba_cpu.run_steps(ctx, a, 1, threads=2)  # compiled or loaded before the clock
@@ -344,4 +353,27 @@ def test_a_checkpoint_from_before_the_last_arrival_metric_resumes(unfinished, tm
     last = res.metrics["last_arrival"]
     assert bool((last[:, :10] == -1).all()) and bool((last[:, 10:] >= 0).all())
     with pytest.raises(ValueError, match="predates"):
-        read_episodes(res.metrics, 4, cfg.max_steps, "ignored")
+        read_episodes(res.metrics, 4, cfg.task.max_steps, "ignored")
+
+
+def test_a_run_folder_of_the_previous_version_resumes(unfinished, tmp_path):
+    """A folder written by 0.1 (a flat config, checkpoint format v2) resumes under this version,
+    bit for bit as if it had never stopped."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(unfinished, out)
+    raw = torch.load(out / "checkpoint.pt", weights_only=True)
+    cfg = raw["config"]
+    task = cfg.pop("task")
+    rewards = dict(task["rewards"] or {})
+    flat = {**cfg, "world": task["world"], "max_steps": task["max_steps"],
+            "bonus": rewards.pop("bonus", None), "rewards": rewards or None,
+            "roi_border": task["roi_border"], "agent_blocking": task["agent_blocking"],
+            "obs": task["obs"], "view_radius": task["view_radius"]}  # fmt: skip
+    old = {"format": TABULAR_V2, "run_id": raw["run_id"], "config": flat, **raw["payload"]}
+    old["digest"] = _digest_v2(old)
+    torch.save(old, out / "checkpoint.pt")
+    (out / "config.json").write_text(json.dumps(flat))
+    res = train(small(method="sql-d"), out=out, resume=True)
+    same(res, train(small(method="sql-d")))

@@ -10,12 +10,12 @@ import sys
 import pytest
 from test_regression import PINNED, run_hash
 
-from conftest import SMALL
-from swarmq_torch import TrainConfig, WorldConfig, train
+from conftest import SMALL, tabular
+from swarmq_torch import WorldConfig, train
 from swarmq_torch.learn.tabular.warmup import COMPILE_CMD as WARM
 from swarmq_torch.learn.tabular.warmup import BackendSwitch
 
-T = importlib.import_module("swarmq_torch.learn.tabular.train")
+T = importlib.import_module("swarmq_torch.learn.tabular.trainer")
 
 
 def small(**kw):
@@ -27,7 +27,7 @@ def small(**kw):
         sae_worlds=2,
         world=WorldConfig(**SMALL),
     )
-    return TrainConfig(**{**base, **kw})
+    return tabular(**{**base, **kw})
 
 
 class Scripted(BackendSwitch):

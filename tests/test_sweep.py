@@ -79,7 +79,7 @@ def test_local_and_ray_give_the_same_results_and_reruns_skip(tmp_path, ray_clust
 
 def test_an_interrupted_cell_resumes_and_a_bad_cell_is_reported(tmp_path):
     from swarmq_torch.learn.tabular.config import TrainConfig
-    from swarmq_torch.learn.tabular.train import train
+    from swarmq_torch.runs.lifecycle import train
     from swarmq_torch.study.sweep import make_cells
 
     grid = ["method=sql,sql-sie", "alpha=0.1,7"]  # alpha=7 is out of range: those cells fail
@@ -114,7 +114,7 @@ def test_tensorboard_events_have_the_expected_tags(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from swarmq_torch.learn.tabular.config import TrainConfig
-    from swarmq_torch.learn.tabular.train import train
+    from swarmq_torch.runs.lifecycle import train
 
     train(TrainConfig.from_dict({**BASE, "method": "sql"}), out=tmp_path, logger="tensorboard")
     events = list((tmp_path / "logs").rglob("events.out.tfevents*"))
@@ -130,7 +130,7 @@ def test_tensorboard_events_have_the_expected_tags(tmp_path):
 
 def test_csv_logger_and_a_missing_logger(tmp_path):
     from swarmq_torch.learn.tabular.config import TrainConfig
-    from swarmq_torch.learn.tabular.train import train
+    from swarmq_torch.runs.lifecycle import train
 
     train(TrainConfig.from_dict({**BASE, "method": "sql"}), out=tmp_path / "a", logger="csv")
     assert list((tmp_path / "a" / "logs").rglob("*team_steps*"))

@@ -3,11 +3,13 @@ import json
 import pytest
 import torch
 
-from conftest import SMALL
+from conftest import SMALL, tabular
 from swarmq_torch.io import load_checkpoint
 from swarmq_torch.learn.tabular.config import TrainConfig
-from swarmq_torch.learn.tabular.rules import QNetwork
-from swarmq_torch.learn.tabular.train import load_run, save_run, train
+from swarmq_torch.runs.checkpoint import CHECKPOINT_FORMAT
+from swarmq_torch.runs.lifecycle import train
+from swarmq_torch.runs.results import load_run, save_run
+from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import WorldConfig
 
 
@@ -23,7 +25,7 @@ def small(**kw):
         world=WorldConfig(**SMALL),
     )
     base.update(kw)
-    return TrainConfig(**base)
+    return tabular(**base)
 
 
 @pytest.mark.parametrize("method", ["sql-sie", "sql-d", "sql"])
@@ -64,8 +66,8 @@ def test_resume_equals_uninterrupted(tmp_path, method):
     full = train(cfg)
     part = train(cfg, out=tmp_path, stop_after=50)
     assert int(part.metrics["team_steps"].shape[1]) < 120
-    ck = load_checkpoint(tmp_path / "checkpoint.pt")
-    assert 50 <= int(ck["state"]["ep"].min()) < 120
+    ck = load_checkpoint(tmp_path / "checkpoint.pt", (CHECKPOINT_FORMAT,))
+    assert 50 <= int(ck["payload"]["state"]["ep"].min()) < 120
     res = train(cfg, out=tmp_path, resume=True)
     assert torch.equal(full.q1, res.q1)
     for k in full.metrics:
@@ -116,10 +118,10 @@ def test_checkpoint_loading_rejects_foreign_files(tmp_path):
     p = tmp_path / "x.pt"
     torch.save({"a": torch.zeros(1)}, p)
     with pytest.raises(ValueError, match="not a swarmq checkpoint"):
-        load_checkpoint(p)
+        load_checkpoint(p, (CHECKPOINT_FORMAT,))
     p.write_bytes(b"not a pickle at all")
     with pytest.raises(ValueError, match="not a swarmq checkpoint"):
-        load_checkpoint(p)
+        load_checkpoint(p, (CHECKPOINT_FORMAT,))
 
     class Evil:
         def __reduce__(self):
@@ -127,7 +129,7 @@ def test_checkpoint_loading_rejects_foreign_files(tmp_path):
 
     torch.save({"format": "swarmq-checkpoint-v1", "evil": Evil()}, p)
     with pytest.raises(ValueError, match="not a swarmq checkpoint"):
-        load_checkpoint(p)  # weights_only refuses to run the pickled call
+        load_checkpoint(p, (CHECKPOINT_FORMAT,))  # weights_only refuses the pickled call
 
 
 @pytest.mark.parametrize(
@@ -142,14 +144,14 @@ def test_checkpoint_loading_rejects_foreign_files(tmp_path):
         (dict(tie_break="last"), "tie_break"),
         (dict(backend="jax"), "backend"),
         (dict(device="tpu"), "device"),
-        (dict(roi_border="soft"), "roi_border"),
-        (dict(rewards={"colision": -1}), "rewards.colision"),
+        (dict(roi_border="soft"), "task.roi_border"),
+        (dict(rewards={"colision": -1}), "task.rewards.colision"),
         (dict(sae_strategy="vote"), "sae_strategy"),
     ],
 )
 def test_bad_train_configs_name_the_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}"):
-        TrainConfig(**kw)
+        tabular(**kw)
 
 
 def test_unknown_config_key():
@@ -159,36 +161,31 @@ def test_unknown_config_key():
 
 def test_agents_that_do_not_fit():
     with pytest.raises(ValueError, match="formation"):
-        train(TrainConfig(world=WorldConfig(agents=36), episodes=1, trials=1))
+        train(TrainConfig(episodes=1, trials=1, task=TaskConfig(world=WorldConfig(agents=36))))
 
 
-def test_a_q_network_trains_through_the_same_loop_and_collector():
-    from swarmq_torch.learn.tabular.collector import EpisodeCollector
-    from swarmq_torch.learn.tabular.state import new_state
-    from swarmq_torch.learn.tabular.train import _map_idx, _tables_for, make_context, trial_worlds
+def test_the_seam_a_table_is_a_linear_network_on_the_cell_observation():
+    """The interface at which a table and a network are interchangeable: a Q-table's values at the
+    agents' cells are a linear network's (no bias, the table as its weights) on the env's ``cell``
+    observation (one-hot), ``[B, K, A]`` both; and SIE's share is one ``amax`` over the agent dim for
+    both families (Eq. 6 leaves zeros out)."""
+    from swarmq_torch.learn.deep.networks import all_networks_on, value_network
+    from swarmq_torch.learn.seam import agent_max, table_values
+    from swarmq_torch.learn.tabular.rules import share_within
 
-    cfg = small(method="sql", episodes=6, max_steps=40, trials=2, backend="torch")
-    worlds = trial_worlds(cfg)
-    tb = _tables_for(cfg, worlds, "cpu")
-    ctx = make_context(cfg, tb)
-    net = QNetwork(tb.n_agents, hidden=16, lr=0.01, gamma=cfg.gamma, seed=0)
-    before = [p.detach().clone() for p in net.parameters()]
-    st = new_state(
-        ctx,
-        2,
-        torch.zeros(2, tb.n_agents, 1, 4),
-        torch.zeros(2, 1, 1, 4),
-        _map_idx(cfg),
-        torch.arange(2),
-        "cpu",
-    )
-    col = EpisodeCollector(ctx, st, "torch", episodes_per_batch=3, qf=net, record_transitions=True)
-    batches = list(col)
-    assert len(batches) == 2
-    assert batches[0]["episodes"].batch_size == torch.Size([2, 3])
-    tr = batches[0]["transitions"]
-    assert tr.batch_size[1:] == torch.Size([2, tb.n_agents]) and tr["mask"].any()
-    assert any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
+    g = torch.Generator().manual_seed(0)
+    B, K, S, A = 2, 3, 7, 4
+    q = torch.randn(B, K, S, A, generator=g)
+    cell = torch.randint(0, S, (B, K), generator=g)
+    obs = torch.nn.functional.one_hot(cell, S).float()  # the env's "cell" observation
+    torch.testing.assert_close(table_values(q, cell), torch.einsum("bks,bksa->bka", obs, q))
+    # Eq. 6 is the agent max of the table (zeros left out); deep SIE takes the same max of the
+    # networks' values on one observation.
+    q[0, 1, 2] = 0.0
+    assert torch.equal(share_within(q)[:, 0], agent_max(q, 1, nonzero=True)[:, 0])
+    net = value_network(S, K, False, 8, 1)
+    v = all_networks_on(net, obs[0], K)  # [K(observations), K(networks), A]
+    assert torch.equal(agent_max(v, 1)[:, 0], v.amax(1))
 
 
 def test_torchrl_dqn_loss_reproduces_the_tabular_update():

@@ -31,13 +31,10 @@ def _baseline_module():
 
 
 def _setup(method: str, B: int, backend: str, threads: int, device: str):
-    import torch
-
     from swarmq_torch.learn.tabular import backends
+    from swarmq_torch.learn.tabular.build import build_run, trial_worlds
     from swarmq_torch.learn.tabular.config import TrainConfig
     from swarmq_torch.learn.tabular.roi import pretrain_roi
-    from swarmq_torch.learn.tabular.state import new_state
-    from swarmq_torch.learn.tabular.train import _tables_for, make_context, trial_worlds
 
     cfg = TrainConfig(
         method=method,
@@ -49,10 +46,7 @@ def _setup(method: str, B: int, backend: str, threads: int, device: str):
         device=device,
         roi_episodes=1000,
     )
-    worlds = trial_worlds(cfg)
-    tables = _tables_for(cfg, worlds, device)
-    ctx = make_context(cfg, tables)
-    K, S = tables.n_agents, tables.n_states
+    qroi = None
     if cfg.spec.decompose:
         one = TrainConfig(
             method=method,
@@ -60,12 +54,9 @@ def _setup(method: str, B: int, backend: str, threads: int, device: str):
             backend="auto" if device == "cpu" else "torch",
             roi_episodes=1000,
         )
-        qroi = pretrain_roi(one, worlds).qroi.to(device).expand(B, -1, -1, -1).contiguous()
-    else:
-        qroi = torch.zeros(B, 1, 1, 4, device=device)
-    q1 = torch.zeros(B, K, S, 4, device=device)
-    st = new_state(ctx, B, q1, qroi, [0] * B, torch.arange(B), device)
-    return cfg, ctx, st, backends, qroi
+        qroi = pretrain_roi(one, trial_worlds(one)).qroi.to(device).expand(B, -1, -1, -1)
+    run = build_run(cfg, device=device, qroi=qroi)
+    return cfg, run.ctx, run.st, backends, run.st.qroi
 
 
 def measure_point(
@@ -155,10 +146,10 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     import torch
 
     from swarmq_torch.envs.formation import FormationEnv
-    from swarmq_torch.sim.world import WorldConfig
+    from swarmq_torch.sim.task import TaskConfig
 
     torch.set_num_threads(1)
-    env = FormationEnv(WorldConfig(), batch_size=B, obs=obs, max_steps=10**6)
+    env = FormationEnv.from_config(TaskConfig(obs=obs, max_steps=10**6), batch_size=B)
     td = env.reset()
     K = env.n_agents
     g = torch.Generator().manual_seed(0)
@@ -189,14 +180,33 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     }
 
 
-def measure_dqn(method: str, compile: bool, threads: int) -> dict:
+def measure_dqn(method: str, compile: bool, threads: int, warmup: int = 5,
+                iterations: int = 40) -> dict:  # fmt: skip
     """The deep loop of the default config (50 x 50, K = 16, 32 worlds): steady-state collection
-    agent-steps/s and learner updates/s, plain eager TorchRL or with the policy compiled."""
-    from swarmq_torch.learn.deep.dqn import DQNConfig, throughput
+    agent-steps/s and learner updates/s (after ``warmup`` iterations, which also hold any
+    compilation), plain eager TorchRL or with the policy compiled."""
+    from swarmq_torch.learn.deep.config import DQNConfig
+    from swarmq_torch.learn.deep.loop import iterations as loop
+    from swarmq_torch.learn.deep.run import DeepRun
 
-    cfg = DQNConfig(method=method, compile=compile, threads=threads, eval_maps=0)
-    cfg = cfg.replace({"maps.n_train": 32})  # the pool's size does not change a step's cost
-    return {"method": method, "compile": compile, "threads": threads, **throughput(cfg)}
+    cfg = DQNConfig(method=method, compile=compile, threads=threads, eval_maps=0,
+                    learning_starts=0, frames=2**31 - 1)  # fmt: skip
+    cfg = cfg.replace({"task.maps.n_train": 32})  # the pool's size does not change a step's cost
+    run = DeepRun(cfg)
+    it = loop(run)
+    t = time.perf_counter()
+    for _ in range(warmup):
+        next(it)
+    warm_s = time.perf_counter() - t
+    c = run.counters
+    c.collect_seconds = c.learn_seconds = 0.0
+    f0, u0 = c.frames, c.updates
+    for _ in range(iterations):
+        next(it)
+    run.collector.shutdown()
+    return {"method": method, "compile": compile, "threads": threads,
+            "collection_agent_steps_per_s": (c.frames - f0) * run.K / c.collect_seconds,
+            "updates_per_s": (c.updates - u0) / c.learn_seconds, "warmup_s": warm_s}  # fmt: skip
 
 
 #: The README's main job (its output is quoted there).
@@ -402,7 +412,7 @@ def run_bench(
 
 def time_exp1() -> dict:
     from swarmq_torch.learn.tabular.config import TrainConfig
-    from swarmq_torch.learn.tabular.train import train
+    from swarmq_torch.runs.lifecycle import train
 
     res = {}
     t0 = time.perf_counter()

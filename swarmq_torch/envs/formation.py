@@ -51,16 +51,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from swarmq_torch.learn.tabular.state import (
-    Context,
-    RunState,
-    close_step,
-    episode_bonus,
-    new_state,
-    reset_worlds,
-)
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
+from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
 from swarmq_torch.sim.observations import Observer
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
@@ -159,24 +152,22 @@ class FormationEnv(EnvBase):
         self._static_masks()
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
-        self.ctx, self.st = self._episode_layer(map_idx)
+        self.st = self._episode_layer(map_idx)
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
         self.trajectory: list[torch.Tensor] = []
         self.rng = torch.Generator(device="cpu")
         self._set_seed(0 if seed is None else seed)
 
-    def _episode_layer(self, map_idx: torch.Tensor) -> tuple[Context, RunState]:
-        """The training loop's context and run state (no tables to learn), so the env steps, ends and
-        resets episodes with the same functions (:mod:`swarmq_torch.learn.tabular.state`)."""
-        B, K, dev = self.batch_size[0], self.n_agents, self.device
-        ctx = Context(
-            tables=self.tables, scheme=self.scheme, n_agents=K, episodes=1,
-            max_steps=self.max_steps, seed=0, group=1, alpha=0.0, gamma=0.0,
-            eps_thr=torch.zeros(1, dtype=torch.int64, device=dev), learn=False,
-        )  # fmt: skip
-        none = torch.zeros(B, 1, 1, N_ACTIONS, device=dev)
-        return ctx, new_state(ctx, B, none.expand(B, K, 1, N_ACTIONS).clone(), none, map_idx,
-                              torch.arange(B), dev)  # fmt: skip
+    def _episode_layer(self, map_idx: torch.Tensor) -> EpisodeState:
+        """The worlds' episode state, every world at its start (the episode layer of
+        :mod:`swarmq_torch.sim.episode`, which the tabular loop runs too)."""
+        B, K = self.batch_size[0], self.n_agents
+        st = EpisodeState.zeros(B, K, map_idx, self.device)
+        reset_worlds(st, torch.ones(B, dtype=torch.bool, device=self.device), self._starts(st))
+        return st
+
+    def _starts(self, st: EpisodeState) -> torch.Tensor:
+        return self.tables.starts[st.map_idx]
 
     #: The world's state, as the env exposes it: views of the run state ``st``, and ``over``.
     STATE = ("pos", "finished", "taken", "steps", "over", "map_idx")
@@ -189,26 +180,77 @@ class FormationEnv(EnvBase):
     map_idx = property(lambda self: self.st.map_idx)
 
     @classmethod
-    def from_config(cls, cfg, batch_size=None, **kw) -> FormationEnv:
-        """The env of a :class:`~swarmq_torch.learn.tabular.config.TrainConfig`: its worlds (one per trial with
-        ``map_per_trial``), the method's reward scheme, step limit, ROI border, blocking, ``obs`` and
-        ``view_radius``; ``batch_size`` defaults to the trials."""
-        from swarmq_torch.learn.tabular.train import trial_worlds
+    def from_config(
+        cls, task, batch_size=1, worlds: list[World] | None = None, resample_maps=None, **kw
+    ) -> FormationEnv:
+        """The env of a :class:`~swarmq_torch.sim.task.TaskConfig` (a method's resolved task,
+        ``cfg.env_task()``, has its rewards and ROI border written out): its world, or with a
+        distribution of maps its training pool, a map drawn per world at every reset. ``worlds``
+        replaces them (a method's own maps: one per trial, a pool built once, maps to evaluate on);
+        ``resample_maps`` defaults to drawing from the distribution's pool. ``kw``: ``device``,
+        ``seed``, ``render_mode``."""
+        from swarmq_torch.sim.maps import train_maps
 
-        worlds = trial_worlds(cfg)
-        B = cfg.trials if batch_size is None else batch_size
+        if resample_maps is None:
+            resample_maps = worlds is None and task.maps is not None
+        if worlds is None:
+            pool = task.maps is not None
+            worlds = train_maps(task.world, task.maps) if pool else [task.make_world()]
         return cls(
             worlds if len(worlds) > 1 else worlds[0],
-            batch_size=B,
-            rewards=cfg.reward_scheme(),
-            max_steps=cfg.max_steps,
-            roi_border=cfg.resolved_roi_border(),
-            agent_blocking=cfg.agent_blocking,
-            obs=cfg.obs,
-            view_radius=cfg.view_radius,
-            device=cfg.device,
+            batch_size=batch_size,
+            rewards=task.reward_scheme(),
+            max_steps=task.max_steps,
+            roi_border=task.roi_border or "free",
+            agent_blocking=task.agent_blocking,
+            obs=task.obs,
+            view_radius=task.view_radius,
+            resample_maps=resample_maps,
             **kw,
         )
+
+    def get_state(self) -> dict:
+        """The env's whole state: the worlds' episode state, which worlds are over, and the
+        generator of map draws and random actions (what a checkpoint holds to continue exactly)."""
+        return {
+            "episode": {k: v.detach().cpu() for k, v in self.st.state_dict().items()},
+            "over": self.over.detach().cpu(),
+            "rng": self.rng.get_state(),
+        }
+
+    def set_state(self, d: dict) -> None:
+        """Restore :meth:`get_state`'s dict, checked first (names, shapes, dtypes, cells and map
+        indices in range); raises ``ValueError`` naming the entry."""
+        fresh = self._episode_layer(torch.zeros(self.batch_size[0], dtype=torch.int64))
+        ep = d.get("episode") if isinstance(d, dict) else None
+        if not isinstance(ep, dict) or set(ep) != set(fresh.state_dict()):
+            raise ValueError("env state: its entries are not those of the episode state")
+        for name, ref in fresh.state_dict().items():
+            t = ep[name]
+            if not isinstance(t, torch.Tensor) or t.shape != ref.shape or t.dtype != ref.dtype:
+                raise ValueError(f"env state {name}: expected {tuple(ref.shape)} {ref.dtype}")
+        M, S = len(self.worlds), self.tables.n_states
+        if bool(((ep["map_idx"] < 0) | (ep["map_idx"] >= M)).any()):
+            raise ValueError(f"env state map_idx: outside the pool of {M} maps")
+        if bool(((ep["pos"] < 0) | (ep["pos"] >= S)).any()):
+            raise ValueError(f"env state pos: a cell outside 0..{S - 1}")
+        if bool(((ep["step"] < 0) | (ep["step"] > self.max_steps)).any()):
+            raise ValueError(f"env state step: outside 0..{self.max_steps}")
+        if not torch.isfinite(ep["ret"]).all():
+            raise ValueError("env state ret: holds inf or NaN")
+        over = d.get("over")
+        if (
+            not isinstance(over, torch.Tensor)
+            or over.shape != self.over.shape
+            or over.dtype != torch.bool
+        ):
+            raise ValueError(f"env state over: expected {tuple(self.over.shape)} bool")
+        rng = d.get("rng")
+        if not isinstance(rng, torch.Tensor) or rng.dtype != torch.uint8:
+            raise ValueError("env state rng: expected a generator state (uint8 tensor)")
+        self.st = EpisodeState.from_state_dict(ep).to(self.device)
+        self.over = over.to(self.device)
+        self.rng.set_state(rng)
 
     def _static_masks(self) -> None:
         """``[M, S]`` obstacle and base masks of the maps, on the env's device."""
@@ -226,8 +268,6 @@ class FormationEnv(EnvBase):
         self.tables = self.tables.to(dev)
         self.observer.to(self.tables)
         self._static_masks()
-        self.ctx.tables = self.tables
-        self.ctx.eps_thr = self.ctx.eps_thr.to(dev)
         self.st = self.st.to(dev)
         self.over = self.over.to(dev)
         return self
@@ -351,7 +391,7 @@ class FormationEnv(EnvBase):
         mask = mask.to(self.device)
         if self.resample_maps:
             self._draw_maps(mask)
-        reset_worlds(self.ctx, self.st, mask)
+        reset_worlds(self.st, mask, self._starts(self.st))
         self.over = self.over & ~mask
         self.trajectory = [self.pos.clone()]
         return self._obs(*self._zeros())
@@ -388,7 +428,7 @@ class FormationEnv(EnvBase):
         st = self.st
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
-        success, end = close_step(self.ctx, st, out, r, running)
+        success, end = close_step(st, out, r, running, self.max_steps)
         self.over = self.over | end
         bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())

@@ -1,12 +1,11 @@
-"""Bounds on team steps: BFS distances, the bottleneck-assignment lower bound, and the exact optimum
-of small maps by search over joint states (used by the tests to confirm ``bound <= optimum``)."""
+"""Bounds on team steps: BFS distances and the bottleneck-assignment lower bound (the exact optimum
+of small maps by search is :mod:`swarmq_torch.sim.optimum`)."""
 
 from __future__ import annotations
 
 from collections import deque
 
 import numpy as np
-import torch
 
 #: (dx, dy) per action (0 up, 1 down, 2 left, 3 right), as in :mod:`swarmq_torch.sim.world`.
 _DELTAS = ((0, 1), (0, -1), (-1, 0), (1, 0))
@@ -82,54 +81,3 @@ def bottleneck_assignment(dist: np.ndarray) -> tuple[int, np.ndarray]:
         if a >= 0:
             assign[a] = t
     return int(vals[lo]), assign
-
-
-def exact_optimum(
-    world, roi_border: str = "free", agent_blocking: bool = False, max_states=2_000_000
-):
-    """The smallest team steps any joint policy reaches on ``world`` under the library's step rules
-    (:func:`swarmq_torch.sim.dynamics.step`), by breadth-first search over joint states (agent cells and
-    which agents are on a target). ``None`` when no policy takes every target, or when the search
-    would visit more than ``max_states`` states (keep ``K`` and the map small: each level tries all
-    ``4 ** K`` joint actions)."""
-    import itertools
-
-    from swarmq_torch.sim.dynamics import build_tables, step
-
-    tb = build_tables(world, roi_border=roi_border, agent_blocking=agent_blocking)
-    K, S = world.n_agents, world.n_states
-    if S**K * 2**K >= 2**62:
-        raise ValueError("exact_optimum: the joint state space is too large to search")
-    acts = torch.tensor(list(itertools.product(range(4), repeat=K)), dtype=torch.int64)
-    weights = torch.tensor([S**k for k in range(K)], dtype=torch.int64)
-    bits = torch.tensor([2**k for k in range(K)], dtype=torch.int64)
-
-    def code(pos, fin):
-        return (pos * weights).sum(1) * 2**K + (fin.long() * bits).sum(1)
-
-    pos = torch.as_tensor(world.start_states(), dtype=torch.int64)[None]
-    fin = torch.zeros(1, K, dtype=torch.bool)
-    seen = code(pos, fin)
-    depth = 0
-    while pos.shape[0]:
-        depth += 1
-        F, nA = pos.shape[0], acts.shape[0]
-        P = pos.repeat_interleave(nA, 0)
-        Fn = fin.repeat_interleave(nA, 0)
-        # Finished agents sit on the targets they took, so they define the taken set.
-        tgt = tb.target_of[0][P]
-        taken = torch.zeros(F * nA, K, dtype=torch.bool)
-        rows, cols = torch.nonzero(Fn & (tgt >= 0), as_tuple=True)
-        taken[rows, tgt[rows, cols]] = True
-        out = step(tb, torch.zeros(F * nA, dtype=torch.int64), P, acts.repeat(F, 1), Fn, taken)
-        if bool(out.taken.all(1).any()):
-            return depth
-        c = code(out.pos, out.finished)
-        c, idx = np.unique(c.numpy(), return_index=True)
-        new = ~np.isin(c, seen.numpy())
-        keep = torch.as_tensor(idx[new])
-        seen = torch.cat([seen, torch.as_tensor(c[new])])
-        if seen.numel() > max_states:
-            return None
-        pos, fin = out.pos[keep], out.finished[keep]
-    return None

@@ -1,8 +1,8 @@
 """Map distributions for the deep methods: seeded generators, the held-out set, and maps from files.
 
-A :class:`MapDistribution` describes a family of maps of one shape (``width x height``, ``agents``,
-the formation in the ROI at the top-right, the base at the bottom-left): map ``i`` of a set is
-``make_map(dist, seed)`` for a seed fixed by the set's name and ``i``:
+A :class:`MapDistribution` describes a family of maps of one layout, the task's ``world`` (its grid,
+agents, formation in the ROI, base), whose obstacles it draws: map ``i`` of a set is
+``make_map(world, dist, seed, ...)`` for a seed fixed by the set's name and ``i``:
 
 * ``train``: ``train_seed(dist.seed, i)``, in ``[0, 2**31)``;
 * ``heldout``: ``heldout_seed(i)``, in ``[2**31, 2**32)``: disjoint from every training seed by
@@ -33,8 +33,6 @@ from swarmq_torch.config import SEED_MAX, Choice, Float, Int, checked, from_dict
 from swarmq_torch.config import err as _err
 from swarmq_torch.rng import mix32
 from swarmq_torch.sim.world import (
-    FORMATIONS,
-    MAX_SIDE,
     World,
     WorldConfig,
     make_world,
@@ -51,16 +49,9 @@ MAP_SALT = 0x3A9
 
 @dataclass
 class MapDistribution:
-    """A family of random maps of one shape. Defaults: the paper's layout with 0-10 % obstacles."""
+    """A family of random maps of the task's layout. Defaults: 0-10 % obstacles, half the training
+    maps with agents starting anywhere."""
 
-    width: int = checked(50, Int(2, MAX_SIDE))
-    """M1, the number of columns."""
-    height: int = checked(50, Int(2, MAX_SIDE))
-    """M2, the number of rows."""
-    agents: int = checked(16, Int(1, MAX_SIDE))
-    """K, agents and targets."""
-    formation: str = checked("box", Choice(choices=tuple(f for f in FORMATIONS if f != "explicit")))
-    """Target template in the ROI (see WorldConfig.formation)."""
     density_min: float = checked(0.0, Float(0.0, 0.9))
     """Lowest obstacle density of a training map."""
     density_max: float = checked(0.10, Float(0.0, 0.9))
@@ -109,16 +100,12 @@ def heldout_seed(i: int) -> int:
     return HELDOUT_BASE + (int(mix32(i ^ 0x5EED)) & (HELDOUT_BASE - 1))
 
 
-def make_map(
-    dist: MapDistribution, seed: int, density: tuple[float, float], anywhere: bool
-) -> World:
-    """One map of ``dist`` from ``seed``: density uniform in ``density``, starts in the base or
-    anywhere."""
+def make_map(world: WorldConfig, seed: int, density: tuple[float, float], anywhere: bool) -> World:
+    """One map of the layout ``world`` from ``seed``: obstacle density uniform in ``density``,
+    starts in the base or anywhere."""
     g = np.random.default_rng([seed, MAP_SALT])
     d = float(g.uniform(*density)) if density[1] > density[0] else float(density[0])
-    cfg = WorldConfig(width=dist.width, height=dist.height, agents=dist.agents,
-                      formation=dist.formation, obstacle_density=round(d, 6), seed=seed)  # fmt: skip
-    w = make_world(cfg)
+    w = make_world(dataclasses.replace(world, obstacle_density=round(d, 6), seed=seed))
     if anywhere:
         w = _anywhere_starts(w, g)
     return w
@@ -130,7 +117,7 @@ def _anywhere_starts(w: World, g: np.random.Generator) -> World:
     reach[w.targets[:, 0], w.targets[:, 1]] = False
     cells = np.argwhere(reach)
     if cells.shape[0] < w.n_agents:
-        raise _err("maps.starts", f"only {cells.shape[0]} free cells for {w.n_agents} agents")
+        raise _err("task.maps.starts", f"only {cells.shape[0]} free cells for {w.n_agents} agents")
     pick = cells[np.sort(g.choice(cells.shape[0], w.n_agents, replace=False))]
     out = dataclasses.replace(
         w, starts=pick.astype(np.int64), meta={**w.meta, "starts": "anywhere"}
@@ -139,20 +126,20 @@ def _anywhere_starts(w: World, g: np.random.Generator) -> World:
     return out
 
 
-def train_maps(dist: MapDistribution, n: int | None = None) -> list[World]:
-    """The training pool: ``n`` (default ``dist.n_train``) maps; with ``starts=mixed`` maps
-    ``i < round(fraction * n)`` ... are spread evenly (map ``i`` starts anywhere when
-    ``floor((i + 1) * f) > floor(i * f)``)."""
+def train_maps(world: WorldConfig, dist: MapDistribution, n: int | None = None) -> list[World]:
+    """The training pool: ``n`` (default ``dist.n_train``) maps; with ``starts=mixed`` the maps that
+    start anywhere are spread evenly (map ``i`` starts anywhere when ``floor((i + 1) * f) >
+    floor(i * f)``)."""
     n = dist.n_train if n is None else n
     f = {"base": 0.0, "anywhere": 1.0, "mixed": dist.anywhere_fraction}[dist.starts]
     rng = (dist.density_min, dist.density_max)
-    return [make_map(dist, train_seed(dist.seed, i), rng, int((i + 1) * f) > int(i * f))
+    return [make_map(world, train_seed(dist.seed, i), rng, int((i + 1) * f) > int(i * f))
             for i in range(n)]  # fmt: skip
 
 
-def heldout_maps(dist: MapDistribution, n: int) -> list[World]:
+def heldout_maps(world: WorldConfig, dist: MapDistribution, n: int) -> list[World]:
     """The first ``n`` held-out maps (starts in the base)."""
-    return [make_map(dist, heldout_seed(i), dist.heldout_range(), False) for i in range(n)]
+    return [make_map(world, heldout_seed(i), dist.heldout_range(), False) for i in range(n)]
 
 
 def paper_map() -> World:

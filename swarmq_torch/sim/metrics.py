@@ -39,6 +39,10 @@ SCALARS = (
     "last_arrival",
 )
 METRICS = (*SCALARS, "epsilon")
+#: Readings of Table II/III's averages (metrics only, learning is unchanged): docs/reproduction.md.
+METRIC_UNFINISHED = ("limit", "ignored")
+METRIC_FAILED = ("counted", "excluded")
+METRIC_SUCCESS = ("all", "all_but_one")
 
 
 def episode_scalars(st, lo: int, hi: int, eps: torch.Tensor | None = None) -> dict:
@@ -88,7 +92,6 @@ def read_episodes(
     * ``success``: ``all`` targets taken, or ``all_but_one`` (at most one target free).
     * ``failed``: ``counted`` averages every episode, ``excluded`` the successful ones only."""
     from swarmq_torch.config import check_choice
-    from swarmq_torch.learn.tabular.config import METRIC_FAILED, METRIC_SUCCESS, METRIC_UNFINISHED
 
     check_choice("metric_unfinished", unfinished, METRIC_UNFINISHED)
     check_choice("metric_failed", failed, METRIC_FAILED)
@@ -165,3 +168,38 @@ def area_under_curve(curve) -> float:
     """Area under a learning curve (team steps per episode), by the trapezoidal rule."""
     c = torch.as_tensor(curve, dtype=torch.float64)
     return float(torch.trapz(c)) if c.numel() > 1 else float(c.sum())
+
+
+# --------------------------------------------------------------------------- evaluation on maps
+#: The metrics of a greedy evaluation on a set of maps: per map (averaged over its episodes), then
+#: ``{"mean", "std", "n"}`` over maps.
+#:
+#: ``success_rate``        1 when every target is taken, else 0
+#: ``agent_success_rate``  the fraction of agents on a target at the end
+#: ``team_steps``          the last arrival (Eq. 1) on success, the step limit on a failure
+#: ``sum_of_costs``        the agents' moves summed: each agent moves until it takes a target (the step
+#:                         limit for an agent that never does)
+#: ``lower_bound``         ``World.lower_bound`` (bottleneck assignment on BFS distances)
+#: ``optimality_gap``      ``team_steps / lower_bound - 1`` (docs/dqn.md: what it means at the limit)
+EVAL_METRICS = ("success_rate", "agent_success_rate", "team_steps", "sum_of_costs", "lower_bound",
+                "optimality_gap")  # fmt: skip
+
+
+def map_row(world, success: float, agent_success: float, team_steps: float, soc: float) -> dict:
+    """The evaluation metrics of one map."""
+    lb = world.lower_bound()
+    return {
+        "success_rate": success,
+        "agent_success_rate": agent_success,
+        "team_steps": team_steps,
+        "sum_of_costs": soc,
+        "lower_bound": float(lb),
+        "optimality_gap": float(optimality_gap(team_steps, lb)),
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    """``{metric: {"mean", "std", "n"}}`` over the rows of maps."""
+    return {
+        k: mean_std(torch.tensor([r[k] for r in rows], dtype=torch.float64)) for k in EVAL_METRICS
+    }

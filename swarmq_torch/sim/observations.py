@@ -37,6 +37,17 @@ LOCAL_CHANNELS = ("obstacle", "agents", "free_targets", "taken_targets", "roi")
 LOCAL_VECTOR = ("roi_dx", "roi_dy", "target_dx", "target_dy", "step_fraction")
 
 
+def observation_size(kind: str, n_cells: int, n_agents: int, view_radius: int) -> int:
+    """``F``, the length of ``("agents", "observation")`` of one agent: the local view does not
+    depend on the map or the number of agents, ``coords`` on the agents, ``cell`` on the map."""
+    if kind == "cell":
+        return n_cells
+    if kind == "coords":
+        return 3 + 2 * n_agents
+    side = 2 * view_radius + 1
+    return len(LOCAL_CHANNELS) * side * side + len(LOCAL_VECTOR)
+
+
 class Observer:
     """Builds one kind of observation for worlds of one shape (``tables`` of ``M`` maps)."""
 
@@ -90,12 +101,7 @@ class Observer:
     # ------------------------------------------------------------------ sizes and specs
     @property
     def size(self) -> int:
-        if self.kind == "cell":
-            return self.S
-        if self.kind == "coords":
-            return 3 + 2 * self.K
-        side = 2 * self.r + 1
-        return len(LOCAL_CHANNELS) * side * side + len(LOCAL_VECTOR)
+        return observation_size(self.kind, self.S, self.K, self.r)
 
     def specs(self) -> dict:
         """Unbatched ``[K, ...]`` specs of the observation entries under ``"agents"``."""

@@ -217,7 +217,7 @@ class World:
         shortest path), so it is exact when some optimal assignment's shortest paths cross no other
         free target and no two agents need one cell at one time; it is loose when a path must cross
         another free target (the crossing agent would take it and stop), e.g. ``['.T', '.T', 'AA']``
-        (bound 2, optimum 3), and, with ``agent_blocking``, when agents queue. ``bounds.exact_optimum``
+        (bound 2, optimum 3), and, with ``agent_blocking``, when agents queue. ``optimum.exact_optimum``
         gives the true optimum of small maps by search."""
         d = self.distance_matrix()
         return bottleneck_assignment(np.where(d == 0, 1, d))[0]
@@ -300,6 +300,18 @@ class World:
     # ----------------------------------------------------------------- tensors
     def obstacle_tensor(self, device=None) -> torch.Tensor:
         return torch.as_tensor(self.obstacles, device=device)
+
+
+def worlds_json(worlds: list[World]) -> str:
+    """The maps, starts and targets of a list of worlds, as canonical JSON."""
+    return json.dumps([w.to_dict() for w in worlds], sort_keys=True)
+
+
+def worlds_hash(worlds: list[World]) -> str:
+    """Content hash of the maps, starts and targets of a list of worlds."""
+    import hashlib
+
+    return hashlib.sha256(worlds_json(worlds).encode()).hexdigest()
 
 
 # --------------------------------------------------------------------------- templates

@@ -1,6 +1,6 @@
 """The paper's experiments (ROI learning, Experiments 1-3), the sensitivity to its open choices and
-their statistics. Training itself is :func:`swarmq_torch.learn.tabular.train.train`; the Markdown, CSV and figures
-are :mod:`swarmq_torch.study.report`'s, the fidelity sweeps :mod:`swarmq_torch.study.fidelity`'s."""
+their statistics. Training itself is :func:`swarmq_torch.runs.lifecycle.train`; the Markdown, CSV and
+figures are :mod:`swarmq_torch.study.report`'s, the fidelity sweeps :mod:`swarmq_torch.study.fidelity`'s."""
 
 from __future__ import annotations
 
@@ -12,9 +12,12 @@ from pathlib import Path
 import torch
 
 from swarmq_torch.io import atomic_write_text
+from swarmq_torch.learn.tabular.build import trial_worlds
 from swarmq_torch.learn.tabular.config import METHODS, TrainConfig
+from swarmq_torch.learn.tabular.result import TrainResult
 from swarmq_torch.learn.tabular.roi import pretrain_roi
-from swarmq_torch.learn.tabular.train import TrainResult, load_run, train, trial_worlds
+from swarmq_torch.runs.lifecycle import train
+from swarmq_torch.runs.results import load_run
 from swarmq_torch.sim.metrics import area_under_curve, mean_std, per_trial, welch_t
 from swarmq_torch.study import report
 from swarmq_torch.study.paper import PAPER
@@ -29,10 +32,10 @@ def _log(quiet, *a):
 # --------------------------------------------------------------------------- helpers
 
 
-def _cfg(base: TrainConfig, **kw) -> TrainConfig:
-    """``base`` with fields replaced (``world={...}`` replaces world fields one by one)."""
-    world = {f"world.{k}": v for k, v in kw.pop("world", {}).items()}
-    return base.replace({**kw, **world})
+def _cfg(base: TrainConfig, overrides: dict | None = None, **kw) -> TrainConfig:
+    """``base`` with fields replaced: ``overrides`` (dotted keys, e.g. ``task.world.spacing``),
+    then ``kw``."""
+    return base.replace({**(overrides or {}), **kw})
 
 
 def _trial_curves(res: TrainResult) -> torch.Tensor:
@@ -207,11 +210,11 @@ def run_exp3(
 ) -> dict:
     results, skipped = {}, {}
     for K in (4, 9, 16):
-        if K == base.world.agents and exp1_sie is not None:
+        if K == base.task.world.agents and exp1_sie is not None:
             results[K] = exp1_sie
         else:
             try:
-                cfg = _cfg(base, method="sql-sie", world={"agents": K})
+                cfg = _cfg(base, {"task.world.agents": K}, method="sql-sie")
                 trial_worlds(cfg)
             except ValueError as e:  # K does not fit this (user-chosen) world
                 skipped[K] = str(e)
@@ -243,9 +246,13 @@ def run_exp3(
 #: our default reading.
 SENSITIVITY = [
     ("default", "our default reading", {}),
-    ("bonus=none", "no end-of-episode team bonus", {"bonus": "none"}),
-    ("bonus=td", "team bonus as a terminal TD update of the last pair", {"bonus": "td"}),
-    ("bonus=add", "team bonus added as alpha * r to the last pair", {"bonus": "add"}),
+    ("bonus=none", "no end-of-episode team bonus", {"task.rewards.bonus": "none"}),
+    (
+        "bonus=td",
+        "team bonus as a terminal TD update of the last pair",
+        {"task.rewards.bonus": "td"},
+    ),
+    ("bonus=add", "team bonus added as alpha * r to the last pair", {"task.rewards.bonus": "add"}),
     ("q_init=10", "optimistic Q-table initialisation (10)", {"q_init": 10.0}),
     ("tie_break=first", "greedy ties to the first action (up)", {"tie_break": "first"}),
     (
@@ -253,17 +260,17 @@ SENSITIVITY = [
         "explore and learn inside the ROI during sub-task 2",
         {"roi_explore": True, "roi_learn": True},
     ),
-    ("roi_border=free", "agents may leave the ROI", {"roi_border": "free"}),
+    ("roi_border=free", "agents may leave the ROI", {"task.roi_border": "free"}),
     ("reselect=every_step", "Eq. 5 choice re-made every step", {"reselect": "every_step"}),
     ("roi_assign=reserve", "coordinated target choice (ours)", {"roi_assign": "reserve"}),
     ("map_per_trial", "one obstacle map per trial", {"map_per_trial": True}),
     (
         "max_steps-1",
         "Algorithm 1's literal 'while phi < phi_max' (999 of 1000 steps)",
-        lambda b: {"max_steps": b.max_steps - 1},
+        lambda b: {"task.max_steps": b.task.max_steps - 1},
     ),
-    ("compact starts", "start lattice spacing 1", {"world": {"start_spacing": 1}}),
-    ("compact box", "box formation spacing 1", {"world": {"spacing": 1}}),
+    ("compact starts", "start lattice spacing 1", {"task.world.start_spacing": 1}),
+    ("compact box", "box formation spacing 1", {"task.world.spacing": 1}),
 ]
 
 
@@ -286,16 +293,16 @@ def run_sensitivity(
         kw = kw(base) if callable(kw) else kw
         for m in methods:
             if not METHODS[m].decompose and any(
-                k in kw for k in ("roi_explore", "roi_border", "reselect", "roi_assign")
+                k in kw for k in ("roi_explore", "task.roi_border", "reselect", "roi_assign")
             ):
                 continue
-            cfg = _cfg(base, method=m, trials=trials, **copy.deepcopy(kw))
+            cfg = _cfg(base, copy.deepcopy(kw), method=m, trials=trials)
             # A choice that resolves to the default reading reuses the default's run.
             key = json.dumps(
                 {
                     **cfg.to_dict(),
-                    "bonus": cfg.reward_scheme().bonus,
-                    "roi_border": cfg.resolved_roi_border(),
+                    "resolved_rewards": cfg.env_task().rewards,
+                    "resolved_roi_border": cfg.resolved_roi_border(),
                 },
                 sort_keys=True,
             )

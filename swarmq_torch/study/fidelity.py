@@ -69,8 +69,8 @@ class Screen:
 
 
 def _scaled_bonus(f: float) -> dict:
-    return {"rewards": {"team_success": 10.0 * f, "team_fail_on_target": -1.0 * f,
-                        "team_fail_off_target": -2.0 * f}}  # fmt: skip
+    return {"task.rewards.team_success": 10.0 * f, "task.rewards.team_fail_on_target": -1.0 * f,
+            "task.rewards.team_fail_off_target": -2.0 * f}  # fmt: skip
 
 
 SCREENS = [
@@ -83,14 +83,14 @@ SCREENS = [
            {f"{c:g}": {"q_init_noise": c, "q_init_dist": "symmetric"} for c in LOG_GRID[::2]},
            numeric=True),
     Screen("step reward", "not in the text: Section V.C.1 lists every reward, and no per-step one",
-           {f"{-c:g}": {"rewards": {"step": -c}} for c in LOG_GRID[:4]}, numeric=True,
+           {f"{-c:g}": {"task.rewards.step": -c} for c in LOG_GRID[:4]}, numeric=True,
            outside=("*",)),
     Screen("eps_schedule", "'drops by 0.1% of the current value after each episode' (Section V.A)",
            {"step": {"eps_schedule": "step"}, "linear": {"eps_schedule": "linear"}},
            outside=("*",)),
     Screen("bonus", "SQL: 'at the end of each episode ... a bonus reward' (Section III); SQL-D/SIE: "
            "Algorithm 2 line 'Each agent receives a bonus reward', Section V.C.1 lists none",
-           {"none": {"bonus": "none"}, "td": {"bonus": "td"}, "add": {"bonus": "add"}},
+           {b: {"task.rewards.bonus": b} for b in ("none", "td", "add")},
            outside=("none",)),  # SQL without its bonus is not SQL
     Screen("bonus scale", "r+ = 10, r- = -1 / -2 (Section V.C.1; SQL's bonus, the others have none)",
            {"x0.1": _scaled_bonus(0.1), "x10": _scaled_bonus(10.0)}, methods=("sql",),
@@ -98,15 +98,15 @@ SCREENS = [
     Screen("tie_break", "unstated", {"first": {"tie_break": "first"}}),
     Screen("roi", "unstated (sub-task 2 uses 'four Q-matrices obtained from learning in ROI before')",
            {"explore+learn": {"roi_explore": True, "roi_learn": True},
-            "border free": {"roi_border": "free"}, "reselect every step": {"reselect": "every_step"},
+            "border free": {"task.roi_border": "free"}, "reselect every step": {"reselect": "every_step"},
             "reserve": {"roi_assign": "reserve"}}, methods=("sql-d", "sql-sie")),
     Screen("max_steps", "'within 1000 steps' (Section V.A); Algorithm 1 'while phi < phi_max'",
-           {"500": {"max_steps": 500}, "999": {"max_steps": 999}, "2000": {"max_steps": 2000}},
+           {f"{n}": {"task.max_steps": n} for n in (500, 999, 2000)},
            outside=("500", "2000")),
     Screen("layout", "Fig. 2 only (spacing of starts, formation, obstacle map per trial unstated)",
            {"map_per_trial": {"map_per_trial": True},
-            "compact starts": {"world": {"start_spacing": 1}},
-            "compact box": {"world": {"spacing": 1}}}),
+            "compact starts": {"task.world.start_spacing": 1},
+            "compact box": {"task.world.spacing": 1}}),
 ]  # fmt: skip
 
 METRIC_READINGS = [
@@ -194,14 +194,14 @@ def cell_values(cell, metric: dict) -> dict:
 
 
 def _all_readings(cell) -> dict:
-    from swarmq_torch.runs.folder import load_run
+    from swarmq_torch.runs.results import load_run
 
     res = load_run(cell.folder)
     cfg = res.config
     K, n, ws = int(res.q1.shape[1]), cfg.trials, cfg.window_start()
     out = {}
     for metric in METRIC_READINGS:
-        r = read_episodes(res.metrics, K, cfg.max_steps, **metric)
+        r = read_episodes(res.metrics, K, cfg.task.max_steps, **metric)
         vals = {}
         for k in ("team_steps", "gap", "success"):
             t = per_trial(r[k], n, ws)

@@ -14,12 +14,14 @@ retried by Ray and resumes from the cell's last checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import itertools
 import json
 import os
 import re
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,7 +64,12 @@ def parse_axis(item: str, option: str) -> tuple[str, list]:
     parts = _split_values(text)
     if not parts or any(p.strip() == "" for p in parts):
         raise err(option, f"expected KEY=V1,V2,... with no empty value, got {item!r}")
-    return key, [parse_assignment(f"{key}={p.strip()}", option)[1] for p in parts]
+    vals = [parse_assignment(f"{key}={p.strip()}", option)[1] for p in parts]
+    seen = [json.dumps(v, sort_keys=True) for v in vals]
+    dup = next((v for i, v in enumerate(seen) if v in seen[:i]), None)
+    if dup is not None:
+        raise err(option, f"value {dup} of {key!r} is given twice (each cell runs once)")
+    return key, vals
 
 
 def _split_values(text: str) -> list[str]:
@@ -109,16 +116,42 @@ def expand(grid: list[str], zipped: list[str]) -> list[dict]:
 
 
 def config_hash(d: dict) -> str:
-    """Hash of a config by the fields it sets away from the defaults, so a cell keeps its folder when
-    a later version adds fields (with defaults that keep the old behaviour)."""
-    from swarmq_torch.learn.tabular.config import TrainConfig
+    """Hash of a config by the fields it sets away from its family's defaults, so a cell keeps its
+    folder when a later version adds fields (with defaults that keep the old behaviour). Tabular
+    fields are hashed under their names of the flat configs before 0.2 (``world.*``, ``bonus``, ...),
+    so cells made then keep their folders too."""
+    from swarmq_torch.learn import registry
 
     try:
-        full = TrainConfig.from_dict(copy.deepcopy(d)).to_dict()
+        cfg = registry.config_from_dict(copy.deepcopy(d))
+        cls, full = type(cfg), cfg.to_dict()
     except (ValueError, TypeError):  # an invalid cell fails when it runs, with its error recorded
-        full = d
-    diff = {f: _leaf(full, f) for f in changed_fields(TrainConfig().to_dict(), full)}
+        cls, full = None, d
+    default = cls().to_dict() if cls is not None else {}
+    diff = {f: _leaf(full, f) for f in changed_fields(default, full)}
+    if cls is registry.TABULAR.config:
+        diff = _flat_names(diff, cls.RENAMED)
     return hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _flat_names(diff: dict, renamed: dict[str, str]) -> dict:
+    """``diff`` under the tabular names before 0.2 (the inverse of ``TrainConfig.RENAMED``)."""
+    back = sorted(((new, old) for old, new in renamed.items()), key=lambda p: -len(p[0]))
+    out = {}
+    for key, v in diff.items():
+        if key == "task.rewards" and isinstance(v, dict):
+            rest = {k: x for k, x in v.items() if k != "bonus"}
+            if "bonus" in v:
+                out["bonus"] = v["bonus"]
+            if rest:
+                out["rewards"] = rest
+            continue
+        for new, old in back:
+            if key == new or key.startswith(new + "."):
+                key = old + key[len(new) :]
+                break
+        out[key] = v
+    return out
 
 
 def _leaf(d: dict, dotted: str):
@@ -147,26 +180,27 @@ def run_cell(config: dict, folder: str, logger: str | None = None) -> dict:
     "skipped" | "failed", "summary" | "error", "seconds"}``."""
     t0 = time.perf_counter()
     try:
-        from swarmq_torch.learn.tabular.config import TrainConfig
-        from swarmq_torch.learn.tabular.train import train
+        from swarmq_torch.learn import registry
         from swarmq_torch.runs.folder import RunFolder
+        from swarmq_torch.runs.lifecycle import train
 
-        cfg = TrainConfig.from_dict(config)
+        cfg = registry.config_from_dict(config)
+        family = registry.family_of(cfg)
         folder = Path(folder)
         summary_path = folder / "summary.json"
         info = RunFolder(folder).run_info() if folder.is_dir() else None
         if info and info.get("status") == "finished" and summary_path.is_file():
-            from swarmq_torch.runs.folder import learning_changes
-
-            saved = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
-            if not learning_changes(saved.to_dict(), cfg.to_dict()):
+            saved = registry.config_from_dict(json.loads((folder / "config.json").read_text()))
+            same = [f for f in changed_fields(saved.to_dict(), cfg.to_dict())
+                    if f.split(".")[0] not in family.resume_free]  # fmt: skip
+            if not same:
                 return {"status": "skipped", "summary": json.loads(summary_path.read_text()),
                         "seconds": 0.0}  # fmt: skip
-        resume = (folder / "checkpoint.pt").is_file() and info is not None
+        resume = info is not None and info.get("status") == "running"
         res = train(cfg, out=folder, resume=resume, force=not resume, logger=logger)
         return {"status": "done", "summary": json.loads(summary_path.read_text()),
                 "seconds": time.perf_counter() - t0, "resumed": resume,
-                "agent_steps": res.agent_steps}  # fmt: skip
+                "agent_steps": res.summary().get("agent_steps")}  # fmt: skip
     except Exception as e:  # noqa: BLE001 - a failing cell is recorded, the others go on
         return {"status": "failed", "error": f"{type(e).__name__}: {e}",
                 "seconds": time.perf_counter() - t0}  # fmt: skip
@@ -181,11 +215,9 @@ def _local(cells, max_parallel: int, logger, on_result):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from swarmq_torch.learn.tabular.train import _sigterm_as_interrupt
-
     threads = max(1, (os.cpu_count() or 1) // max_parallel)
     pool = ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn"))
-    with _sigterm_as_interrupt():
+    with _sigterm_raises():
         try:
             futs = {
                 pool.submit(
@@ -199,6 +231,24 @@ def _local(cells, max_parallel: int, logger, on_result):
             _stop_workers(pool)
             raise
     pool.shutdown(wait=True)
+
+
+@contextlib.contextmanager
+def _sigterm_raises():
+    """SIGTERM stops the sweep's parent as Ctrl-C does (its workers are then stopped in turn)."""
+
+    def handler(*_):
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not in the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _worker_cell(config: dict, folder: str, logger: str | None) -> dict:
@@ -308,10 +358,10 @@ def sweep(
     quiet: bool = False,
 ) -> list[dict]:
     """Run a sweep (see the module docstring); returns the rows of ``results.json``."""
-    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.learn import registry
 
     values = expand(grid, zipped)
-    TrainConfig.from_dict(copy.deepcopy(base))  # the base itself must be valid
+    registry.config_from_dict(copy.deepcopy(base))  # the base itself must be valid
     cells = make_cells(base, values, Path(out))
     return execute(cells, out, list(values[0]), engine, address, max_parallel, logger, quiet)
 
@@ -331,8 +381,45 @@ def execute(
     engine = engine or default_engine()
     if engine not in ENGINES:
         raise err("--engine", f"got {engine!r}, allowed values are 'ray', 'local'")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with SweepLock(Path(out)):
+        return _execute(cells, Path(out), keys, engine, address, max_parallel, logger, quiet)
+
+
+class SweepLock:
+    """A sweep holds its folder (``flock`` on the folder) while it runs: a second sweep into the same
+    folder is refused, naming ``--out``, instead of rewriting its results beside it."""
+
+    def __init__(self, path: Path):
+        self.path, self.fd = path, None
+
+    def __enter__(self):
+        import errno
+        import fcntl
+
+        if self.path.is_symlink() or (self.path.exists() and not self.path.is_dir()):
+            raise err("--out", f"{self.path} is not a folder")
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self.fd = os.open(self.path, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError as e:
+            raise err(
+                "--out", f"cannot use {self.path} as a sweep folder ({e.strerror or e})"
+            ) from None
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(self.fd)
+            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise err("--out", f"{self.path} is in use by another swarmq sweep; wait for it "
+                                   "to end") from None  # fmt: skip
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        os.close(self.fd)
+
+
+def _execute(cells, out: Path, keys, engine, address, max_parallel, logger, quiet) -> list[dict]:
     done: dict[str, dict] = {}
     t0 = time.perf_counter()
 
@@ -359,7 +446,8 @@ def execute(
         for c in running:
             try:
                 info = json.loads((c.folder / "run.json").read_text())
-                eps.append(f"{c.name}: episode {info.get('episodes_done', 0)}")
+                n = info.get("episodes_done", info.get("frames_done", 0))
+                eps.append(f"{c.name}: {n} {'frames' if 'frames_done' in info else 'episodes'}")
             except (OSError, ValueError):
                 eps.append(f"{c.name}: starting")
         say(f"[{len(done)}/{len(cells)} done, {len(running)} running] " + "; ".join(eps))

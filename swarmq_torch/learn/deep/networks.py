@@ -27,6 +27,7 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
+from swarmq_torch.learn.seam import agent_max
 from swarmq_torch.sim.world import N_ACTIONS
 
 OBS_KEY = ("agents", "observation")
@@ -88,7 +89,7 @@ def share_max(value: TensorDictModule, opt: torch.optim.Optimizer, obs: torch.Te
     and after, and the final loss."""
     with torch.no_grad():
         q0 = all_networks_on(value, obs, n_agents)
-        target = q0.amax(1, keepdim=True).expand_as(q0)
+        target = agent_max(q0, dim=1).expand_as(q0)
     loss = torch.zeros(())
     for _ in range(steps):
         loss = (all_networks_on(value, obs, n_agents) - target).pow(2).mean()
@@ -104,3 +105,19 @@ def share_max(value: TensorDictModule, opt: torch.optim.Optimizer, obs: torch.Te
         "max_gap_after": float(gap1.max()),
         "loss": float(loss.detach()),
     }
+
+
+def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: float = 0.0):
+    """The policy of trained value-network ``weights`` for ``n_agents`` agents: greedy, or with
+    ``epsilon`` epsilon-greedy. ``n_inputs`` is the observation size of the task it acts in."""
+    from torchrl.data import Categorical, Composite
+
+    value = value_network(n_inputs, n_agents, cfg.spec.shared, cfg.hidden, cfg.depth, cfg.device)
+    try:
+        value.load_state_dict(weights)
+    except RuntimeError as e:
+        raise ValueError(f"checkpoint: the value network does not load ({e})") from None
+    K = n_agents
+    spec = Composite(agents=Composite(action=Categorical(N_ACTIONS, shape=(K,)), shape=(K,)))
+    policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1)
+    return explorer if epsilon > 0 else policy

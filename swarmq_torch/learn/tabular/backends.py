@@ -2,7 +2,7 @@
 same counter-based draws, so they are interchangeable (tested equal step for step).
 
 * ``torch`` -- the reference: one batched step per call of eager torch ops, on CPU or CUDA; the only
-  one that accepts any Q-function (e.g. a network) and records transitions.
+  one that records transitions (a replay of an episode).
 * ``numba`` -- a fused CPU kernel running many steps per call over the tensors' memory (extra ``[fast]``).
 """
 
@@ -23,18 +23,16 @@ def available(device: str = "cpu") -> list[str]:
     return out
 
 
-def resolve(name: str, device: str = "cpu", tabular: bool = True) -> str:
+def resolve(name: str, device: str = "cpu") -> str:
     """The backend to use: ``auto`` picks numba on CPU for tables when installed (it is the fastest
     there, see docs/benchmarks.md), else torch."""
     if name == "auto":
-        return "numba" if (tabular and "numba" in available(device)) else "torch"
+        return "numba" if "numba" in available(device) else "torch"
     if name == "numba":
         if device != "cpu":
             raise ValueError(f"backend: 'numba' runs on cpu only, not on device {device!r}")
         if not numba_cpu.AVAILABLE:
             raise ValueError("backend: 'numba' needs numba (pip install 'swarmq-torch[fast]')")
-        if not tabular:
-            raise ValueError("backend: 'numba' runs Q-tables only; use 'torch' for a Q-network")
     elif name != "torch":
         raise ValueError(f"backend: got {name!r}, allowed values are 'auto', 'torch', 'numba'")
     return name
@@ -46,8 +44,6 @@ def advance(
     backend: str,
     n: int,
     threads: int | None = None,
-    qf=None,
-    record=None,
 ) -> None:
     """Advance every world of ``st`` by ``n`` steps with ``backend``."""
     global first_advance_epoch
@@ -55,7 +51,7 @@ def advance(
         numba_cpu.run_steps(ctx, st, n, threads)
     else:
         for _ in range(n):
-            torch_ref.step_once(ctx, st, qf, record)
+            torch_ref.step_once(ctx, st)
     if first_advance_epoch is None:
         first_advance_epoch = time.time()
 

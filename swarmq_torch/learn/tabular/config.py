@@ -17,9 +17,7 @@ over the targets still free (Eq. 5) and choosing again when that target is taken
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,27 +26,16 @@ from swarmq_torch.config import (
     SEED_MAX,
     Bool,
     Choice,
-    Device,
     Float,
     Int,
-    Nested,
-    Table,
-    apply_overrides,
     checked,
-    from_dict,
     load_file,
     validate_fields,
 )
 from swarmq_torch.config import err as _err
-from swarmq_torch.sim.dynamics import (
-    BONUS_MODES,
-    ROI_BORDERS,
-    RewardScheme,
-    sql_rewards,
-    subtask1_rewards,
-)
-from swarmq_torch.sim.observations import OBS_KINDS
-from swarmq_torch.sim.world import WorldConfig
+from swarmq_torch.learn.config import RunConfig
+from swarmq_torch.sim.dynamics import RewardScheme, sql_rewards, subtask1_rewards
+from swarmq_torch.sim.metrics import METRIC_FAILED, METRIC_SUCCESS, METRIC_UNFINISHED
 
 
 @dataclass(frozen=True)
@@ -75,20 +62,32 @@ SAE_STRATEGIES = ("best", "average")
 ROI_ASSIGN = ("eq5", "reserve")
 Q_NOISE = ("uniform", "symmetric")
 EPS_SCHEDULES = ("episode", "step", "linear")
-#: Readings of Table II/III's averages (metrics only, learning is unchanged): docs/reproduction.md.
-METRIC_UNFINISHED = ("limit", "ignored")
-METRIC_FAILED = ("counted", "excluded")
-METRIC_SUCCESS = ("all", "all_but_one")
 #: Longest per-step epsilon table (steps until the floor); a longer one is refused naming eps_decay.
 EPS_STEP_TABLE_MAX = 20_000_000
 
 
+#: Fields renamed since the flat configs of earlier versions (old key -> new key).
+TABULAR_RENAMED = {
+    "world": "task.world",
+    "max_steps": "task.max_steps",
+    "rewards": "task.rewards",
+    "bonus": "task.rewards.bonus",
+    "roi_border": "task.roi_border",
+    "agent_blocking": "task.agent_blocking",
+    "obs": "task.obs",
+    "view_radius": "task.view_radius",
+}
+
+
 @dataclass
-class TrainConfig:
-    """One training run: a method on a world, ``trials`` independent repetitions batched together.
+class TrainConfig(RunConfig):
+    """One tabular training run: a method on a task, ``trials`` independent repetitions batched
+    together.
 
     Defaults are the paper's Table I and Section V (16 agents, box formation, 50 x 50, 5 % obstacles).
     """
+
+    RENAMED = TABULAR_RENAMED
 
     method: str = checked("sql-sie", Choice(choices=tuple(METHODS)))
     """sql | sql-sae | sql-d | sql-sie | sql-d-sae."""
@@ -96,10 +95,6 @@ class TrainConfig:
     """Independent repetitions (worlds in one batch)."""
     episodes: int = checked(10000, Int(1))
     """T, episodes per trial."""
-    max_steps: int = checked(1000, Int(1))
-    """phi, the step limit of an episode (Algorithm 1's ``while phi < phi_max`` read as 1000 steps)."""
-    seed: int = checked(0, Int(0, SEED_MAX))
-    """Run seed, in [0, 2**32): keys the random stream of every world."""
     alpha: float = checked(0.1, Float(0.0, 1.0, lo_open=True))
     """Learning rate, in (0, 1]."""
     gamma: float = checked(0.9, Float(0.0, 1.0))
@@ -130,12 +125,6 @@ class TrainConfig:
     sae_strategy: str = checked("best", Choice(choices=SAE_STRATEGIES))
     """SAE exchange: best (copy the tables of the world with the fewest team steps over the period) |
     average (element-wise mean)."""
-    rewards: dict | None = checked(None, Table(optional=True))
-    """Overrides of the method's reward scheme (keys of RewardScheme)."""
-    bonus: str | None = checked(None, Choice(optional=True, choices=BONUS_MODES))
-    """Shortcut for rewards.bonus: none | td | add (default: td for SQL, none for decomposed methods)."""
-    roi_border: str | None = checked(None, Choice(optional=True, choices=ROI_BORDERS))
-    """free | wall (default: wall for decomposed methods, free for SQL): may an agent inside the ROI step out."""
     roi_explore: bool = checked(False, Bool())
     """Decomposed: explore (epsilon-greedy) inside the ROI instead of following Q^k* greedily."""
     roi_learn: bool = checked(False, Bool())
@@ -145,15 +134,8 @@ class TrainConfig:
     roi_assign: str = checked("eq5", Choice(choices=ROI_ASSIGN))
     """Decomposed: eq5 (the paper's per-agent choice over free targets) | reserve (ours, coordinated:
     Eq. 5 over the free targets that no other agent in the ROI has chosen, falling back to eq5)."""
-    agent_blocking: bool = checked(False, Bool())
-    """Agents block each other (the paper names no agent-agent collisions)."""
     map_per_trial: bool = checked(False, Bool())
     """One obstacle map per trial (seed world.seed + trial) instead of one map for all."""
-    obs: str = checked("local", Choice(choices=OBS_KINDS))
-    """The observation of the env built from this config (``FormationEnv.from_config``), for networks:
-    local | coords | cell (docs/world.md). The tabular methods read the cell index whatever it is."""
-    view_radius: int = checked(5, Int(1, 64))
-    """r of the local view, (2r+1) x (2r+1) cells."""
     roi_episodes: int = checked(1000, Int(1))
     """ROI pre-training episodes (Section V.B)."""
     roi_max_steps: int = checked(100, Int(1))
@@ -174,34 +156,34 @@ class TrainConfig:
     """Greedy evaluation episodes after training (epsilon 0, no learning)."""
     backend: str = checked("auto", Choice(choices=BACKENDS))
     """auto | torch | numba (auto: numba on CPU when installed, else torch)."""
-    device: str = checked("cpu", Device())
-    """cpu | cuda[:i]."""
-    threads: int | None = checked(None, Int(1, optional=True))
-    """torch/numba threads (default: 1 for torch, all cores for numba); at most the machine's cores."""
     chunk_steps: int = checked(4096, Int(1))
     """Steps per kernel call (does not change results)."""
     checkpoint_every: int = checked(1000, Int(1))
     """Write a checkpoint every this many episodes (per world) when training with an out dir."""
-    world: WorldConfig = checked(check=Nested(WorldConfig, "world fields"), factory=WorldConfig)
-    """The environment."""
+
+    @classmethod
+    def from_dict(cls, d: dict, prefix: str = "") -> TrainConfig:
+        if isinstance(d, dict) and "bonus" in d and d["bonus"] is None:
+            # 0.1's flat configs wrote bonus=None for "the method's own bonus": no override.
+            d = {k: v for k, v in d.items() if k != "bonus"}
+        return super().from_dict(d, prefix)
 
     def __post_init__(self) -> None:
         validate_fields(self)
-        if self.map_per_trial and self.world.seed + self.trials - 1 > SEED_MAX:
+        seed = self.task.world.seed
+        if self.map_per_trial and seed + self.trials - 1 > SEED_MAX:
             raise _err(
-                "world.seed",
-                f"with map_per_trial the seeds world.seed + trial must stay below 2**32, got {self.world.seed}",
+                "task.world.seed",
+                f"with map_per_trial the seeds world.seed + trial must stay below 2**32, got {seed}",
             )
-        self.reward_scheme()  # validates the keys and values of rewards
+        if self.task.maps is not None:
+            raise _err(
+                "task.maps",
+                "a tabular method learns tables of one map per world; give task.world (with "
+                "map_per_trial for a map per trial), or use a deep method for a distribution",
+            )
         if self.eps_schedule == "step":
             self._step_table_length()
-
-    def replace(self, overrides: dict | None = None, **kw) -> TrainConfig:
-        """A copy with fields replaced; keys may be dotted (``{"world.width": 20}``). The one override
-        path of the CLI, the experiments and the sweeps."""
-        d = copy.deepcopy(self.to_dict())
-        apply_overrides(d, {**(overrides or {}), **kw})
-        return TrainConfig.from_dict(d)
 
     # ------------------------------------------------------------------ resolved views
     @property
@@ -221,13 +203,12 @@ class TrainConfig:
         W = self.worlds_per_trial
         return [(b // W) if self.map_per_trial else 0 for b in range(self.batch)]
 
-    def reward_scheme(self) -> RewardScheme:
-        base = subtask1_rewards() if self.spec.decompose else sql_rewards()
-        d = dataclasses.asdict(base)
-        d.update(self.rewards or {})
-        if self.bonus is not None:
-            d["bonus"] = self.bonus
-        return from_dict(RewardScheme, d, "rewards")
+    def base_rewards(self) -> RewardScheme:
+        """SQL's scheme, or the sub-task-1 scheme of the decomposed methods (Section V.C.1)."""
+        return subtask1_rewards() if self.spec.decompose else sql_rewards()
+
+    def default_roi_border(self) -> str:
+        return "wall" if self.spec.decompose else "free"
 
     def initial_q(self, shape, seed: int):
         """``[B, ...]`` float32 initial tables: ``q_init`` plus ``q_init_noise`` drawn from ``seed``."""
@@ -236,21 +217,15 @@ class TrainConfig:
         return initial_table(shape, self.q_init, self.q_init_noise, self.q_init_dist, seed)
 
     def canonical(self) -> TrainConfig:
-        """The same run with ``bonus`` and ``roi_border`` left at None where they equal the method's
-        default: equal runs get equal configs (one sweep cell)."""
-        plain = dataclasses.replace(self, bonus=None, roi_border=None)
-        return dataclasses.replace(
-            self,
-            bonus=None if self.reward_scheme().bonus == plain.reward_scheme().bonus else self.bonus,
-            roi_border=None
-            if self.resolved_roi_border() == plain.resolved_roi_border()
-            else self.roi_border,
-        )
-
-    def resolved_roi_border(self) -> str:
-        if self.roi_border is not None:
-            return self.roi_border
-        return "wall" if self.spec.decompose else "free"
+        """The same run with the reward overrides and the ROI border that equal the method's own
+        left out: equal runs get equal configs (one sweep cell)."""
+        base = dataclasses.asdict(self.base_rewards())
+        over = {k: v for k, v in (self.task.rewards or {}).items() if base.get(k) != v}
+        border = self.task.roi_border
+        if self.resolved_roi_border() == self.default_roi_border():
+            border = None
+        task = dataclasses.replace(self.task, rewards=over or None, roi_border=border)
+        return dataclasses.replace(self, task=task)
 
     def epsilon(self, episodes: int | None = None):
         """``[T]`` float64 epsilon of each episode (NaN for the step schedule, where it changes within
@@ -271,7 +246,7 @@ class TrainConfig:
 
     def _step_table_length(self) -> int:
         L = 1 + _steps_to_floor(self.eps0, self.eps_decay, self.eps_min)
-        L = min(L, self.episodes * self.max_steps)
+        L = min(L, self.episodes * self.task.max_steps)
         if L > EPS_STEP_TABLE_MAX:
             raise _err(
                 "eps_decay",
@@ -286,7 +261,7 @@ class TrainConfig:
         if self.eps_decay == 0 and n:
             return self.episodes
         # The step schedule counts steps; an episode has at most max_steps of them.
-        return -(-n // self.max_steps) if self.eps_schedule == "step" else n
+        return -(-n // self.task.max_steps) if self.eps_schedule == "step" else n
 
     def window_start(self) -> int:
         """First episode of the summary window: ``floor_episode``, or the last quarter of a shorter run."""
@@ -294,33 +269,22 @@ class TrainConfig:
             return self.floor_episode
         return (3 * self.episodes) // 4
 
-    # ------------------------------------------------------------------ files
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        return from_dict(cls, d)
-
-    def save(self, path) -> None:
-        from swarmq_torch.io import atomic_write_text
-
-        atomic_write_text(path, json.dumps(self.to_dict(), indent=2))
-
 
 def load_config(path) -> dict:
-    """Read a JSON or TOML config file into a dict (validated by ``TrainConfig.from_dict``). A relative
-    ``world.obstacle_map`` is taken from the config file's folder."""
+    """Read a JSON or TOML config file into a dict (validated by the method's config). A relative
+    ``task.world.obstacle_map`` (or, in an older file, ``world.obstacle_map``) is taken from the
+    config file's folder."""
     d = load_file(path, "config")
     if not isinstance(d, dict):
         raise _err(
             "config", f"{path} holds a {type(d).__name__}, expected a table of config fields"
         )
-    world = d.get("world")
-    if isinstance(world, dict) and isinstance(world.get("obstacle_map"), str):
-        mp = Path(world["obstacle_map"]).expanduser()
-        if not mp.is_absolute():
-            world["obstacle_map"] = str(Path(path).resolve().parent / mp)
+    task = d.get("task")
+    for world in (d.get("world"), task.get("world") if isinstance(task, dict) else None):
+        if isinstance(world, dict) and isinstance(world.get("obstacle_map"), str):
+            mp = Path(world["obstacle_map"]).expanduser()
+            if not mp.is_absolute():
+                world["obstacle_map"] = str(Path(path).resolve().parent / mp)
     return d
 
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from swarmq_torch.learn.config import Stopped
 from swarmq_torch.learn.tabular import backends
 from swarmq_torch.learn.tabular.config import TrainConfig, epsilon_schedule
 from swarmq_torch.learn.tabular.state import Context, new_state
@@ -67,11 +68,15 @@ class RoiResult:
     agent_steps: int = 0
 
 
-def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu", switch=None) -> RoiResult:
+def pretrain_roi(
+    cfg: TrainConfig, worlds: list[World], device="cpu", switch=None, should_stop=None
+) -> RoiResult:
     """Section V.B: K per-target Q-matrices learned inside the ROI (one agent, +10 on its target,
     -1 on a wall, start drawn from the ROI's entry cells each episode), epsilon decay 0.5 %.
 
-    One pre-training per trial (worlds ``trial * Kt + j``), on the trial's map."""
+    One pre-training per trial (worlds ``trial * Kt + j``), on the trial's map. ``should_stop`` (a
+    callable) is polled between chunks; when it says so, :class:`~swarmq_torch.learn.config.Stopped`
+    is raised (the pre-training is deterministic: a run that resumes pre-trains again)."""
     t0 = time.perf_counter()
     per_map = [roi_worlds(w) for w in worlds]
     rws = [w for ws, _ in per_map for w in ws]
@@ -109,6 +114,8 @@ def pretrain_roi(cfg: TrainConfig, worlds: list[World], device="cpu", switch=Non
     )
     backend = backends.resolve(cfg.backend, str(device))
     while int(st.ep.min()) < T:
+        if should_stop is not None and should_stop():
+            raise Stopped
         if switch is not None:
             backend = switch.poll()
         backends.advance(ctx, st, backend, AUX_CHUNK[backend], cfg.threads)

@@ -1,11 +1,10 @@
-"""Q-functions: the pure tabular rules and the small interface a Q-network can also implement.
-
-Pure functions over tensors (seeds and worlds are just batch dims):
+"""The pure tabular rules, over tensors (seeds and worlds are just batch dims):
 
 * :func:`q_update` -- the Q-learning update ``Q[s, a] += alpha * (r + gamma * max_a' Q[s2, a'] - Q[s, a])``,
   without bootstrap on terminal transitions;
 * :func:`egreedy` -- epsilon-greedy with ties broken uniformly at random (or to the first action);
-* :func:`share_within` -- Eq. 6, SIE: the largest *non-zero* value over the agents of a world;
+* :func:`share_within` -- Eq. 6, SIE: the largest *non-zero* value over the agents of a world (the
+  seam's :func:`~swarmq_torch.learn.seam.agent_max`);
 * :func:`share_best` / :func:`share_average` -- SAE across the learning worlds of a trial.
 
 Arithmetic is written out element by element (``q + alpha * (target - q)`` in float32) so that the fused
@@ -15,11 +14,11 @@ kernel can reproduce it bit for bit.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import torch
 
 from swarmq_torch import rng
+from swarmq_torch.learn.seam import agent_max, td_target
 from swarmq_torch.sim.world import N_ACTIONS
 
 # --------------------------------------------------------------------------- pure rules
@@ -74,11 +73,6 @@ def egreedy(
     return torch.where(explore, rng.pick(v, N_ACTIONS), greedy_action(qrow, v, tie_break))
 
 
-def td_target(r, q_next_max, terminated, gamma: float):
-    g = torch.tensor(gamma, dtype=r.dtype, device=r.device)
-    return torch.where(terminated, r, r + g * q_next_max)
-
-
 def q_update(Q, s, a, r, s2, terminated, alpha: float, gamma: float, mask=None):
     """Functional tabular update of ``Q [B, K, S, A]`` by one transition per ``[B, K]`` agent.
 
@@ -117,10 +111,7 @@ def share_within(Q: torch.Tensor, dim: int = 1) -> torch.Tensor:
     """Eq. 6 over the agent dim: ``Q*(s, a)`` = the largest non-zero value over agents, 0 where all are
     zero (a zero is taken as "never updated", so a negative value wins over it). Returns a tensor of
     ``Q``'s shape, every agent holding ``Q*``."""
-    neg_inf = torch.tensor(float("-inf"), dtype=Q.dtype, device=Q.device)
-    m = torch.where(Q != 0, Q, neg_inf).amax(dim=dim, keepdim=True)
-    m = torch.where(torch.isinf(m), torch.zeros_like(m), m)
-    return m.expand_as(Q).clone()
+    return agent_max(Q, dim, nonzero=True).expand_as(Q).clone()
 
 
 def share_best(Q: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
@@ -141,138 +132,40 @@ def share_average(Q: torch.Tensor) -> torch.Tensor:
     return acc[:, None].expand_as(Q).clone()
 
 
-# --------------------------------------------------------------------------- interface
+# --------------------------------------------------------------------------- transitions
 @dataclass
 class Transitions:
-    """A batch of agent transitions, every field ``[B, K]`` (``coords`` ``[B, K, 2]``)."""
+    """A batch of agent transitions, every field ``[B, K]``: what the reference step learns from,
+    and what it records for a replay of an episode (``record``)."""
 
     cell: torch.Tensor
-    coords: torch.Tensor
     action: torch.Tensor
     reward: torch.Tensor
     next_cell: torch.Tensor
-    next_coords: torch.Tensor
     terminated: torch.Tensor
     mask: torch.Tensor
 
 
-@runtime_checkable
-class QFunction(Protocol):
-    """What the learning loop needs from a Q-function; a table and a network both provide it.
-
-    ``values`` gives ``[B, K, A]`` for the agents' observations (``cell [B, K]``, ``coords [B, K, 2]``);
-    ``update`` learns from one batch of :class:`Transitions`; ``share_within`` / ``share_across`` are
-    the SIE and SAE knowledge exchanges over the worlds selected by a ``[B]`` mask.
-    """
-
-    def values(self, cell: torch.Tensor, coords: torch.Tensor) -> torch.Tensor: ...
-
-    def update(self, tr: Transitions, additive: bool = False) -> None: ...
-
-    def share_within(self, worlds: torch.Tensor) -> None: ...
-
-    def share_across(
-        self, groups: torch.Tensor, n_per_group: int, strategy: str, score: torch.Tensor
-    ) -> None: ...
+def learn(q: torch.Tensor, tr: Transitions, alpha: float, gamma: float, additive: bool = False):
+    """The tabular update of ``q [B, K, S, A]`` by ``tr`` (in place)."""
+    q_update_(q, tr.cell, tr.action, tr.reward, tr.next_cell, tr.terminated, alpha, gamma, tr.mask,
+              additive)  # fmt: skip
 
 
-class QTable:
-    """The tabular Q-function ``q [B, K, S, A]`` (float32 by default)."""
-
-    def __init__(self, q: torch.Tensor, alpha: float, gamma: float):
-        self.q = q
-        self.alpha = alpha
-        self.gamma = gamma
-
-    def values(self, cell, coords=None):
-        B, K = cell.shape
-        b = torch.arange(B, device=cell.device)[:, None]
-        k = torch.arange(K, device=cell.device)[None, :]
-        return self.q[b, k, cell]
-
-    def update(self, tr: Transitions, additive: bool = False) -> None:
-        q_update_(
-            self.q,
-            tr.cell,
-            tr.action,
-            tr.reward,
-            tr.next_cell,
-            tr.terminated,
-            self.alpha,
-            self.gamma,
-            tr.mask,
-            additive,
-        )
-
-    def share_within(self, worlds) -> None:
-        if worlds.any():
-            self.q[worlds] = share_within(self.q[worlds])
-
-    def share_across(self, groups, n_per_group, strategy, score) -> None:
-        if not groups.any():
-            return
-        B = self.q.shape[0]
-        qg = self.q.view(B // n_per_group, n_per_group, *self.q.shape[1:])
-        sel = groups.nonzero(as_tuple=True)[0]
-        if strategy == "best":
-            new = share_best(qg[sel], score.view(-1, n_per_group)[sel])
-        else:
-            new = share_average(qg[sel])
-        qg[sel] = new
+def share_within_worlds(q: torch.Tensor, worlds: torch.Tensor) -> None:
+    """Eq. 6 in the masked ``[B]`` worlds of ``q [B, K, S, A]`` (in place)."""
+    if worlds.any():
+        q[worlds] = share_within(q[worlds])
 
 
-class QNetwork(torch.nn.Module):
-    """A small per-agent Q-network behind the same interface (the DQN extension point).
-
-    Input: normalised ``(x, y)`` coordinates and a one-hot agent id; output ``[B, K, A]``. ``update`` takes
-    one SGD step on the mean squared TD error of the masked transitions. Sharing within a world is a
-    no-op here (the parameters are already shared by the agents); across worlds it is not defined.
-    """
-
-    def __init__(
-        self, n_agents: int, hidden: int = 64, lr: float = 1e-2, gamma: float = 0.9, seed: int = 0
-    ):
-        super().__init__()
-        g = torch.Generator().manual_seed(seed)
-        self.n_agents = n_agents
-        self.net = torch.nn.Sequential(
-            torch.nn.Linear(2 + n_agents, hidden),
-            torch.nn.ReLU(),
-            torch.nn.Linear(hidden, N_ACTIONS),
-        )
-        with torch.no_grad():
-            for p in self.net.parameters():
-                p.copy_(torch.randn(p.shape, generator=g) * 0.1)
-        self.opt = torch.optim.SGD(self.net.parameters(), lr=lr)
-        self.gamma = gamma
-
-    def _inp(self, coords):
-        B, K, _ = coords.shape
-        eye = torch.eye(self.n_agents, dtype=coords.dtype, device=coords.device)[None].expand(
-            B, K, K
-        )
-        return torch.cat([coords, eye], dim=-1)
-
-    def values(self, cell, coords):
-        with torch.no_grad():
-            return self.net(self._inp(coords))
-
-    def update(self, tr: Transitions, additive: bool = False) -> None:
-        if not tr.mask.any():
-            return
-        q = self.net(self._inp(tr.coords)).gather(-1, tr.action[..., None]).squeeze(-1)
-        with torch.no_grad():
-            qn = self.net(self._inp(tr.next_coords)).amax(-1)
-            tgt = torch.where(tr.terminated, tr.reward, tr.reward + self.gamma * qn)
-        loss = ((q - tgt) ** 2)[tr.mask].mean()
-        self.opt.zero_grad()
-        loss.backward()
-        self.opt.step()
-
-    def share_within(self, worlds) -> None:
-        return None
-
-    def share_across(self, groups, n_per_group, strategy, score) -> None:
-        raise NotImplementedError(
-            "QNetwork: SAE sharing across worlds is not defined for a network"
-        )
+def share_across_groups(q: torch.Tensor, groups, n_per_group: int, strategy: str, score) -> None:
+    """SAE in the groups of ``n_per_group`` worlds selected by ``groups`` ``[G]`` (in place)."""
+    if not groups.any():
+        return
+    B = q.shape[0]
+    qg = q.view(B // n_per_group, n_per_group, *q.shape[1:])
+    sel = groups.nonzero(as_tuple=True)[0]
+    if strategy == "best":
+        qg[sel] = share_best(qg[sel], score.view(-1, n_per_group)[sel])
+    else:
+        qg[sel] = share_average(qg[sel])

@@ -1,7 +1,8 @@
-"""The run state that every backend advances in place, the constants it runs under, and the episode
-layer that the training loop and :class:`~swarmq_torch.envs.formation.FormationEnv` share: the end-of-step
-bookkeeping (:func:`close_step`), the team bonus of an ending episode (:func:`episode_bonus`) and the
-reset of some or all worlds (:func:`reset_worlds`).
+"""The tabular run state that every backend advances in place, and the constants it runs under.
+
+The run state holds the fields of the episode layer (:class:`~swarmq_torch.sim.episode.EpisodeState`,
+shared with the env) under the same names, so its bookkeeping goes through
+:mod:`swarmq_torch.sim.episode`; :func:`reset_worlds` adds what the learning loop clears at a reset.
 
 Everything a run needs to continue is in :class:`RunState` (tensors only), so a checkpoint is just its
 ``state_dict`` and a backend switch mid-run is legal.
@@ -13,7 +14,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from swarmq_torch.sim import dynamics
+from swarmq_torch.sim import episode
 from swarmq_torch.sim.dynamics import RewardScheme, Tables
 
 
@@ -179,25 +180,13 @@ def start_cells(ctx: Context, st: RunState, worlds: torch.Tensor) -> torch.Tenso
 
 
 def reset_worlds(ctx: Context, st: RunState, worlds: torch.Tensor) -> None:
-    """Start a new episode in the masked ``[B]`` worlds (one reset path for all and for some)."""
+    """Start a new episode in the masked ``[B]`` worlds (one reset path for all and for some): the
+    episode layer's reset, and no choice and no last learning pair."""
     w = worlds[:, None]
-    st.pos.copy_(torch.where(w, start_cells(ctx, st, worlds), st.pos))
-    for name, val in (
-        ("finished", False),
-        ("taken", False),
-        ("chosen", -1),
-        ("last_s", 0),
-        ("last_a", -1),
-        ("last_term", False),
-        ("finish_step", 0),
-        ("ret", 0.0),
-        ("coll", 0),
-    ):
+    for name, val in (("chosen", -1), ("last_s", 0), ("last_a", -1), ("last_term", False)):
         t = getattr(st, name)
         t.copy_(torch.where(w, torch.full_like(t, val), t))
-    for name in ("step", "ep_agent_steps"):
-        t = getattr(st, name)
-        t.copy_(torch.where(worlds, torch.zeros_like(t), t))
+    episode.reset_worlds(st, worlds, start_cells(ctx, st, worlds))
 
 
 def steps_so_far(st: RunState) -> torch.Tensor:
@@ -205,29 +194,3 @@ def steps_so_far(st: RunState) -> torch.Tensor:
     step schedule of epsilon stands, with ``st.step`` added."""
     done = torch.arange(st.out_team.shape[1], device=st.ep.device)[None, :] < st.ep[:, None]
     return (st.out_team * done).sum(1)
-
-
-def close_step(ctx: Context, st: RunState, out, r: torch.Tensor, running: torch.Tensor):
-    """Book one step's outcome ``out`` (a :class:`~swarmq_torch.sim.dynamics.StepOut`) with rewards ``r``
-    ``[B, K]`` into ``st``; returns ``(success, end)`` ``[B]``: every target taken, and the worlds whose
-    episode ends with this step (success or the step limit)."""
-    B, K = st.pos.shape
-    st.ret.add_(r)
-    st.coll.add_(out.collided.long())
-    st.ep_agent_steps.add_(out.active.long().sum(1))
-    st.finish_step.copy_(torch.where(out.took, (st.step + 1)[:, None].expand(B, K), st.finish_step))
-    st.pos.copy_(out.pos)
-    st.finished.copy_(out.finished)
-    st.taken.copy_(out.taken)
-    st.step.add_(running.long())
-    success = st.taken.all(1)
-    return success, running & (success | (st.step >= ctx.max_steps))
-
-
-def episode_bonus(scheme: RewardScheme, st: RunState, end: torch.Tensor, success: torch.Tensor):
-    """``[B, K]`` the team bonus of the worlds whose episode ends (``end``), 0 elsewhere and when the
-    scheme has none."""
-    if scheme.bonus == "none":
-        return torch.zeros(st.finished.shape, dtype=torch.float32, device=st.pos.device)
-    rb = dynamics.team_bonus(scheme, st.finished, success)
-    return torch.where(end[:, None], rb, torch.zeros_like(rb))

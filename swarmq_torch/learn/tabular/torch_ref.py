@@ -10,23 +10,17 @@ from __future__ import annotations
 import torch
 
 from swarmq_torch import rng
-from swarmq_torch.learn.tabular.rules import QTable, Transitions, egreedy, share_within
-from swarmq_torch.learn.tabular.state import (
-    Context,
-    RunState,
-    close_step,
-    episode_bonus,
-    reset_worlds,
-    steps_so_far,
+from swarmq_torch.learn.seam import table_values
+from swarmq_torch.learn.tabular.rules import (
+    Transitions,
+    egreedy,
+    learn,
+    share_across_groups,
+    share_within_worlds,
 )
+from swarmq_torch.learn.tabular.state import Context, RunState, reset_worlds, steps_so_far
 from swarmq_torch.sim import dynamics
-
-
-def _coords(tables, cell):
-    H, W = tables.height, tables.width
-    return torch.stack(
-        [(cell // H).float() / max(W - 1, 1), (cell % H).float() / max(H - 1, 1)], dim=-1
-    )
+from swarmq_torch.sim.episode import close_step, episode_bonus
 
 
 def _select_targets(ctx: Context, st: RunState, need: torch.Tensor, roi_mode: torch.Tensor) -> None:
@@ -59,9 +53,9 @@ def _select_targets(ctx: Context, st: RunState, need: torch.Tensor, roi_mode: to
         st.chosen[:, k] = torch.where(nk, pick, st.chosen[:, k])
 
 
-def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -> None:
-    """Advance every running world of ``st`` by one step (in place). ``qf`` replaces the table
-    ``st.q1`` by any :class:`~swarmq_torch.learn.tabular.rules.QFunction` (e.g. a network)."""
+def step_once(ctx: Context, st: RunState, record: list | None = None) -> None:
+    """Advance every running world of ``st`` by one step (in place); ``record`` (a list) gets the
+    step's :class:`~swarmq_torch.learn.tabular.rules.Transitions`."""
     tb = ctx.tables
     B, K = st.pos.shape
     dev = st.pos.device
@@ -69,8 +63,6 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
     running = (st.ep < T) & ~st.waiting
     if not bool(running.any()):
         return
-    if qf is None:
-        qf = QTable(st.q1, ctx.alpha, ctx.gamma)
     m = st.map_idx[:, None].expand(B, K)
     kk = torch.arange(K, device=dev)
     active = running[:, None] & ~st.finished
@@ -90,8 +82,7 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
     else:
         roi_mode = torch.zeros_like(active)
 
-    coords = _coords(tb, st.pos)
-    qrow = qf.values(st.pos, coords)
+    qrow = table_values(st.q1, st.pos)
     if ctx.decompose:
         loc = tb.roi_local[m, st.pos].clamp(min=0)
         bb = torch.arange(B, device=dev)[:, None]
@@ -106,11 +97,11 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
     upd = out.active & ~roi_mode
     if record is not None or ctx.learn:
         term = out.took | (out.entered_roi if ctx.decompose else torch.zeros_like(out.took))
-        tr = Transitions(st.pos, coords, action, r, out.pos, _coords(tb, out.pos), term, upd)
+        tr = Transitions(st.pos, action, r, out.pos, term, upd)
     if record is not None:
         record.append(tr)
     if ctx.learn:
-        qf.update(tr)
+        learn(st.q1, tr, ctx.alpha, ctx.gamma)
         if ctx.share_within:
             _mark_dirty(st, st.pos, upd)
         st.last_s.copy_(torch.where(upd, st.pos, st.last_s))
@@ -119,9 +110,9 @@ def step_once(ctx: Context, st: RunState, qf=None, record: list | None = None) -
         if ctx.decompose and ctx.roi_learn:
             _roi_learn(ctx, st, out, action, roi_mode)
 
-    success, end = close_step(ctx, st, out, r, running)
+    success, end = close_step(st, out, r, running, ctx.max_steps)
     if bool(end.any()):
-        end_episodes(ctx, st, qf, end, success)
+        end_episodes(ctx, st, end, success)
 
 
 def explore_thresholds(ctx: Context, st: RunState) -> torch.Tensor:
@@ -165,19 +156,16 @@ def _roi_learn(ctx: Context, st: RunState, out, action, roi_mode) -> None:
         st.qroi[bidx, c, ls, action[:, k]] = torch.where(mk, new, q)
 
 
-def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: torch.Tensor) -> None:
+def end_episodes(ctx: Context, st: RunState, end: torch.Tensor, success: torch.Tensor) -> None:
     sch = ctx.scheme
     if sch.bonus != "none":
         rb = episode_bonus(sch, st, end, success)
         if ctx.learn:
             mask = end[:, None] & (st.last_a >= 0)
-            tr = Transitions(
-                st.last_s, None, st.last_a.clamp(min=0), rb, st.pos, None, st.last_term, mask
-            )
-            if isinstance(qf, QTable):
-                qf.update(tr, additive=sch.bonus == "add")
-                if ctx.share_within:
-                    _mark_dirty(st, st.last_s, mask)
+            tr = Transitions(st.last_s, st.last_a.clamp(min=0), rb, st.pos, st.last_term, mask)
+            learn(st.q1, tr, ctx.alpha, ctx.gamma, additive=sch.bonus == "add")
+            if ctx.share_within:
+                _mark_dirty(st, st.last_s, mask)
         st.ret.add_(rb)
 
     fs = torch.where(st.finished, st.finish_step, torch.full_like(st.finish_step, ctx.max_steps))
@@ -195,7 +183,7 @@ def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: tor
 
     due = end & (((st.ep + 1) % ctx.share_period) == 0)
     if ctx.learn and ctx.share_within and bool(due.any()):
-        qf.share_within(due)  # the full Eq. 6; the kernel reduces only the dirty cells, same result
+        share_within_worlds(st.q1, due)  # the full Eq. 6; the kernel reduces only dirty cells
         st.dirty[due] = False
     if ctx.learn and ctx.share_across:
         st.period_score.add_(torch.where(end, team, torch.zeros_like(team)))
@@ -207,14 +195,15 @@ def end_episodes(ctx: Context, st: RunState, qf, end: torch.Tensor, success: tor
         wg = st.waiting.view(-1, W)
         ready = wg.all(1)
         if bool(ready.any()):
-            qf.share_across(ready, W, "average" if ctx.sae_average else "best", st.period_score)
+            strategy = "average" if ctx.sae_average else "best"
+            share_across_groups(st.q1, ready, W, strategy, st.period_score)
             wg[ready] = False
             st.period_score.view(-1, W)[ready] = 0
 
 
-def run_steps(ctx: Context, st: RunState, n: int, qf=None) -> None:
+def run_steps(ctx: Context, st: RunState, n: int) -> None:
     for _ in range(n):
-        step_once(ctx, st, qf)
+        step_once(ctx, st)
 
 
-__all__ = ["step_once", "run_steps", "end_episodes", "share_within"]
+__all__ = ["step_once", "run_steps", "end_episodes"]

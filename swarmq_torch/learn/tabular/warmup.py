@@ -114,31 +114,14 @@ def compile_now() -> None:
     fd = os.open(_lock_path(), os.O_RDWR | os.O_CREAT, 0o644)
     fcntl.flock(fd, fcntl.LOCK_EX)
     try:
-        import torch
-
+        from swarmq_torch.learn.tabular.build import build_run
         from swarmq_torch.learn.tabular.config import TrainConfig
-        from swarmq_torch.learn.tabular.state import new_state
-        from swarmq_torch.learn.tabular.train import (
-            _map_idx,
-            _tables_for,
-            make_context,
-            trial_worlds,
-        )
-        from swarmq_torch.sim.world import WorldConfig
 
-        cfg = TrainConfig(
-            method="sql",
-            trials=1,
-            episodes=1,
-            max_steps=2,
-            world=WorldConfig(width=4, height=4, agents=1),
+        tiny = {"max_steps": 2, "world": {"width": 4, "height": 4, "agents": 1}}
+        run = build_run(
+            TrainConfig.from_dict({"method": "sql", "trials": 1, "episodes": 1, "task": tiny})
         )
-        worlds = trial_worlds(cfg)
-        tables = _tables_for(cfg, worlds, "cpu")
-        ctx = make_context(cfg, tables)
-        q1 = torch.zeros(1, 1, tables.n_states, 4)
-        st = new_state(ctx, 1, q1, torch.zeros(1, 1, 1, 4), _map_idx(cfg), torch.arange(1), "cpu")
-        numba_cpu.run_steps(ctx, st, 1, threads=1)
+        numba_cpu.run_steps(run.ctx, run.st, 1, threads=1)
     finally:
         os.close(fd)
 

@@ -1,0 +1,180 @@
+"""``DQNConfig``: one deep run (``dqn``, ``dqn-shared``, ``dqn-sie``) on a distribution of maps.
+
+It nests the same :class:`~swarmq_torch.sim.task.TaskConfig` as the tabular methods, with the deep
+family's defaults: the paper's layout (50 x 50, 16 agents in a box) on a distribution of maps with 0-10
+% obstacles (``task.maps``), 300-step training episodes and a view of radius 4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from swarmq_torch.config import (
+    Bool,
+    Choice,
+    Float,
+    Int,
+    checked,
+    validate_fields,
+)
+from swarmq_torch.config import err as _err
+from swarmq_torch.learn.config import RunConfig, task_field
+from swarmq_torch.sim.dynamics import RewardScheme
+from swarmq_torch.sim.maps import MapDistribution
+from swarmq_torch.sim.task import TaskConfig
+
+
+@dataclass(frozen=True)
+class DeepSpec:
+    """What a deep method is: one network for all agents or one each, and its sharing rule."""
+
+    shared: bool
+    #: none | distill (every ``distill_every`` episodes, each network regressed toward the max)
+    sharing: str
+
+
+DEEP_SPECS = {
+    "dqn": DeepSpec(shared=False, sharing="none"),
+    "dqn-shared": DeepSpec(shared=True, sharing="none"),
+    "dqn-sie": DeepSpec(shared=False, sharing="distill"),
+}
+DQN_METHODS = tuple(DEEP_SPECS)
+#: The reward scheme of the deep methods (``task.rewards`` overrides it): a step cost gives the dense
+#: signal, and the team bonus is not used.
+DQN_REWARDS = {"target": 10.0, "collision": -1.0, "roi": 0.0, "step": -0.1, "bonus": "none"}
+
+#: Renamed since earlier versions (old key -> new key); ``task.*`` keys were top-level fields then.
+DEEP_RENAMED = {
+    "eps_start": "eps0",
+    "eps_end": "eps_min",
+    "checkpoint_every": "checkpoint_frames",
+    "share_batch": "distill_batch",
+    "share_steps": "distill_steps",
+    "share_lr": "distill_lr",
+    "max_steps": "task.max_steps",
+    "rewards": "task.rewards",
+    "agent_blocking": "task.agent_blocking",
+    "view_radius": "task.view_radius",
+    "maps.width": "task.world.width",
+    "maps.height": "task.world.height",
+    "maps.agents": "task.world.agents",
+    "maps.formation": "task.world.formation",
+    "maps": "task.maps",
+}
+#: Old keys whose meaning changed: refused with what to write instead.
+DEEP_RETIRED = {
+    "share_period": "renamed distill_every, which counts the episodes of all worlds together "
+    "(distill_every = the old share_period x num_envs)",
+}
+
+
+def deep_task() -> TaskConfig:
+    """The deep family's default task."""
+    return TaskConfig(maps=MapDistribution(), max_steps=300, view_radius=4)
+
+
+@dataclass
+class DQNConfig(RunConfig):
+    """One deep run. Defaults: the paper's layout (50 x 50, 16 agents) on 0-10 % obstacles, sized to
+    train in under 30 minutes on a 2-core CPU (docs/dqn.md)."""
+
+    RENAMED = DEEP_RENAMED
+    RETIRED = DEEP_RETIRED
+
+    method: str = checked("dqn-shared", Choice(choices=DQN_METHODS))
+    """dqn (independent networks) | dqn-shared (one network) | dqn-sie (independent + deep Eq. 6)."""
+    task: TaskConfig = task_field(deep_task)
+    """The task: by default the paper's layout on a distribution of maps (``task.maps``), 300-step
+    training episodes, the local view of radius 4."""
+    frames: int = checked(1_000_000, Int(1))
+    """World steps to collect (each holds K agent-steps)."""
+    num_envs: int = checked(32, Int(1, 4096))
+    """Worlds stepped together (the env's batch)."""
+    steps_per_batch: int = checked(8, Int(1))
+    """Env steps per collection; a batch holds num_envs * steps_per_batch frames."""
+    updates_per_batch: int = checked(4, Int(0))
+    """Gradient steps after each collection."""
+    batch_size: int = checked(64, Int(1))
+    """World transitions per gradient step (times K agent samples)."""
+    buffer_size: int = checked(10_000, Int(1))
+    """Replay capacity in world transitions."""
+    learning_starts: int = checked(2_000, Int(0))
+    """Frames collected before the first gradient step."""
+    lr: float = checked(5e-4, Float(0.0, 1.0, lo_open=True))
+    """Adam learning rate."""
+    gamma: float = checked(0.98, Float(0.0, 1.0))
+    """Discount (the tabular methods use the paper's 0.9; over 90-step paths it leaves a signal of
+    0.9**90 ~ 1e-4, too small for a network to rank actions by)."""
+    loss_function: str = checked("smooth_l1", Choice(choices=("l2", "smooth_l1")))
+    """DQNLoss's distance between prediction and target."""
+    double_dqn: bool = checked(True, Bool())
+    """Double DQN: the online network picks the next action, the target network values it."""
+    target_update: str = checked("soft", Choice(choices=("soft", "hard")))
+    """SoftUpdate (every gradient step, rate tau) | HardUpdate (a copy every hard_update_every)."""
+    tau: float = checked(0.005, Float(0.0, 1.0, lo_open=True))
+    """Soft target update rate."""
+    hard_update_every: int = checked(500, Int(1))
+    """Gradient steps between hard target copies."""
+    grad_clip: float = checked(10.0, Float(0.0, 1e9, lo_open=True))
+    """Gradient norm clip."""
+    eps0: float = checked(1.0, Float(0.0, 1.0))
+    """Initial exploration rate (epsilon_0)."""
+    eps_min: float = checked(0.05, Float(0.0, 1.0))
+    """Final exploration rate."""
+    eps_frames: int = checked(400_000, Int(1))
+    """Frames over which epsilon falls linearly from eps0 to eps_min."""
+    hidden: int = checked(128, Int(1, 65536))
+    """Units per hidden layer."""
+    depth: int = checked(2, Int(1, 16))
+    """Hidden layers."""
+    eval_max_steps: int = checked(1000, Int(1))
+    """Step limit of a greedy evaluation episode (the paper's 1000)."""
+    shaping: float = checked(0.1, Float(0.0, 1e3))
+    """Potential-based shaping (Ng et al. 1999) of the training reward: ``shaping * (gamma * phi(s')
+    - phi(s))`` with ``phi`` minus the BFS distance of the agent to the nearest free target, 0 once
+    on a target; it keeps the optimal policies. 0: none. Training only: evaluation never reads it."""
+    prioritized: bool = checked(False, Bool())
+    """Prioritised replay (TorchRL's PrioritizedSampler; needs TorchRL's C++ segment trees)."""
+    distill_every: int = checked(320, Int(1))
+    """dqn-sie: episodes (of all worlds together) between two distillations toward the max."""
+    distill_batch: int = checked(1024, Int(1))
+    """dqn-sie: agent observations of the distilled batch (the most recent active ones in replay)."""
+    distill_steps: int = checked(20, Int(1))
+    """dqn-sie: Adam steps of the regression toward the max."""
+    distill_lr: float = checked(1e-3, Float(0.0, 1.0, lo_open=True))
+    """dqn-sie: the regression's learning rate."""
+    compile: bool = checked(False, Bool())
+    """torch.compile the value network (docs/dqn.md has the measurement)."""
+    checkpoint_frames: int = checked(100_000, Int(1))
+    """Frames between checkpoints (and one at the start and at the end)."""
+    eval_maps: int = checked(100, Int(0, 100_000))
+    """Held-out maps evaluated greedily at the end of training (summary.json; 0: none)."""
+    log_seconds: float = checked(30.0, Float(0.0, 1e9))
+    """Seconds between progress lines."""
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+        if self.task.maps is None:
+            raise _err("task.maps", "a deep method trains on a distribution of maps; give one")
+        if self.eps_min > self.eps0:
+            raise _err("eps_min", f"eps_min={self.eps_min} is above eps0={self.eps0}")
+        if self.prioritized:
+            _check_prioritized()
+
+    def base_rewards(self) -> RewardScheme:
+        return RewardScheme(**DQN_REWARDS)
+
+    @property
+    def spec(self) -> DeepSpec:
+        return DEEP_SPECS[self.method]
+
+
+def _check_prioritized() -> None:
+    try:
+        from torchrl.data import PrioritizedSampler
+
+        PrioritizedSampler(8, 0.6, 0.4)
+    except RuntimeError as e:
+        raise _err(
+            "prioritized", f"TorchRL's prioritised sampler is not usable here ({e})"
+        ) from None

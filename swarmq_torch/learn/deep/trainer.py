@@ -1,0 +1,315 @@
+"""The deep family in the run lifecycle: the loop of :mod:`~swarmq_torch.learn.deep.loop`, its
+checkpoint payload (checked before anything of it is used), the held-out evaluation at the end, and
+the evaluation of a run folder on other maps (``swarmq evaluate``)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import torch
+
+from swarmq_torch.config import err as _err
+from swarmq_torch.learn.deep.config import DQNConfig
+from swarmq_torch.learn.deep.loop import iterations
+from swarmq_torch.learn.deep.networks import greedy_policy
+from swarmq_torch.learn.deep.run import DeepRun
+from swarmq_torch.sim.maps import group_by_shape, heldout_seed, train_seed
+from swarmq_torch.sim.metrics import EVAL_METRICS, summarise
+from swarmq_torch.sim.observations import observation_size
+from swarmq_torch.sim.world import N_ACTIONS, worlds_hash
+
+#: Training episodes the progress line and the summary average over.
+RECENT = 200
+
+
+@dataclass
+class DeepResult:
+    """What a deep run returns: its config, summary, the trained value network and the run."""
+
+    config: DQNConfig
+    summary_dict: dict
+    value: torch.nn.Module
+    run: DeepRun
+
+    def summary(self) -> dict:
+        return self.summary_dict
+
+    def summary_lines(self) -> list[str]:
+        """The summary as ``swarmq train`` prints it."""
+        s = self.summary_dict
+        line = (f"{s['method']}: {s['frames']} frames, {s['updates']} updates, "
+                f"{s['train_episodes']} episodes")  # fmt: skip
+        h = s.get("heldout") or {}
+        if h:
+            line += (f"; held-out ({h['n_maps']} maps): success {h['success_rate']['mean']:.3f}, "
+                     f"team steps {h['team_steps']['mean']:.1f} (lower bound "
+                     f"{h['lower_bound']['mean']:.1f})")  # fmt: skip
+        return [line]
+
+    def tables(self) -> dict[str, tuple[list, list]]:
+        rows = [[i, *e] for i, e in enumerate(self.run.counters.episodes)]
+        return {"episodes.csv": (["episode", "frames", "world", "team_steps", "success",
+                                  "on_targets"], rows)}  # fmt: skip
+
+    def curve(self) -> dict | None:
+        ep = self.run.counters.episodes
+        if len(ep) < 2:
+            return None
+        ts = torch.tensor([e[2] for e in ep], dtype=torch.float64)
+        cfg = self.config
+        return {
+            "curves": {cfg.method: ts[None]},
+            "smooth": 200,
+            "title": f"{cfg.method}, K={self.run.K}: training episodes (exploring), "
+            f"limit {cfg.task.max_steps}",
+            "xlabel": "training episode (all worlds, in order of ending)",
+        }
+
+
+class DeepTrainer:
+    """One deep run under the lifecycle (the state is fresh once built; ``iterate`` is the loop)."""
+
+    unit = "frames"
+
+    def __init__(self, cfg: DQNConfig):
+        if cfg.device != "cpu" and not torch.cuda.is_available():
+            raise _err("device", f"{cfg.device!r} requested but CUDA is not available")
+        self.cfg = cfg
+        self.t0 = time.perf_counter()
+        self.run = DeepRun(cfg)
+        self.log_seconds = cfg.log_seconds
+        self.parts: dict = {"build": time.perf_counter() - self.t0}
+
+    @staticmethod
+    def saved_done(payload: dict, where: str) -> int:
+        """Frames a checkpoint's run has done (before validation)."""
+        from swarmq_torch.learn.deep.run import Counters
+
+        try:
+            return Counters.from_json(payload["counters"]).frames
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{where}: its counters do not read ({e})") from None
+
+    def close(self) -> None:
+        self.run.collector.shutdown()
+
+    @property
+    def total(self) -> int:
+        return self.cfg.frames
+
+    def done(self) -> int:
+        return self.run.counters.frames
+
+    def start(self, should_stop) -> None:
+        """Nothing to do: a deep run starts from the state it was built with."""
+
+    def start_files(self) -> dict[str, str]:
+        """``maps.json``: the training pool's seeds and the held-out seeds of the run."""
+        task = self.cfg.task
+        n_held = max(self.cfg.eval_maps, 100)
+        d = {
+            "distribution": task.maps.to_dict(),
+            "world": task.world.to_dict(),
+            "train_seeds": [train_seed(task.maps.seed, i) for i in range(task.maps.n_train)],
+            "heldout_seeds": [heldout_seed(i) for i in range(n_held)],
+            "heldout_density": list(task.maps.heldout_range()),
+            "rule": "train seeds lie in [0, 2**31), held-out seeds in [2**31, 2**32) (sim/maps.py)",
+        }
+        return {"maps.json": json.dumps(d, indent=1)}
+
+    def iterate(self):
+        yield from iterations(self.run)
+
+    def status(self) -> str:
+        r = recent(self.run)
+        losses = self.run.counters.losses[-50:]
+        loss = sum(losses) / max(len(losses), 1)
+        return (f"eps {float(self.run.egreedy.eps):.3f} loss {loss:.4f} team steps "
+                f"{r['team_steps']:.1f} success {r['success']:.2f}")  # fmt: skip
+
+    def state_dict(self) -> dict:
+        return {**self.run.state_dict(), "pool_hash": worlds_hash(self.run.worlds)}
+
+    def load_state_dict(self, d: dict, saved: DQNConfig, where: str) -> None:
+        """Restore a checkpoint's payload, checked first: the training pool its config builds, every
+        float finite, the networks, replay and env state of this run's shapes."""
+        if d.get("pool_hash") != worlds_hash(self.run.worlds):
+            raise ValueError(f"{where}: its training maps differ from the ones its config builds "
+                             "(an edited config?)")  # fmt: skip
+        _check_finite(d, where)
+        try:
+            self.run.load_state_dict(d)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+        _check_replay(self.run.buffer, self.run.K, self.run.env.observer.size, where)
+
+    def log_rows(self, lo: int, hi: int):
+        """``(tag, value, frame)`` of the training episodes that ended in frames ``(lo, hi]``, and
+        the exploration rate and mean loss at ``hi``."""
+        for f, _b, steps, ok, on in self.run.counters.episodes:
+            if lo < f <= hi:
+                yield "train/team_steps", float(steps), f
+                yield "train/success", float(ok), f
+                yield "train/on_targets", float(on), f
+        yield "train/epsilon", float(self.run.egreedy.eps), hi
+        losses = self.run.counters.losses[-50:]
+        if losses:
+            yield "train/loss", sum(losses) / len(losses), hi
+
+    def finish(self, evaluate_now: bool = True) -> DeepResult:
+        run, cfg, c = self.run, self.cfg, self.run.counters
+        ev = {}
+        if evaluate_now and cfg.eval_maps:
+            t = time.perf_counter()
+            maps = cfg.task.map_set("heldout", cfg.eval_maps)
+            rows = greedy_rows(run.policy, maps, eval_task(cfg), run.device)
+            ev = {"maps": "heldout", "n_maps": cfg.eval_maps, **summarise(rows),
+                  "seconds": time.perf_counter() - t}  # fmt: skip
+        K = run.K
+        summary = {
+            "method": cfg.method,
+            "agents": K,
+            "frames": c.frames,
+            "agent_steps": c.frames * K,
+            "updates": c.updates,
+            "train_episodes": len(c.episodes),
+            "recent_training": recent(run),
+            "collect_seconds": c.collect_seconds,
+            "learn_seconds": c.learn_seconds,
+            "collection_agent_steps_per_second": c.frames * K / max(c.collect_seconds, 1e-9),
+            "updates_per_second": c.updates / max(c.learn_seconds, 1e-9),
+            "wall_seconds_this_session": time.perf_counter() - self.t0,
+            "shares": len(c.shares),
+            "last_share": c.shares[-1] if c.shares else None,
+            "heldout": ev,
+            "timings": {"parts": self.parts},
+        }
+        return DeepResult(cfg, summary, run.value, run)
+
+
+def recent(run: DeepRun, n: int = RECENT) -> dict:
+    """Mean team steps, success and agents on targets of the last ``n`` training episodes."""
+    ep = run.counters.episodes[-n:]
+    if not ep:
+        nan = float("nan")
+        return {"episodes": 0, "team_steps": nan, "success": nan, "on_targets": nan}
+    return {"episodes": len(ep), "team_steps": sum(e[2] for e in ep) / len(ep),
+            "success": sum(e[3] for e in ep) / len(ep),
+            "on_targets": sum(e[4] for e in ep) / len(ep)}  # fmt: skip
+
+
+def eval_task(cfg: DQNConfig, agent_blocking: bool | None = None):
+    """The task a greedy evaluation runs: the run's, with the evaluation step limit (and, if given,
+    the blocking rule)."""
+    import dataclasses
+
+    task = cfg.env_task()
+    blocking = task.agent_blocking if agent_blocking is None else agent_blocking
+    return dataclasses.replace(task, max_steps=cfg.eval_max_steps, agent_blocking=blocking)
+
+
+def greedy_rows(policy, worlds, task, device, explore: bool = False) -> list[dict]:
+    from swarmq_torch.envs.rollout import greedy_episodes
+
+    return greedy_episodes(policy, worlds, task, device, explore=explore)
+
+
+@dataclass
+class LoadedPolicy:
+    """A deep run's trained network (from its checkpoint), as a policy for any map it can act on."""
+
+    config: DQNConfig
+    weights: dict
+    n_agents: int
+    run_id: str | None = None
+
+    @classmethod
+    def from_payload(cls, cfg: DQNConfig, d: dict, run_id, where: str) -> LoadedPolicy:
+        weights, K0 = d.get("value"), d.get("value_agents")
+        if not isinstance(weights, dict) or isinstance(K0, bool) or not isinstance(K0, int):
+            raise ValueError(f"{where}: it holds no trained value network")
+        _check_finite({"value": weights}, where)
+        return cls(cfg, weights, K0, run_id)
+
+    def policy(self, world, epsilon: float = 0.0, task=None):
+        """The greedy (or ``epsilon``-greedy) policy for maps of ``world``'s shape under ``task``
+        (default: the run's evaluation task)."""
+        cfg, task = self.config, task or eval_task(self.config)
+        K = world.n_agents
+        if K != self.n_agents and not cfg.spec.shared:
+            raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per agent "
+                               f"for {self.n_agents} agents (dqn-shared runs take any K)")  # fmt: skip
+        F = observation_size(task.obs, world.n_states, K, task.view_radius)
+        return greedy_policy(self.weights, cfg, F, K, epsilon)
+
+
+def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict], dict]:
+    """``swarmq evaluate`` of a deep run folder: its network on the maps of ``request.maps``
+    (default ``heldout``), each shape in its own env; returns ``(worlds, rows, report fields)``."""
+    loaded = LoadedPolicy.from_payload(cfg, d, None, request.where)
+    task = eval_task(cfg, request.agent_blocking)
+    worlds = cfg.task.map_set(request.maps or "heldout", request.n_maps)
+    rows: list[dict] = [{}] * len(worlds)
+    for _shape, idx in group_by_shape(worlds).items():
+        part = [worlds[i] for i in idx]
+        pol = loaded.policy(part[0], request.epsilon, task)
+        torch.manual_seed(request.seed)  # the exploration's draws (epsilon > 0)
+        reps = [greedy_rows(pol, part, task, cfg.device, explore=request.epsilon > 0)
+                for _ in range(request.episodes)]  # fmt: skip
+        for j, i in enumerate(idx):
+            rows[i] = {k: sum(r[j][k] for r in reps) / request.episodes for k in EVAL_METRICS}
+    return worlds, rows, {"agent_blocking": task.agent_blocking, "epsilon": request.epsilon}
+
+
+def _check_finite(d, where: str, path: str = "") -> None:
+    """Every floating tensor in the nested payload ``d`` is finite."""
+    if isinstance(d, torch.Tensor):
+        if d.dtype.is_floating_point and d.numel() and not bool(torch.isfinite(d).all()):
+            raise ValueError(f"{where}: {path or 'a tensor'} holds inf or NaN")
+    elif isinstance(d, dict):
+        for k, v in d.items():
+            _check_finite(v, where, f"{path}.{k}" if path else str(k))
+    elif isinstance(d, (list, tuple)):
+        for i, v in enumerate(d):
+            _check_finite(v, where, f"{path}[{i}]")
+
+
+def _check_replay(buffer, K: int, F: int, where: str) -> None:
+    """A loaded replay buffer must hold world transitions of this run's shape, with actions in
+    0..3 and finite observations and rewards, before a loss reads them."""
+    n = len(buffer)
+    if n == 0:
+        return
+    items = buffer.storage[torch.arange(n)]
+    for key, shape in ((("agents", "observation"), (K, F)), (("next", "agents", "observation"), (K, F)),
+                       (("agents", "action"), (K,)), (("next", "agents", "reward"), (K, 1))):  # fmt: skip
+        t = items.get(key, None)
+        if t is None or tuple(t.shape[1:]) != shape:
+            raise ValueError(f"{where}: replay {'.'.join(key)}: expected [N, "
+                             f"{', '.join(map(str, shape))}]")  # fmt: skip
+    a = items["agents", "action"]
+    if bool(((a < 0) | (a >= N_ACTIONS)).any()):
+        raise ValueError(f"{where}: replay agents.action: an action outside 0..{N_ACTIONS - 1}")
+
+
+def greedy_trajectory(ck, index: int, seed: int):
+    """``(world, cells [T + 1, K], title)`` of the greedy episode on held-out map ``index``."""
+    from swarmq_torch.envs.formation import FormationEnv
+
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < 100_000:
+        raise _err("trial", f"the held-out map to show, in [0, 100000), got {index!r}")
+    cfg = ck.config
+    loaded = LoadedPolicy.from_payload(cfg, ck.payload, ck.run_id, ck.where)
+    world = cfg.task.map_set("heldout", index + 1)[index]
+    task = eval_task(cfg)
+    env = FormationEnv.from_config(task, batch_size=1, worlds=[world], device=cfg.device, seed=seed)
+    policy = loaded.policy(world, 0.0, task)
+    td, traj = env.reset(), [env.pos[0].clone()]
+    with torch.no_grad():
+        while not bool(env.over.all()):
+            td = env.step(policy(td))["next"]
+            traj.append(env.pos[0].clone())
+    tr = torch.stack(traj).cpu().numpy()
+    return world, tr, f"{cfg.method} greedy episode, held-out map {index}: {len(tr) - 1} steps"
