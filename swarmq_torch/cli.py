@@ -38,7 +38,8 @@ def _int_ge(lo):
         try:
             v = int(s)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+            shown = repr(s) if len(s) <= 40 else f"{s[:20]!r}... ({len(s)} characters)"
+            raise argparse.ArgumentTypeError(f"expected an integer, got {shown}") from None
         if v < lo:
             raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
         return v
@@ -95,9 +96,13 @@ def _sets(args) -> list[tuple[str, object]]:
 
 
 def _method_of(args, base: dict | None) -> str:
-    """``--method``, else the resumed run's method, else the config file's, else the default."""
+    """``--method``, else ``--set method=...``, else the resumed run's method, else the config
+    file's, else the default."""
     if getattr(args, "method", None):
         return args.method
+    given = [v for k, v in _sets(args) if k == "method"]
+    if given:
+        return given[-1]
     if base and isinstance(base.get("method"), str):
         return base["method"]
     if getattr(args, "config", None):

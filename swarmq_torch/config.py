@@ -10,6 +10,7 @@ worlds or learning.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import re
@@ -323,6 +324,7 @@ def validate_fields(obj) -> None:
         object.__setattr__(obj, name, chk(name, getattr(obj, name)))
 
 
+@functools.cache
 def field_docs(cls) -> dict[str, str]:
     """``{name: docstring}`` of a dataclass's fields: the string literal written under each field
     (its attribute docstring), read from the source of ``cls`` and its bases, first line joined."""
@@ -512,6 +514,8 @@ def parse_assignment(item: str, option: str = "--set") -> tuple[str, Any]:
         return key, json.loads(val)
     except json.JSONDecodeError:
         return key, val
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise err(key, f"cannot read the value {val[:20]!r}... ({e})") from None
 
 
 def set_dotted(d: dict, key: str, value) -> dict:

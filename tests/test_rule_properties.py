@@ -10,8 +10,8 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from swarmq_torch.sim.optimum import exact_optimum
 from swarmq_torch.sim.dynamics import build_tables, step
+from swarmq_torch.sim.optimum import exact_optimum
 from swarmq_torch.sim.world import ACTION_DELTAS, World, validate_world
 
 B, STEPS = 128, 16

@@ -57,6 +57,12 @@ class Family:
     presets: bool = False
     #: The map set ``swarmq evaluate`` uses when none is named.
     default_maps: str = "train"
+    #: ``"module:attr"``: ``(config) -> {file name: text}``, files the run folder gets at the start
+    #: (and that are checked when the run is read back), or None.
+    start_files: str | None = None
+
+    def files_at_start(self, cfg) -> dict[str, str]:
+        return self.load("start_files")(cfg) if self.start_files else {}
 
     def load(self, what: str):
         mod, attr = getattr(self, what).split(":")
@@ -118,6 +124,7 @@ DEEP = Family(
     checkpoint_field="checkpoint_frames",
     options=(Option("--frames", "frames"),),
     default_maps="heldout",
+    start_files="swarmq_torch.learn.deep.trainer:start_files",
 )
 FAMILIES = {f.name: f for f in (TABULAR, DEEP)}
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from swarmq_torch.config import err as _err
 from swarmq_torch.runs.folder import RunFolder
+from swarmq_torch.runs.lifecycle import check_start_files
 from swarmq_torch.sim.metrics import summarise
 
 #: The most maps one evaluation takes (the held-out seeds are 2**31; this keeps a report finite).
@@ -57,6 +58,7 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
     if not (folder.path / "config.json").is_file():
         raise _err("run", f"{folder.path} holds no config.json (not a run folder)")
     ck = folder.checkpoint()
+    check_start_files(folder, ck.config)
     info = folder.run_info() or {}
     req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where)
     worlds, rows, extra = ck.family.load("evaluator")(ck.config, ck.payload, req)

@@ -49,6 +49,8 @@ class RunFolder:
     """A run folder, locked for the lifetime of this object (use it as a context manager)."""
 
     def __init__(self, path):
+        if not isinstance(path, (str, Path)) or str(path).strip() == "":
+            raise _err("out", f"expected the path of a folder, got {path!r}")
         self.path = Path(path)
         self._fd: int | None = None
 
@@ -174,6 +176,9 @@ class RunFolder:
                 f"checkpoint {ck_path}: it belongs to run {ck.run_id[:8]}, not to this folder's "
                 f"run {str(info['run_id'])[:8]} (copied from another folder?)"
             )
+        if info.get("method") != ck.config.method:
+            raise ValueError(f"checkpoint {ck_path}: a {ck.config.method} checkpoint, but the "
+                             f"folder's run is {info.get('method')!r} (copied or edited?)")  # fmt: skip
         return ck
 
     def save_checkpoint(self, ck: dict) -> Path:

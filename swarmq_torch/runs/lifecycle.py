@@ -206,6 +206,7 @@ class _Session:
         trainer = family.load("trainer")(cfg)
         self.trainer = trainer
         if ck is not None:
+            check_start_files(folder, ck.config)
             trainer.load_state_dict(ck.payload, ck.config, ck.where)
             folder.write_info(self.run_id, "running", cfg, **self._done_info(trainer))
             cfg.save(folder.path / "config.json")
@@ -216,7 +217,7 @@ class _Session:
             elif folder is not None:  # resumed before its first checkpoint: start it again
                 cfg.save(folder.path / "config.json")
             if folder is not None:
-                for name, text in getattr(trainer, "start_files", dict)().items():
+                for name, text in family.files_at_start(cfg).items():
                     atomic_write_text(folder.path / name, text)
             self._start(trainer)
         if self.logger_kind is not None:
@@ -258,6 +259,19 @@ class _Session:
         lo = self.log.upto()
         if self.saved_at > lo:
             self.log.log(trainer.log_rows(lo, self.saved_at), self.saved_at)
+
+
+def check_start_files(folder: RunFolder, cfg) -> None:
+    """The files a run got at its start (``maps.json``) must still be what its config gives."""
+    for name, text in registry.family_of(cfg).files_at_start(cfg).items():
+        p = folder.path / name
+        try:
+            ok = p.read_text() == text
+        except (OSError, UnicodeDecodeError):
+            ok = False
+        if not ok:
+            raise ValueError(f"run: {p} is missing or differs from what the run's config gives "
+                             "(edited?); the run cannot be read back")  # fmt: skip
 
 
 def _rewrite_summary(result, out: Path) -> None:

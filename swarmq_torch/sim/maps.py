@@ -29,7 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmq_torch.config import SEED_MAX, Choice, Float, Int, checked, from_dict, validate_fields
+from swarmq_torch.config import (
+    SEED_MAX,
+    Choice,
+    ConfigError,
+    Float,
+    Int,
+    checked,
+    from_dict,
+    validate_fields,
+)
 from swarmq_torch.config import err as _err
 from swarmq_torch.rng import mix32
 from swarmq_torch.sim.world import (
@@ -105,7 +114,10 @@ def make_map(world: WorldConfig, seed: int, density: tuple[float, float], anywhe
     starts in the base or anywhere."""
     g = np.random.default_rng([seed, MAP_SALT])
     d = float(g.uniform(*density)) if density[1] > density[0] else float(density[0])
-    w = make_world(dataclasses.replace(world, obstacle_density=round(d, 6), seed=seed))
+    try:
+        w = make_world(dataclasses.replace(world, obstacle_density=round(d, 6), seed=seed))
+    except ConfigError as e:
+        raise e.within("world") from None
     if anywhere:
         w = _anywhere_starts(w, g)
     return w
@@ -117,7 +129,7 @@ def _anywhere_starts(w: World, g: np.random.Generator) -> World:
     reach[w.targets[:, 0], w.targets[:, 1]] = False
     cells = np.argwhere(reach)
     if cells.shape[0] < w.n_agents:
-        raise _err("task.maps.starts", f"only {cells.shape[0]} free cells for {w.n_agents} agents")
+        raise _err("maps.starts", f"only {cells.shape[0]} free cells for {w.n_agents} agents")
     pick = cells[np.sort(g.choice(cells.shape[0], w.n_agents, replace=False))]
     out = dataclasses.replace(
         w, starts=pick.astype(np.int64), meta={**w.meta, "starts": "anywhere"}

@@ -115,10 +115,17 @@ def read_episodes(
 
 
 def optimality_gap(team_steps, lower_bound) -> torch.Tensor:
-    """``(team steps - bound) / bound`` (the bound floored at 1), as float64: how far above the lower
-    bound a policy's team steps are."""
+    """``(team steps - bound) / bound`` (the bound floored at 1), as float64, floored at 0: how far
+    above the lower bound a policy's team steps are.
+
+    A successful episode never beats the bound, so its gap is exact. A failed one counts the step
+    limit as its team steps (the episode was cut there): its true team steps are unknown, at least
+    the limit and at least the bound, so its gap is the lower bound ``(max(limit, bound) - bound) /
+    bound`` of the true gap; when the limit binds below the bound (no policy could finish in time)
+    that is 0, never below."""
     lb = torch.as_tensor(lower_bound, dtype=torch.float64)
-    return (torch.as_tensor(team_steps, dtype=torch.float64) - lb) / lb.clamp(min=1)
+    gap = (torch.as_tensor(team_steps, dtype=torch.float64) - lb) / lb.clamp(min=1)
+    return gap.clamp(min=0.0)
 
 
 def mean_std(x) -> dict:

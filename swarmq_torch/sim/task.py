@@ -23,6 +23,7 @@ from swarmq_torch.config import (
     Bool,
     Choice,
     ConfigBase,
+    ConfigError,
     Int,
     Nested,
     Table,
@@ -105,12 +106,19 @@ class TaskConfig(ConfigBase):
     def make_world(self, seed: int | None = None) -> World:
         """The world of ``world`` (``seed`` replaces ``world.seed``); errors name the ``world.``
         field."""
-        from swarmq_torch.config import ConfigError
-
         try:
             return make_world(self.world, seed=seed)
         except ConfigError as e:
             raise e.within("world") from None
+
+    def train_pool(self) -> list[World]:
+        """The distribution's training pool (errors name the ``task.`` field)."""
+        from swarmq_torch.sim import maps
+
+        try:
+            return maps.train_maps(self.world, self.maps)
+        except ConfigError as e:
+            raise e.within("task") from None
 
     def map_set(self, name: str, n: int | None = None) -> list[World]:
         """The maps of ``name``: ``heldout`` (the distribution's held-out set, 100 by default),
@@ -120,11 +128,14 @@ class TaskConfig(ConfigBase):
 
         if name in ("heldout", "train") and self.maps is None:
             raise _err("maps", f"{name!r} needs a distribution of maps (task.maps)")
-        if name == "heldout":
-            return maps.heldout_maps(self.world, self.maps, 100 if n is None else n)
-        if name == "train":
-            m = self.maps.n_train
-            return maps.train_maps(self.world, self.maps, m if n is None else min(n, m))
+        try:
+            if name == "heldout":
+                return maps.heldout_maps(self.world, self.maps, 100 if n is None else n)
+            if name == "train":
+                m = self.maps.n_train
+                return maps.train_maps(self.world, self.maps, m if n is None else min(n, m))
+        except ConfigError as e:
+            raise e.within("task") from None
         if name == "paper":
             return [maps.paper_map()]
         found = maps.load_maps(name)

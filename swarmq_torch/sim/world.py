@@ -265,13 +265,26 @@ class World:
 
     @classmethod
     def from_dict(cls, d: dict) -> World:
+        """A world from :meth:`to_dict`'s form, every entry checked first (integers that are
+        integers, rows of ``.`` and ``#`` only, cells on the grid): ``ValueError`` naming it."""
         if not isinstance(d, dict) or d.get("format") != "swarmq-world-v1":
             raise ValueError("world file: not a swarmq world (missing format 'swarmq-world-v1')")
-        W, H = int(d["width"]), int(d["height"])
-        obst = np.zeros((W, H), dtype=bool)
+        for key in ("width", "height", "obstacles", "starts", "targets", "base", "roi"):
+            if key not in d:
+                raise ValueError(f"world file: entry {key!r} is missing")
+        W = _whole(d["width"], "width", 2, MAX_SIDE)
+        H = _whole(d["height"], "height", 2, MAX_SIDE)
         rows = d["obstacles"]
-        if len(rows) != H or any(len(r) != W for r in rows):
-            raise ValueError("world file: obstacles rows do not match width x height")
+        if (
+            not isinstance(rows, list)
+            or len(rows) != H
+            or any(not isinstance(r, str) or len(r) != W for r in rows)
+        ):
+            raise ValueError("world file: obstacles must be height rows of width characters")
+        bad = {ch for r in rows for ch in r} - {".", "#"}
+        if bad:
+            raise ValueError(f"world file: obstacles hold {sorted(bad)[0]!r}; allowed: . #")
+        obst = np.zeros((W, H), dtype=bool)
         for r, line in enumerate(rows):
             for x, ch in enumerate(line):
                 obst[x, H - 1 - r] = ch == "#"
@@ -279,11 +292,11 @@ class World:
             width=W,
             height=H,
             obstacles=obst,
-            starts=np.asarray(d["starts"], dtype=np.int64).reshape(-1, 2),
-            targets=np.asarray(d["targets"], dtype=np.int64).reshape(-1, 2),
-            base=tuple(int(v) for v in d["base"]),
-            roi=tuple(int(v) for v in d["roi"]),
-            seed=int(d.get("seed", 0)),
+            starts=_cells(d["starts"], "starts"),
+            targets=_cells(d["targets"], "targets"),
+            base=_rect(d["base"], "base"),
+            roi=_rect(d["roi"], "roi"),
+            seed=_whole(d.get("seed", 0), "seed", 0, SEED_MAX),
         )
         validate_world(w)
         return w
@@ -312,6 +325,37 @@ def worlds_hash(worlds: list[World]) -> str:
     import hashlib
 
     return hashlib.sha256(worlds_json(worlds).encode()).hexdigest()
+
+
+def _whole(v, name: str, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        shown = (
+            f"an integer of {len(str(v))} digits"
+            if isinstance(v, int) and abs(v) > 10**30
+            else repr(v)
+        )
+        raise ValueError(f"world file: {name} must be an integer in [{lo}, {hi}], got {shown}")
+    return v
+
+
+def _cells(v, name: str) -> np.ndarray:
+    if not isinstance(v, list) or not all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(c, int) and not isinstance(c, bool)
+                                                    and abs(c) <= MAX_SIDE for c in p)
+        for p in v
+    ):  # fmt: skip
+        raise ValueError(f"world file: {name} must be a list of [x, y] integer pairs")
+    return np.asarray(v, dtype=np.int64).reshape(-1, 2)
+
+
+def _rect(v, name: str) -> tuple:
+    if (
+        not isinstance(v, list)
+        or len(v) != 4
+        or not all(isinstance(c, int) and not isinstance(c, bool) and abs(c) <= MAX_SIDE for c in v)
+    ):
+        raise ValueError(f"world file: {name} must be [x0, y0, w, h] integers")
+    return tuple(v)
 
 
 # --------------------------------------------------------------------------- templates

@@ -92,7 +92,7 @@ class DQNConfig(RunConfig):
     """Worlds stepped together (the env's batch)."""
     steps_per_batch: int = checked(8, Int(1))
     """Env steps per collection; a batch holds num_envs * steps_per_batch frames."""
-    updates_per_batch: int = checked(4, Int(0))
+    updates_per_batch: int = checked(4, Int(1))
     """Gradient steps after each collection."""
     batch_size: int = checked(64, Int(1))
     """World transitions per gradient step (times K agent samples)."""
@@ -158,6 +158,13 @@ class DQNConfig(RunConfig):
             raise _err("task.maps", "a deep method trains on a distribution of maps; give one")
         if self.eps_min > self.eps0:
             raise _err("eps_min", f"eps_min={self.eps_min} is above eps0={self.eps0}")
+        if self.buffer_size < self.batch_size:
+            raise _err("buffer_size", f"{self.buffer_size} world transitions cannot fill a batch of "
+                                      f"batch_size={self.batch_size}: no update would be made")  # fmt: skip
+        if self.learning_starts >= self.frames:
+            raise _err("learning_starts", f"{self.learning_starts} frames before the first update, "
+                                          f"but the run collects frames={self.frames}: no update "
+                                          "would be made")  # fmt: skip
         if self.prioritized:
             _check_prioritized()
 

@@ -18,7 +18,6 @@ import torch
 from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.networks import policy_modules, share_max, value_network
 from swarmq_torch.learn.deep.shaping import Shaping
-from swarmq_torch.sim.maps import train_maps
 
 #: Replay keys: what DQNLoss reads, and the per-agent flags that mask the frozen agents.
 REPLAY_KEYS = (
@@ -85,7 +84,7 @@ class DeepRun:
             torch.set_num_threads(deep_threads(cfg))
         self.seed()
         task = cfg.env_task()
-        self.worlds = worlds if worlds is not None else train_maps(task.world, task.maps)
+        self.worlds = worlds if worlds is not None else task.train_pool()
         self.env = FormationEnv.from_config(
             task, batch_size=cfg.num_envs, worlds=self.worlds, resample_maps=True,
             device=self.device, seed=cfg.seed,

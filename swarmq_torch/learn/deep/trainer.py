@@ -105,20 +105,6 @@ class DeepTrainer:
     def start(self, should_stop) -> None:
         """Nothing to do: a deep run starts from the state it was built with."""
 
-    def start_files(self) -> dict[str, str]:
-        """``maps.json``: the training pool's seeds and the held-out seeds of the run."""
-        task = self.cfg.task
-        n_held = max(self.cfg.eval_maps, 100)
-        d = {
-            "distribution": task.maps.to_dict(),
-            "world": task.world.to_dict(),
-            "train_seeds": [train_seed(task.maps.seed, i) for i in range(task.maps.n_train)],
-            "heldout_seeds": [heldout_seed(i) for i in range(n_held)],
-            "heldout_density": list(task.maps.heldout_range()),
-            "rule": "train seeds lie in [0, 2**31), held-out seeds in [2**31, 2**32) (sim/maps.py)",
-        }
-        return {"maps.json": json.dumps(d, indent=1)}
-
     def iterate(self):
         yield from iterations(self.run)
 
@@ -187,6 +173,22 @@ class DeepTrainer:
             "timings": {"parts": self.parts},
         }
         return DeepResult(cfg, summary, run.value, run)
+
+
+def start_files(cfg: DQNConfig) -> dict[str, str]:
+    """``maps.json``: the training pool's seeds and the held-out seeds of the run (written at its
+    start, and checked when it is read back)."""
+    task = cfg.task
+    n_held = max(cfg.eval_maps, 100)
+    d = {
+        "distribution": task.maps.to_dict(),
+        "world": task.world.to_dict(),
+        "train_seeds": [train_seed(task.maps.seed, i) for i in range(task.maps.n_train)],
+        "heldout_seeds": [heldout_seed(i) for i in range(n_held)],
+        "heldout_density": list(task.maps.heldout_range()),
+        "rule": "train seeds lie in [0, 2**31), held-out seeds in [2**31, 2**32) (sim/maps.py)",
+    }
+    return {"maps.json": json.dumps(d, indent=1)}
 
 
 def recent(run: DeepRun, n: int = RECENT) -> dict:
