@@ -144,22 +144,22 @@ def test_sharing_uses_each_agents_own_network():
 
 
 def test_replay_holds_world_transitions_and_samples_what_was_written():
-    run = DeepRun(tiny())
-    data = next(iter(run.collector))
-    run.collector.shutdown()
+    run = DeepRun(tiny(loop="torchrl"))
+    data = next(run.batches())
+    run.close()
     flat = data.reshape(-1).select(*REPLAY_KEYS)
-    run.buffer.extend(flat)
-    assert len(run.buffer) == 64
-    s = run.buffer.sample()
+    run.replay.extend(flat)
+    assert len(run.replay) == 64
+    s = run.replay.sample()
     K, F = run.K, run.env.observer.size
     assert s["agents", "observation"].shape == (16, K, F)
     assert s["next", "agents", "reward"].shape == (16, K, 1)
     written = {tuple(o.flatten().tolist()) for o in flat["agents", "observation"][:, 0]}
     assert all(tuple(o.flatten().tolist()) in written for o in s["agents", "observation"][:, 0])
     # The buffer is a ring: writing past capacity keeps the newest items.
-    other = DeepRun(tiny(buffer_size=50))
-    other.collector.shutdown()
-    small = other.buffer
+    other = DeepRun(tiny(buffer_size=50, loop="torchrl"))
+    other.close()
+    small = other.replay
     small.extend(flat)
     assert len(small) == 50
 
@@ -186,7 +186,7 @@ def test_sie_shares_and_dqn_does_not():
 
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
 def test_resume_is_exact(tmp_path, method):
-    cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2)
+    cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64)
     whole = train(cfg, out=tmp_path / "whole")
     part = tmp_path / "part"
     train(cfg, out=part, stop_after=3 * BATCH)
@@ -202,7 +202,7 @@ def test_resume_is_exact(tmp_path, method):
 
 
 def test_run_folder_is_never_overwritten(tmp_path):
-    cfg = tiny(frames=256, eval_maps=1)
+    cfg = tiny(frames=256, eval_maps=1, learning_starts=128)
     train(cfg, out=tmp_path)
     assert {"config.json", "maps.json", "episodes.csv", "summary.json", "checkpoint.pt"} <= {
         p.name for p in tmp_path.iterdir()
@@ -224,7 +224,7 @@ def _forge(path, edit):
 
 
 def test_a_tampered_checkpoint_is_refused(tmp_path):
-    cfg = tiny(frames=256, eval_maps=0)
+    cfg = tiny(frames=256, eval_maps=0, learning_starts=128)
     train(cfg, out=tmp_path)
 
     def far(ck):
@@ -237,11 +237,11 @@ def test_a_tampered_checkpoint_is_refused(tmp_path):
 
 
 def test_a_tampered_replay_buffer_is_refused(tmp_path):
-    cfg = tiny(frames=256, eval_maps=0)
+    cfg = tiny(frames=256, eval_maps=0, learning_starts=128)
     train(cfg, out=tmp_path)
 
     def bad_action(ck):
-        ck["payload"]["buffer"]["_storage"]["_storage"]["agents.action"][0, 0] = 7
+        ck["payload"]["replay"]["fields"]["action"][0, 0] = 7
 
     _forge(tmp_path / "checkpoint.pt", bad_action)
     with pytest.raises(ValueError, match="action"):
@@ -313,3 +313,101 @@ def test_prioritized_replay_is_refused_where_torchrl_lacks_it():
             tiny(prioritized=True)
     else:  # TorchRL's segment trees are there: prioritised replay runs
         train(tiny(prioritized=True, eval_maps=0))
+
+
+# --------------------------------------------------------------------------- the fused fast path
+@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie"])
+def test_the_fused_loop_is_the_torchrl_loop(method):
+    """The fast path (tensors, compact replay, the network as plain operations) trains the same
+    weights as the plain TorchRL loop, bit for bit, and books the same episodes."""
+    kw = dict(method=method, frames=1024, learning_starts=128, distill_every=8, distill_steps=2,
+              eval_maps=2)  # fmt: skip
+    a = train(tiny(loop="torchrl", **kw))
+    b = train(tiny(loop="fused", **kw))
+    wa, wb = _weights(a), _weights(b)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a.run.counters.episodes == b.run.counters.episodes
+    ha, hb = ({k: v for k, v in r.summary()["heldout"].items() if k != "seconds"} for r in (a, b))
+    assert ha == hb
+
+
+def test_the_compact_replay_rebuilds_the_stored_observations():
+    """A compact replay holds states; the observations it rebuilds are the ones the env made."""
+    from swarmq_torch.learn.deep.replay import CompactReplay
+
+    plain = DeepRun(tiny(loop="torchrl"))
+    data = next(iter(plain.batches()))
+    plain.close()
+    flat = data.reshape(-1)
+    n = flat.shape[0]
+    compact = CompactReplay(1000, 16, plain.env.observer, len(plain.worlds), 40, "cpu")
+    compact.extend({
+        "map": flat["map_index"][:, 0], "pos": flat["agents", "cell"], "taken": flat["taken"],
+        "step": flat["step_index"][:, 0], "terminated": flat["agents", "terminated"][..., 0],
+        "action": flat["agents", "action"], "reward": flat["next", "agents", "reward"][..., 0],
+        "next_pos": flat["next", "agents", "cell"], "next_taken": flat["next", "taken"],
+        "next_step": flat["next", "step_index"][:, 0],
+        "next_terminated": flat["next", "agents", "terminated"][..., 0],
+        "next_done": flat["next", "agents", "done"][..., 0],
+    })  # fmt: skip
+    got = compact.items(torch.arange(n))
+    assert torch.equal(got["observation"], flat["agents", "observation"])
+    assert torch.equal(got["next_observation"], flat["next", "agents", "observation"])
+    assert compact.bytes_per_transition() * 8 < flat[0].select(*REPLAY_KEYS).bytes()  # <= 1/8
+
+
+def test_a_compact_replay_checkpoint_is_checked_and_the_ring_keeps_the_newest():
+    from swarmq_torch.learn.deep.replay import CompactReplay
+
+    run = DeepRun(tiny(buffer_size=50))
+    for _ in range(2):  # 128 transitions into a ring of 50
+        run.store(next(run.batches()))
+    assert len(run.replay) == 50 and run.replay.write_count == 128
+    d = run.replay.state_dict()
+    other = CompactReplay(50, 16, run.env.observer, len(run.worlds), 40, "cpu")
+    other.load_state_dict(d)
+    assert all(torch.equal(a, b) for a, b in zip(other.fields.values(), run.replay.fields.values()))
+    for name, bad in (("pos", 10**6), ("map", -1), ("action", 9), ("step", 10**4)):
+        broken = {**d, "fields": {**d["fields"], name: d["fields"][name].clone().fill_(bad)}}
+        with pytest.raises(ValueError, match=f"replay {name}: holds values outside"):
+            other.load_state_dict(broken)
+
+
+def test_epsilon_annealing_in_one_loop_is_egreedys():
+    import copy
+
+    from torchrl.data import Categorical
+    from torchrl.modules import EGreedyModule
+
+    from swarmq_torch.learn.deep.fused import anneal
+
+    for e0, e1, n in ((1.0, 0.05, 400_000), (0.7, 0.1, 1000)):
+        a = EGreedyModule(Categorical(4), e0, e1, n)
+        b = copy.deepcopy(a)
+        for _ in range(20):
+            a.step(256)
+            anneal(b, 256)
+            assert torch.equal(a.eps, b.eps)
+
+
+@pytest.mark.parametrize("collector", ["multi-sync", "multi-async"])
+def test_multi_process_collection_trains(collector):
+    """TorchRL's multi-process collectors (2 workers, each with its own worlds and seed) feed the
+    same loop; the workers act with the weights of the last update."""
+    res = train(tiny(loop="torchrl", collector=collector, collector_workers=2, frames=512,
+                     learning_starts=128, eval_maps=0))  # fmt: skip
+    s = res.summary()
+    assert s["frames"] >= 512 and s["updates"] > 0 and s["train_episodes"] > 0
+    with pytest.raises(ConfigError, match="^collector: .*torchrl loop"):
+        tiny(collector=collector, loop="fused")  # the fused loop collects in this process
+
+
+def test_collection_on_a_local_ray_cluster():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        res = train(tiny(loop="torchrl", collector="ray", collector_workers=2, frames=384,
+                         learning_starts=128, eval_maps=0))  # fmt: skip
+        assert res.summary()["frames"] >= 256 and res.summary()["updates"] > 0
+    finally:
+        ray.shutdown()

@@ -260,3 +260,29 @@ def test_env_from_a_task_and_from_a_train_config():
     per_trial = env_for(cfg.replace({"map_per_trial": True, "task.obs": "local"}))
     assert len(per_trial.worlds) == 3 and per_trial.observer.r == 2
     check_env_specs(per_trial)
+
+
+def test_the_fused_local_view_is_the_torch_reference():
+    """The numba routine of the local observation equals the torch code, bit for bit, on random
+    states of several shapes (cells, taken targets, steps, maps)."""
+    from swarmq_torch.sim import local_view
+    from swarmq_torch.sim.maps import MapDistribution
+
+    if not local_view.AVAILABLE:
+        pytest.skip("numba is not installed")
+    for W, K, r, M in ((12, 4, 2, 3), (30, 16, 4, 5), (20, 8, 5, 1)):
+        task = TaskConfig(world=dict(width=W, height=W, agents=K), view_radius=r,
+                          maps=MapDistribution(n_train=M))  # fmt: skip
+        ob = FormationEnv.from_config(task, batch_size=3, seed=1).observer
+        g = torch.Generator().manual_seed(W)
+        for trial in range(10):
+            N = 9
+            args = (torch.randint(0, M, (N,), generator=g), torch.randint(0, W * W, (N, K), generator=g),
+                    torch.rand(N, K, generator=g) < (1.0 if trial == 0 else 0.5),
+                    torch.randint(0, 500, (N,), generator=g))  # fmt: skip
+            ob.fast = True
+            fast = ob(*args)
+            ob.fast = False
+            ref = ob(*args)
+            for key in ("observation", "view", "vector"):
+                assert torch.equal(fast[key], ref[key]), (W, K, r, key)

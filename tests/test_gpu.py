@@ -43,3 +43,33 @@ def test_deep_methods_train_and_evaluate_on_cuda(tmp_path, method):
     assert next(res.value.parameters()).device.type == "cuda"
     rep = evaluate_run(tmp_path / "run", "heldout", 4)
     assert rep["team_steps"]["n"] == 4
+
+
+@pytest.mark.gpu
+def test_the_fused_deep_loop_runs_on_one_cuda_device():
+    """Env state, observations (the torch reference), replay and networks on the GPU: the loop runs
+    and the env's trajectories equal the CPU's for the same actions."""
+    from swarmq_torch import DQNConfig
+    from swarmq_torch.envs.formation import FormationEnv
+    from swarmq_torch.learn.deep.run import DeepRun
+    from swarmq_torch.runs.lifecycle import train
+
+    task = dict(max_steps=20, view_radius=2, world=dict(width=8, height=8, agents=2),
+                maps=dict(n_train=8))  # fmt: skip
+    cfg = DQNConfig.from_dict(dict(frames=512, num_envs=4, learning_starts=128, batch_size=8,
+                                   hidden=16, eval_maps=2, device="cuda", task=task))  # fmt: skip
+    res = train(cfg)
+    assert res.summary()["updates"] > 0
+    assert all(torch.isfinite(v).all() for v in res.value.state_dict().values())
+    run = DeepRun(cfg)
+    assert run.replay.fields["pos"].is_cuda and run.obs.is_cuda
+    envs = [FormationEnv.from_config(cfg.env_task(), 4, device=d, seed=3) for d in ("cpu", "cuda")]
+    for e in envs:
+        e.reset()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        a = torch.randint(0, 4, (4, 2), generator=g)
+        for e in envs:
+            e.advance(a.to(e.device))
+        assert torch.equal(envs[0].pos, envs[1].pos.cpu())
+        assert torch.equal(envs[0].observe(), envs[1].observe().cpu())

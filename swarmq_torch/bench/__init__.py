@@ -180,35 +180,6 @@ def measure_env(obs: str, B: int, seconds: float) -> dict:
     }
 
 
-def measure_dqn(method: str, compile: bool, threads: int, warmup: int = 5,
-                iterations: int = 40) -> dict:  # fmt: skip
-    """The deep loop of the default config (50 x 50, K = 16, 32 worlds): steady-state collection
-    agent-steps/s and learner updates/s (after ``warmup`` iterations, which also hold any
-    compilation), plain eager TorchRL or with the policy compiled."""
-    from swarmq_torch.learn.deep.config import DQNConfig
-    from swarmq_torch.learn.deep.loop import iterations as loop
-    from swarmq_torch.learn.deep.run import DeepRun
-
-    cfg = DQNConfig(method=method, compile=compile, threads=threads, eval_maps=0,
-                    learning_starts=0, frames=2**31 - 1)  # fmt: skip
-    cfg = cfg.replace({"task.maps.n_train": 32})  # the pool's size does not change a step's cost
-    run = DeepRun(cfg)
-    it = loop(run)
-    t = time.perf_counter()
-    for _ in range(warmup):
-        next(it)
-    warm_s = time.perf_counter() - t
-    c = run.counters
-    c.collect_seconds = c.learn_seconds = 0.0
-    f0, u0 = c.frames, c.updates
-    for _ in range(iterations):
-        next(it)
-    run.collector.shutdown()
-    return {"method": method, "compile": compile, "threads": threads,
-            "collection_agent_steps_per_s": (c.frames - f0) * run.K / c.collect_seconds,
-            "updates_per_s": (c.updates - u0) / c.learn_seconds, "warmup_s": warm_s}  # fmt: skip
-
-
 #: The README's main job (its output is quoted there).
 MAIN_JOB = ("train", "--method", "sql-sie", "--trials", "10", "--episodes", "4000", "--quiet")
 
@@ -371,20 +342,24 @@ def run_bench(
                 f"observation {r['observation_ms']:.2f} ms of a {r['step_ms']:.2f} ms step",
                 flush=True,
             )
-    dqn_rows = []
-    for m in ("dqn-shared", "dqn") if (only in (None, "dqn") and not smoke) else ():
-        for comp in (False, True):
-            r = _sub({"kind": "dqn", "method": m, "compile": comp, "threads": thread_opts[-1]})
-            dqn_rows.append(r)
-            print(
-                f"{m:10s} {'compiled' if comp else 'eager':8s}: collection "
-                f"{r['collection_agent_steps_per_s']:,.0f} agent-steps/s, "
-                f"{r['updates_per_s']:.1f} updates/s (warm-up {r['warmup_s']:.1f} s)",
-                flush=True,
-            )
+    dqn_rows, dqn_large = [], None
+    if only in (None, "dqn") and not smoke:
+        for th in thread_opts:
+            for m in ("dqn-shared", "dqn"):
+                for kind in ("present", "torchrl", "fused"):
+                    r = _sub({"kind": "dqn", "method": m, "loop": kind, "threads": th})
+                    dqn_rows.append(r)
+                    print(f"{m:10s} {kind:8s} threads={th}: {r['frames_per_s']:8,.0f} frames/s, "
+                          f"{r['agent_steps_per_s']:10,.0f} agent-steps/s, peak {r['peak_rss_mb']:.0f} "
+                          f"MB, replay {r['replay_bytes_per_transition']:,.0f} B/transition, "
+                          f"checkpoint {r['checkpoint_mb']:.1f} MB", flush=True)  # fmt: skip
+        dqn_large = _sub({"kind": "dqn-large", "threads": thread_opts[-1]})
+        print(f"deep, {dqn_large['world']}, {dqn_large['replay_capacity']:,} transitions: peak "
+              f"{dqn_large['peak_rss_mb']:.0f} MB (replay {dqn_large['replay_mb']:.0f} MB)", flush=True)  # fmt: skip
     result = {
         "machine": _machine(),
         "dqn": dqn_rows,
+        "dqn_large": dqn_large,
         "quick": quick,
         "rows": rows,
         "env": env_rows,
@@ -467,26 +442,7 @@ def bench_md(r: dict) -> str:
             for e in r["env"]
         ]
     if r.get("dqn"):
-        lines += [
-            "",
-            "The deep loop (default config: 50 x 50, K = 16, 32 worlds, batch 64 world transitions), "
-            "steady state after 5 warm-up iterations; 'eager' is the plain TorchRL loop, 'compiled' the "
-            "same with the collector's policy under torch.compile (ratio: compiled / eager):",
-            "",
-            "| method | policy | threads | collection agent-steps/s | updates/s | warm-up (s) | ratio (collection) |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        eager = {x["method"]: x for x in r["dqn"] if not x["compile"]}
-        for x in r["dqn"]:
-            ratio = (
-                x["collection_agent_steps_per_s"]
-                / eager[x["method"]]["collection_agent_steps_per_s"]
-            )
-            lines.append(
-                f"| {x['method']} | {'compiled' if x['compile'] else 'eager'} | {x['threads']} | "
-                f"{x['collection_agent_steps_per_s']:,.0f} | {x['updates_per_s']:.1f} | "
-                f"{x['warmup_s']:.1f} | {ratio:.2f} |"
-            )
+        lines += _dqn_md(r["dqn"], r.get("dqn_large"))
     if r.get("cold_start"):
         lines += [
             "",
@@ -531,13 +487,53 @@ def bench_md(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _dqn_md(rows: list[dict], large: dict | None) -> list[str]:
+    from swarmq_torch.bench.deep import PHASES
+
+    head = ["method", "threads", "loop", "frames/s", "agent-steps/s", "x present", "peak RSS (MB)",
+            "replay B/transition", "checkpoint (MB)"]  # fmt: skip
+    lines = ["", "The deep loop (`swarmq bench --only dqn`): the default config (50 x 50, K = 16, 32 "
+             "worlds, 4 updates of 64 world transitions per 256 frames), 40 iterations after 5 of "
+             "warm-up, each loop in its own process; `present` is the plain TorchRL loop with the "
+             "torch observation (the loop before the fused path), `torchrl` the same with the fused "
+             "local view, `fused` the fast path (the default). All three are the same run, bit for bit.",
+             "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
+    base = {(x["method"], x["threads"]): x for x in rows if x["kind"] == "present"}
+    for x in rows:
+        b = base[(x["method"], x["threads"])]["frames_per_s"]
+        lines.append(f"| {x['method']} | {x['threads']} | {x['kind']} | {x['frames_per_s']:,.0f} | "
+                     f"{x['agent_steps_per_s']:,.0f} | {x['frames_per_s'] / b:.2f} | "
+                     f"{x['peak_rss_mb']:.0f} | {x['replay_bytes_per_transition']:,.0f} | "
+                     f"{x['checkpoint_mb']:.1f} |")  # fmt: skip
+    cols = [*PHASES, "other"]
+    lines += ["", "Microseconds per frame by phase (share of the loop's time):", "",
+              "| method | threads | loop | " + " | ".join(cols) + " |", "|" + "---|" * (3 + len(cols))]  # fmt: skip
+    for x in rows:
+        cells = [f"{x['phases'][c]['us_per_frame']:.0f} ({100 * x['phases'][c]['share']:.0f} %)"
+                 for c in cols]  # fmt: skip
+        lines.append(
+            f"| {x['method']} | {x['threads']} | {x['kind']} | " + " | ".join(cells) + " |"
+        )
+    if large:
+        lines += ["", f"{large['world']}, a replay of {large['replay_capacity']:,} world transitions "
+                  f"({large['replay_bytes_per_transition']:,.0f} B each, {large['replay_mb']:.0f} MB), "
+                  f"{large['pool_maps']} training maps: peak RSS {large['peak_rss_mb']:.0f} MB."]  # fmt: skip
+    return lines
+
+
 def point_main(argv: list[str]) -> None:
     """One measurement in this process (the child side of ``_sub``): prints its JSON."""
     a = json.loads(argv[0])
     if a["kind"] == "baseline":
         res = measure_baseline(a["method"], a["worlds"], a["seconds"])
     elif a["kind"] == "dqn":
-        res = measure_dqn(a["method"], a["compile"], a["threads"])
+        from swarmq_torch.bench.deep import measure_loop
+
+        res = measure_loop(a["method"], a["loop"], a["threads"])
+    elif a["kind"] == "dqn-large":
+        from swarmq_torch.bench.deep import measure_large
+
+        res = measure_large(a["threads"])
     elif a["kind"] == "env":
         res = measure_env(a["obs"], a["worlds"], a["seconds"])
     else:

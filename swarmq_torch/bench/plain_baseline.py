@@ -153,11 +153,16 @@ class PlainRun:
 
 
 def measure(ctx, n_worlds: int, seconds: float = 2.0, qroi=None) -> dict:
-    """Agent-steps per second of the plain loop over ``seconds`` (at least one step)."""
+    """Agent-steps per second of the plain loop in steady state: after one warm-up step (not timed:
+    its first-call costs are not the loop's), over ``seconds`` (at least one step)."""
     run = PlainRun(ctx, n_worlds, qroi=qroi)
+    t = time.perf_counter()
+    run.step()
+    warm = time.perf_counter() - t
     t0 = time.perf_counter()
     moves = run.step()
     while time.perf_counter() - t0 < seconds:
         moves += run.step()
     dt = time.perf_counter() - t0
-    return {"agent_steps": moves, "seconds": dt, "agent_steps_per_s": moves / dt}
+    return {"agent_steps": moves, "seconds": dt, "agent_steps_per_s": moves / dt,
+            "warmup_step_s": warm}  # fmt: skip

@@ -336,12 +336,19 @@ class FormationEnv(EnvBase):
             [(cell // H).float() / max(W - 1, 1), (cell % H).float() / max(H - 1, 1)], dim=-1
         )
 
-    def _obs(self, took, entered, bonus, reward=None) -> TensorDict:
+    def flags(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(terminated [B, 1], truncated [B, 1], agent terminated [B, K, 1], agent truncated
+        [B, K, 1])`` of the current state (the done keys, one definition for every path)."""
         B, K = self.pos.shape
         term_w = self.taken.all(1, keepdim=True)
         trunc_w = (self.steps[:, None] >= self.max_steps) & ~term_w
         a_term = self.finished[..., None]
         a_trunc = trunc_w[:, None, :].expand(B, K, 1) & ~a_term
+        return term_w, trunc_w, a_term, a_trunc
+
+    def _obs(self, took, entered, bonus, reward=None) -> TensorDict:
+        B, K = self.pos.shape
+        term_w, trunc_w, a_term, a_trunc = self.flags()
         agents = {
             **self.observer(self.map_idx, self.pos, self.taken, self.steps),
             "cell": self.pos.clone(),
@@ -388,12 +395,7 @@ class FormationEnv(EnvBase):
                 mask = ma if mask is None else (mask | ma)
         if mask is None:
             mask = torch.ones(B, dtype=torch.bool, device=self.device)
-        mask = mask.to(self.device)
-        if self.resample_maps:
-            self._draw_maps(mask)
-        reset_worlds(self.st, mask, self._starts(self.st))
-        self.over = self.over & ~mask
-        self.trajectory = [self.pos.clone()]
+        self.reset_worlds(mask)
         return self._obs(*self._zeros())
 
     def _draw_maps(self, mask: torch.Tensor) -> None:
@@ -422,8 +424,11 @@ class FormationEnv(EnvBase):
             )
         return a.to(torch.int64)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        a = self._check_action(tensordict.get(("agents", "action"), None))
+    def advance(self, action: torch.Tensor):
+        """One step of every world by ``action`` ``[B, K]`` (checked), on tensors alone: returns
+        ``(step outcome, rewards [B, K], team bonus [B, K])``. :meth:`_step` is this and the
+        TensorDict; the deep methods' fused loop calls it directly."""
+        a = self._check_action(action)
         running = ~self.over
         st = self.st
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
@@ -432,6 +437,24 @@ class FormationEnv(EnvBase):
         self.over = self.over | end
         bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())
+        return out, r, bonus
+
+    def observe(self) -> torch.Tensor:
+        """``[B, K, F]`` the agents' observation of the current state."""
+        return self.observer(self.map_idx, self.pos, self.taken, self.steps)["observation"]
+
+    def reset_worlds(self, mask: torch.Tensor) -> None:
+        """Start new episodes in the masked ``[B]`` worlds (a map drawn for each with
+        ``resample_maps``): what :meth:`reset` does, on tensors alone."""
+        mask = mask.to(self.device)
+        if self.resample_maps:
+            self._draw_maps(mask)
+        reset_worlds(self.st, mask, self._starts(self.st))
+        self.over = self.over & ~mask
+        self.trajectory = [self.pos.clone()]
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out, r, bonus = self.advance(tensordict.get(("agents", "action"), None))
         return self._obs(out.took, out.entered_roi, bonus, r)
 
     # ------------------------------------------------------------------ rendering

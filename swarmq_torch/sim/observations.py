@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import torch
 
+from swarmq_torch.sim import local_view
+
 OBS_KINDS = ("local", "coords", "cell")
 LOCAL_CHANNELS = ("obstacle", "agents", "free_targets", "taken_targets", "roi")
 LOCAL_VECTOR = ("roi_dx", "roi_dy", "target_dx", "target_dy", "step_fraction")
@@ -50,6 +52,10 @@ def observation_size(kind: str, n_cells: int, n_agents: int, view_radius: int) -
 
 class Observer:
     """Builds one kind of observation for worlds of one shape (``tables`` of ``M`` maps)."""
+
+    #: Use the fused numba routine for ``local`` on CPU (:mod:`swarmq_torch.sim.local_view`); the
+    #: torch code below is the reference it equals, bit for bit. ``False``: the reference always.
+    fast = True
 
     def __init__(self, kind: str, tables, max_steps: int, view_radius: int = 5):
         if kind not in OBS_KINDS:
@@ -130,12 +136,25 @@ class Observer:
             ids = torch.eye(K, device=pos.device).expand(B, K, K)
             free = (~taken).float()[:, None, :].expand(B, K, K)
             return {"observation": torch.cat([xy, frac, ids, free], -1)}
+        if self.fast and self.device.type == "cpu" and local_view.AVAILABLE:
+            return self._local_fast(map_idx, pos, taken, steps)
         view = self._view(map_idx, x, y, taken)
         vec = torch.cat(
             [self._roi_offset(map_idx, x, y), self._target_offset(map_idx, x, y, taken), frac], -1
         )
         flat = torch.cat([view.flatten(2), vec], -1)
         return {"observation": flat, "view": view, "vector": vec}
+
+    def _local_fast(self, map_idx, pos, taken, steps) -> dict:
+        N, K = pos.shape
+        side, C = 2 * self.r + 1, len(LOCAL_CHANNELS)
+        out = torch.empty(N, K, self.size, dtype=torch.float32)
+        c = lambda t: t.contiguous().numpy()  # noqa: E731
+        local_view.local_obs(c(map_idx), c(pos), c(taken), c(steps), c(self.static), c(self.targets),
+                             c(self.roi_centre), self.W, self.H, self.r, self.max_steps, out.numpy())  # fmt: skip
+        n_view = C * side * side
+        view = out[..., :n_view].view(N, K, C, side, side)
+        return {"observation": out, "view": view, "vector": out[..., n_view:]}
 
     def _view(self, map_idx, x, y, taken) -> torch.Tensor:
         B, K = x.shape

@@ -143,8 +143,23 @@ class DQNConfig(RunConfig):
     """dqn-sie: Adam steps of the regression toward the max."""
     distill_lr: float = checked(1e-3, Float(0.0, 1.0, lo_open=True))
     """dqn-sie: the regression's learning rate."""
+    loop: str = checked("fused", Choice(choices=("fused", "torchrl")))
+    """fused: the fast path (tensors, compact replay; the same run bit for bit, tested) | torchrl:
+    the plain loop of TorchRL's parts (Collector, TensorDictReplayBuffer, DQNLoss) it is measured
+    against (docs/benchmarks.md)."""
+    collector: str = checked(
+        "single", Choice(choices=("single", "multi-sync", "multi-async", "ray"))
+    )
+    """The torchrl loop's collection: single (one Collector in this process) | multi-sync |
+    multi-async (TorchRL's MultiSyncCollector / MultiAsyncCollector over collector_workers
+    processes) | ray (TorchRL's RayCollector, on a Ray cluster: ray.init's default, or RAY_ADDRESS).
+    Each worker steps num_envs / collector_workers worlds with its own seed (seed + 1 + worker), so a
+    run with workers is not the single-process run, and its resume restarts the workers' episodes
+    (docs/dqn.md)."""
+    collector_workers: int = checked(2, Int(1, 64))
+    """Processes (or Ray actors) of a multi-process collector."""
     compile: bool = checked(False, Bool())
-    """torch.compile the value network (docs/dqn.md has the measurement)."""
+    """torch.compile the collector's policy (the torchrl loop; docs/dqn.md has the measurement)."""
     checkpoint_frames: int = checked(100_000, Int(1))
     """Frames between checkpoints (and one at the start and at the end)."""
     eval_maps: int = checked(100, Int(0, 100_000))
@@ -167,6 +182,15 @@ class DQNConfig(RunConfig):
                                           "would be made")  # fmt: skip
         if self.prioritized:
             _check_prioritized()
+            if self.loop == "fused":
+                raise _err("loop", "prioritized replay runs in the torchrl loop (loop='torchrl')")
+        if self.collector != "single":
+            if self.loop == "fused":
+                raise _err("collector", f"{self.collector!r} collection runs in the torchrl loop "
+                                        "(loop='torchrl')")  # fmt: skip
+            if self.num_envs % self.collector_workers:
+                raise _err("collector_workers", f"num_envs={self.num_envs} does not split evenly "
+                                                f"over {self.collector_workers} workers")  # fmt: skip
 
     def base_rewards(self) -> RewardScheme:
         return RewardScheme(**DQN_REWARDS)

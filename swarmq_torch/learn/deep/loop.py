@@ -1,38 +1,37 @@
 """The deep loop on one page (CleanRL's ``dqn.py`` as the model; the parts are built in
 :mod:`swarmq_torch.learn.deep.run`).
 
-Every collection of ``num_envs x steps_per_batch`` world transitions from TorchRL's ``Collector``
-(epsilon-greedy actions from the Q-network, annealed linearly over ``eps_frames``) is booked (the
-episodes that ended), shaped (potential-based, training reward only), stored in replay as world
-transitions, and followed by ``updates_per_batch`` gradient steps of double DQN on the agents still
-active, with a soft (or hard) target update after each; ``dqn-sie`` then shares knowledge when due.
-The loop yields after every iteration: the points where the run lifecycle may log, report progress,
-checkpoint or stop, so a run stopped there and resumed is the same run, bit for bit.
+Every collection of ``num_envs x steps_per_batch`` world transitions (epsilon-greedy actions from the
+Q-network, annealed linearly over ``eps_frames``; from TorchRL's ``Collector``, or the fused fast path
+that makes the same ones) is booked (the episodes that ended), shaped (potential-based, training
+reward only), stored in replay as world transitions, and followed by ``updates_per_batch`` gradient
+steps of double DQN on the agents still active, with a soft (or hard) target update after each;
+``dqn-sie`` then shares knowledge when due. The loop yields after every iteration: the points where
+the run lifecycle may log, report progress, checkpoint or stop, so a run stopped there and resumed is
+the same run, bit for bit.
 """
 
 from __future__ import annotations
 
 import time
 
-from swarmq_torch.learn.deep.run import REPLAY_KEYS, DeepRun
+from swarmq_torch.learn.deep.run import DeepRun
 
 
 def iterations(run: DeepRun):
     """Advance ``run`` collection by collection (a generator; see the module docstring)."""
     cfg, c = run.cfg, run.counters
+    frames_per_batch = cfg.num_envs * cfg.steps_per_batch
     t0 = time.perf_counter()
-    for data in run.collector:  # [num_envs, steps_per_batch] world transitions
+    for data in run.batches():  # [num_envs, steps_per_batch] world transitions
         run.book(data)
-        flat = data.reshape(-1)
-        if run.shaper is not None:
-            run.shaper.apply(flat)
-        run.buffer.extend(flat.select(*REPLAY_KEYS))
-        c.frames += data.numel()
-        run.egreedy.step(data.numel())
+        run.store(data)
+        c.frames += frames_per_batch
+        run.anneal(frames_per_batch)
         t2 = time.perf_counter()
-        if c.frames >= cfg.learning_starts and len(run.buffer) >= cfg.batch_size:
+        if c.frames >= cfg.learning_starts and len(run.replay) >= cfg.batch_size:
             for _ in range(cfg.updates_per_batch):
-                c.losses.append(run.learn(run.buffer.sample()))
+                c.losses.append(run.learn(run.replay.sample()))
         t3 = time.perf_counter()
         if run.share_due():
             run.share()

@@ -121,3 +121,37 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
     spec = Composite(agents=Composite(action=Categorical(N_ACTIONS, shape=(K,)), shape=(K,)))
     policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1)
     return explorer if epsilon > 0 else policy
+
+
+def mlp_layers(params) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``[(weight, bias)]`` of a ``MultiAgentMLP``'s linear layers, in order, from its parameters
+    (a TensorDict keyed ``"0", "weight"``, ``"2", "weight"``, ...; its ``params``, or the target
+    copy a loss keeps). The tensors themselves, so in-place updates stay visible."""
+    flat = {".".join(k) if isinstance(k, tuple) else k: v for k, v in params.items(True, True)}
+    idx = sorted({int(k.split(".")[-2]) for k in flat})
+    return [(flat[f"{i}.weight"] if f"{i}.weight" in flat else _suffix(flat, f"{i}.weight"),
+             flat[f"{i}.bias"] if f"{i}.bias" in flat else _suffix(flat, f"{i}.bias"))
+            for i in idx]  # fmt: skip
+
+
+def _suffix(flat: dict, end: str) -> torch.Tensor:
+    (key,) = [k for k in flat if k.endswith("." + end)]
+    return flat[key]
+
+
+def mlp_forward(layers, shared: bool, x: torch.Tensor) -> torch.Tensor:
+    """``MultiAgentMLP``'s forward (ReLU between layers) as plain tensor operations, bit for bit:
+    one ``linear`` per layer when the agents share the network, one batched ``matmul`` over the
+    agent dim (``[N, K, F]`` against ``[K, F, O]``) when each agent has its own (what the module's
+    ``vmap`` computes). No parameter swapping, so it is cheaper to call (tested equal, gradients
+    included)."""
+    h = x
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        if shared:
+            h = torch.nn.functional.linear(h, w, b)
+        else:
+            h = torch.matmul(h.transpose(-3, -2), w.transpose(-1, -2)).transpose(-3, -2) + b
+        if i < last:
+            h = torch.relu(h)
+    return h

@@ -1,10 +1,11 @@
 """Everything a deep run holds, built from its config in one place: the env over the training pool,
-the networks, TorchRL's loss, target updater, optimisers, replay buffer and collector, and the run's
-counters; plus the three things the loop does besides collecting (learn, book, share).
+the networks, TorchRL's loss, target updater and optimisers, the replay and the collection (TorchRL's
+``Collector``, or the fused fast path, ``DQNConfig.loop``), and the run's counters; plus the things
+the loop does besides collecting (book, store, learn, share).
 
 Seeding is in one place (:meth:`DeepRun.seed`): ``torch.manual_seed(seed)`` (network initialisation,
 exploration, replay sampling) and the env's generator (``seed``; map draws). Same seed, same device,
-same thread count: the same weights, bit for bit on CPU.
+same thread count: the same weights, bit for bit on CPU, in either loop.
 """
 
 from __future__ import annotations
@@ -15,22 +16,16 @@ from dataclasses import dataclass, field
 
 import torch
 
+from swarmq_torch.learn.deep import fused
 from swarmq_torch.learn.deep.config import DQNConfig
-from swarmq_torch.learn.deep.networks import policy_modules, share_max, value_network
+from swarmq_torch.learn.deep.networks import mlp_layers, policy_modules, share_max, value_network
+from swarmq_torch.learn.deep.replay import REPLAY_KEYS, CompactReplay, TorchRLReplay
 from swarmq_torch.learn.deep.shaping import Shaping
 
-#: Replay keys: what DQNLoss reads, and the per-agent flags that mask the frozen agents.
-REPLAY_KEYS = (
-    ("agents", "observation"),
-    ("agents", "action"),
-    ("agents", "terminated"),
-    ("next", "agents", "observation"),
-    ("next", "agents", "reward"),
-    ("next", "agents", "terminated"),
-    ("next", "agents", "done"),
-)
+__all__ = ["REPLAY_KEYS", "Counters", "DeepRun", "make_loss"]
+
 #: The run's TorchRL parts whose ``state_dict`` a checkpoint holds, by attribute.
-PARTS = ("loss", "egreedy", "opt", "share_opt", "buffer")
+PARTS = ("loss", "egreedy", "opt", "share_opt", "replay")
 
 
 @dataclass
@@ -79,6 +74,7 @@ class DeepRun:
         from swarmq_torch.envs.formation import FormationEnv
 
         self.cfg = cfg
+        self.fused = cfg.loop == "fused"
         self.device = torch.device(cfg.device)
         if self.device.type == "cpu":
             torch.set_num_threads(deep_threads(cfg))
@@ -95,15 +91,13 @@ class DeepRun:
         )
         self._build_learner()
         self.counters = Counters(next_share=cfg.distill_every)
-        self.collector = self._collector()
+        self._build_collection()
 
     def seed(self) -> None:
         """The run's seeding, in one place."""
         torch.manual_seed(self.cfg.seed)
 
     def _build_learner(self) -> None:
-        from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-
         cfg, env = self.cfg, self.env
         spec = env.full_action_spec_unbatched
         self.value = value_network(env.observer.size, self.K, cfg.spec.shared, cfg.hidden,
@@ -116,30 +110,102 @@ class DeepRun:
         self.loss, self.target = make_loss(self.policy, spec, cfg)
         self.opt = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
         self.share_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.distill_lr)
-        sampler = None
-        if cfg.prioritized:
-            from torchrl.data import PrioritizedSampler
+        if self.fused:
+            self.replay = CompactReplay(cfg.buffer_size, cfg.batch_size, env.observer,
+                                        len(self.worlds), cfg.task.max_steps, self.device)  # fmt: skip
+        else:
+            self.replay = TorchRLReplay(
+                cfg.buffer_size, cfg.batch_size, self.device, cfg.prioritized
+            )
 
-            sampler = PrioritizedSampler(cfg.buffer_size, alpha=0.6, beta=0.4)
-        self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(cfg.buffer_size, device=self.device),
-            sampler=sampler, batch_size=cfg.batch_size, priority_key="td_error",
-        )  # fmt: skip
-
-    def _collector(self):
+    def _build_collection(self) -> None:
+        cfg = self.cfg
+        if self.fused:
+            # What TorchRL's Collector does when it is built: reset every world, run the policy once.
+            self.env.reset()
+            fused.burn_collector_draws(self)
+            self.obs = self.env.observe()
+            self.gamma = self.loss.value_estimator.gamma
+            self.shared = cfg.spec.shared
+            self.online = mlp_layers(self.value.module.params)
+            self.target_layers = mlp_layers(self.loss.target_value_network_params)
+            self.collector = None
+            return
+        if cfg.collector != "single":
+            self.collector = _multi_collector(self)
+            return
         from torchrl.collectors import Collector
 
-        cfg = self.cfg
-        return Collector(self.env, self.explorer, frames_per_batch=cfg.num_envs * cfg.steps_per_batch,
-                         total_frames=-1, device=self.device, auto_register_policy_transforms=False,
-                         compile_policy=True if cfg.compile else None)  # fmt: skip
+        self.collector = Collector(
+            self.env, self.explorer, frames_per_batch=cfg.num_envs * cfg.steps_per_batch,
+            total_frames=-1, device=self.device, auto_register_policy_transforms=False,
+            compile_policy=True if cfg.compile else None,
+        )  # fmt: skip
+
+    def close(self) -> None:
+        if self.collector is not None:
+            self.collector.shutdown()
 
     # ----------------------------------------------------------------- what the loop calls
+    def batches(self):
+        """Collections, as they come: TorchRL's ``[B, T]`` TensorDicts, or the fused loop's dicts."""
+        if self.collector is not None:
+            for data in self.collector:
+                # A multi-process collector stacks its workers' worlds: [workers, B, T] -> [W * B, T].
+                yield data.reshape(-1, data.shape[-1]) if data.ndim > 2 else data
+                if self.cfg.collector != "single" and getattr(self, "weights_changed", False):
+                    self.collector.update_policy_weights_()  # the workers act with the new weights
+                    self.weights_changed = False
+            return
+        while True:
+            yield fused.collect(self)
+
+    def book(self, data) -> int:
+        """Record the episodes that ended in a collection ``[B, T]``; returns how many."""
+        if self.fused:
+            done, steps = data["done"], data["next_step"]
+            success, on = data["success"], data["on_targets"]
+        else:
+            nxt = data["next"]
+            done, steps = nxt["done"][..., 0], nxt["step_index"][..., 0]
+            success, on = nxt["terminated"][..., 0], nxt["taken"].sum(-1)
+        if not done.any():
+            return 0
+        B = done.shape[0]
+        b, t = done.nonzero(as_tuple=True)
+        steps, success, on = steps[b, t], success[b, t], on[b, t]
+        frames = self.counters.frames + (t + 1) * B
+        order = torch.argsort(frames * B + b)
+        for i in order.tolist():
+            self.counters.episodes.append(
+                [int(frames[i]), int(b[i]), int(steps[i]), int(bool(success[i])), int(on[i])]
+            )
+        return int(b.numel())
+
+    def store(self, data) -> None:
+        """Shape the rewards (training only) and write the collection into replay."""
+        if self.fused:
+            flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in data.items()}
+            if self.shaper is not None:
+                flat["reward"] = flat["reward"] + self.shaper.bonus_of(
+                    flat["map"], flat["pos"], flat["taken"], flat["next_pos"], flat["next_taken"],
+                    flat["next_terminated"],
+                )  # fmt: skip
+            self.replay.extend(flat)
+            return
+        flat = data.reshape(-1)
+        if self.shaper is not None:
+            self.shaper.apply(flat)
+        self.replay.extend(flat)
+
     def learn(self, batch) -> float:
         """One gradient step on a sampled batch: the per-agent TD losses averaged over the agents
         still active (an agent on its target is frozen; its transitions hold nothing to learn)."""
-        td = self.loss(batch)["loss"]  # [N, K] per-agent TD losses
-        active = ~batch["agents", "terminated"].squeeze(-1)
+        if self.fused:
+            td, active = fused.td_loss(self, batch), ~batch["terminated"]
+        else:
+            td = self.loss(batch)["loss"]  # [N, K] per-agent TD losses
+            active = ~batch["agents", "terminated"].squeeze(-1)
         w = active.float()
         if self.cfg.prioritized:
             w = w * _importance_weights(batch).to(w.dtype)[:, None]
@@ -149,37 +215,26 @@ class DeepRun:
         torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.grad_clip)
         self.opt.step()
         self.target.step()
+        self.weights_changed = True
         if self.cfg.prioritized:
             err = batch["td_error"].squeeze(-1).masked_fill(~active, 0).amax(-1)
-            self.buffer.update_tensordict_priority(batch.set("td_error", err))
+            self.replay.buffer.update_tensordict_priority(batch.set("td_error", err))
         self.counters.updates += 1
         return float(loss.detach())
 
-    def book(self, data) -> int:
-        """Record the episodes that ended in a collected batch ``data [B, T]``; returns how many."""
-        nxt = data["next"]
-        done = nxt["done"][..., 0]  # [B, T]
-        if not done.any():
-            return 0
-        B = done.shape[0]
-        b, t = done.nonzero(as_tuple=True)
-        steps = nxt["step_index"][..., 0][b, t]
-        success = nxt["terminated"][..., 0][b, t]
-        on = nxt["taken"].sum(-1)[b, t]
-        frames = self.counters.frames + (t + 1) * B
-        order = torch.argsort(frames * B + b)
-        for i in order.tolist():
-            self.counters.episodes.append(
-                [int(frames[i]), int(b[i]), int(steps[i]), int(bool(success[i])), int(on[i])]
-            )
-        return int(b.numel())
+    def anneal(self, frames: int) -> None:
+        """Epsilon down by ``frames`` (TorchRL's ``EGreedyModule.step``, or the same in one loop)."""
+        if self.fused:
+            fused.anneal(self.egreedy, frames)
+        else:
+            self.egreedy.step(frames)
 
     def share_due(self) -> bool:
         c = self.counters
         return (
             self.cfg.spec.sharing == "distill"
             and len(c.episodes) >= c.next_share
-            and len(self.buffer) > 0
+            and len(self.replay) > 0
         )
 
     def share(self) -> dict:
@@ -187,13 +242,8 @@ class DeepRun:
         active agent observations in replay."""
         cfg, c = self.cfg, self.counters
         c.next_share += cfg.distill_every
-        n = len(self.buffer)
-        take = min(n, max(1, -(-cfg.distill_batch // self.K)))
-        cursor = self.buffer.write_count % cfg.buffer_size
-        idx = (torch.arange(cursor - take, cursor) % max(n, 1)).to(self.device)
-        items = self.buffer.storage[idx]
-        obs = items["agents", "observation"]  # [take, K, F]
-        active = ~items["agents", "terminated"].squeeze(-1)
+        take = min(len(self.replay), max(1, -(-cfg.distill_batch // self.K)))
+        obs, active = self.replay.recent(take)  # [take, K, F], [take, K]
         flat = obs[active][-cfg.distill_batch :]
         if flat.shape[0] == 0:  # every recent agent was already on its target
             return {"frames": c.frames, "observations": 0, "skipped": True}
@@ -205,18 +255,20 @@ class DeepRun:
 
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        return {
+        d = {
             **{name: getattr(self, name).state_dict() for name in PARTS},
             # The trained network alone, for evaluation (its weights are also in the loss's state).
             "value": self.value.state_dict(),
             "value_agents": self.K,
             "counters": self.counters.to_json(),
             "env": self.env.get_state(),
-            # TorchRL's Collector keeps the observation of the next step in a private carrier,
-            # and has no public way to restart from one: it is saved and restored as it is.
-            "carrier": self.collector._carrier.to_dict(),
             "torch_rng": torch.get_rng_state(),
         }
+        if self.collector is not None and self.cfg.collector == "single":
+            # TorchRL's Collector keeps the observation of the next step in a private carrier,
+            # and has no public way to restart from one: it is saved and restored as it is.
+            d["carrier"] = self.collector._carrier.to_dict()
+        return d
 
     def load_state_dict(self, d: dict) -> None:
         """Restore a checkpoint's parts; anything that does not fit this run's networks, replay or
@@ -225,11 +277,52 @@ class DeepRun:
             for name in PARTS:
                 getattr(self, name).load_state_dict(d[name])
             self.env.set_state(d["env"])
-            self.collector._carrier.update(d["carrier"])
+            if self.fused:
+                self.obs = self.env.observe()
+            elif self.cfg.collector == "single":
+                self.collector._carrier.update(d["carrier"])
             self.counters = Counters.from_json(d["counters"])
             torch.set_rng_state(d["torch_rng"])
         except (KeyError, RuntimeError, TypeError, ValueError, AttributeError) as e:
             raise ValueError(f"does not match this run's networks, replay or env ({e})") from None
+
+
+def worker_env(task_dict: dict, batch_size: int, seed: int, device: str):
+    """The env of one collection worker (built in the worker: a picklable recipe)."""
+    from swarmq_torch.envs.formation import FormationEnv
+    from swarmq_torch.sim.task import TaskConfig
+
+    task = TaskConfig.from_dict(task_dict)
+    return FormationEnv.from_config(task, batch_size=batch_size, worlds=task.train_pool(),
+                                    resample_maps=True, device=device, seed=seed)  # fmt: skip
+
+
+def _multi_collector(run: DeepRun):
+    """TorchRL's multi-process (or Ray) collector over ``collector_workers`` envs."""
+    import functools
+
+    from torchrl import collectors
+
+    cfg = run.cfg
+    n = cfg.collector_workers
+    task = cfg.env_task().to_dict()
+    makers = [functools.partial(worker_env, task, cfg.num_envs // n, cfg.seed + 1 + i, cfg.device)
+              for i in range(n)]  # fmt: skip
+    fpb = cfg.num_envs * cfg.steps_per_batch
+    if cfg.collector == "ray":
+        from torchrl.collectors.distributed import RayCollector
+
+        # Ray's collector runs until total_frames: as many as the run can ever want.
+        return RayCollector(makers, run.explorer, frames_per_batch=fpb, total_frames=2**62,
+                            num_collectors=n, sync=True, device=cfg.device,
+                            collector_kwargs={"auto_register_policy_transforms": False})  # fmt: skip
+    cls = (
+        collectors.MultiSyncCollector
+        if cfg.collector == "multi-sync"
+        else collectors.MultiAsyncCollector
+    )
+    return cls(makers, run.explorer, frames_per_batch=fpb, total_frames=-1, device=cfg.device,
+               cat_results="stack" if cfg.collector == "multi-sync" else None)  # fmt: skip
 
 
 def _importance_weights(batch) -> torch.Tensor:

@@ -23,13 +23,18 @@ class Shaping:
         d = d.masked_fill(taken[:, None, :], float("inf")).amin(-1)
         return -self.coef * torch.where(torch.isinf(d), torch.zeros_like(d), d)
 
+    def bonus_of(self, m, cells, taken, next_cells, next_taken, next_term) -> torch.Tensor:
+        """``[N, K]`` ``gamma * phi(s') * (1 - terminated') - phi(s)``: maps ``m [N]``, cells and taken
+        targets ``[N, K]`` before and after, agents on a target after ``[N, K]``."""
+        phi = self.potential(m, cells, taken)
+        phi2 = self.potential(m, next_cells, next_taken)
+        return self.gamma * phi2 * (~next_term).float() - phi
+
     def bonus(self, td) -> torch.Tensor:
-        """``[N, K]`` ``gamma * phi(s') * (1 - terminated') - phi(s)`` of the transitions ``td [N]``."""
-        m = td["map_index"][:, 0]
-        phi = self.potential(m, td["agents", "cell"], td["taken"])
-        term = td["next", "agents", "terminated"][..., 0]
-        phi2 = self.potential(m, td["next", "agents", "cell"], td["next", "taken"])
-        return self.gamma * phi2 * (~term).float() - phi
+        """:meth:`bonus_of` the transitions ``td [N]`` (collected by TorchRL's Collector)."""
+        return self.bonus_of(td["map_index"][:, 0], td["agents", "cell"], td["taken"],
+                             td["next", "agents", "cell"], td["next", "taken"],
+                             td["next", "agents", "terminated"][..., 0])  # fmt: skip
 
     def apply(self, td) -> None:
         r = td["next", "agents", "reward"]

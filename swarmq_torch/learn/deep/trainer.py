@@ -18,7 +18,7 @@ from swarmq_torch.learn.deep.run import DeepRun
 from swarmq_torch.sim.maps import group_by_shape, heldout_seed, train_seed
 from swarmq_torch.sim.metrics import EVAL_METRICS, summarise
 from swarmq_torch.sim.observations import observation_size
-from swarmq_torch.sim.world import N_ACTIONS, worlds_hash
+from swarmq_torch.sim.world import worlds_hash
 
 #: Training episodes the progress line and the summary average over.
 RECENT = 200
@@ -93,7 +93,7 @@ class DeepTrainer:
             raise ValueError(f"{where}: its counters do not read ({e})") from None
 
     def close(self) -> None:
-        self.run.collector.shutdown()
+        self.run.close()
 
     @property
     def total(self) -> int:
@@ -129,7 +129,7 @@ class DeepTrainer:
             self.run.load_state_dict(d)
         except ValueError as e:
             raise ValueError(f"{where}: {e}") from None
-        _check_replay(self.run.buffer, self.run.K, self.run.env.observer.size, where)
+        self.run.replay.check(self.run.K, self.run.env.observer.size, where)
 
     def log_rows(self, lo: int, hi: int):
         """``(tag, value, frame)`` of the training episodes that ended in frames ``(lo, hi]``, and
@@ -276,42 +276,3 @@ def _check_finite(d, where: str, path: str = "") -> None:
     elif isinstance(d, (list, tuple)):
         for i, v in enumerate(d):
             _check_finite(v, where, f"{path}[{i}]")
-
-
-def _check_replay(buffer, K: int, F: int, where: str) -> None:
-    """A loaded replay buffer must hold world transitions of this run's shape, with actions in
-    0..3 and finite observations and rewards, before a loss reads them."""
-    n = len(buffer)
-    if n == 0:
-        return
-    items = buffer.storage[torch.arange(n)]
-    for key, shape in ((("agents", "observation"), (K, F)), (("next", "agents", "observation"), (K, F)),
-                       (("agents", "action"), (K,)), (("next", "agents", "reward"), (K, 1))):  # fmt: skip
-        t = items.get(key, None)
-        if t is None or tuple(t.shape[1:]) != shape:
-            raise ValueError(f"{where}: replay {'.'.join(key)}: expected [N, "
-                             f"{', '.join(map(str, shape))}]")  # fmt: skip
-    a = items["agents", "action"]
-    if bool(((a < 0) | (a >= N_ACTIONS)).any()):
-        raise ValueError(f"{where}: replay agents.action: an action outside 0..{N_ACTIONS - 1}")
-
-
-def greedy_trajectory(ck, index: int, seed: int):
-    """``(world, cells [T + 1, K], title)`` of the greedy episode on held-out map ``index``."""
-    from swarmq_torch.envs.formation import FormationEnv
-
-    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < 100_000:
-        raise _err("trial", f"the held-out map to show, in [0, 100000), got {index!r}")
-    cfg = ck.config
-    loaded = LoadedPolicy.from_payload(cfg, ck.payload, ck.run_id, ck.where)
-    world = cfg.task.map_set("heldout", index + 1)[index]
-    task = eval_task(cfg)
-    env = FormationEnv.from_config(task, batch_size=1, worlds=[world], device=cfg.device, seed=seed)
-    policy = loaded.policy(world, 0.0, task)
-    td, traj = env.reset(), [env.pos[0].clone()]
-    with torch.no_grad():
-        while not bool(env.over.all()):
-            td = env.step(policy(td))["next"]
-            traj.append(env.pos[0].clone())
-    tr = torch.stack(traj).cpu().numpy()
-    return world, tr, f"{cfg.method} greedy episode, held-out map {index}: {len(tr) - 1} steps"

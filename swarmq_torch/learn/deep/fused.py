@@ -1,0 +1,98 @@
+"""The fused fast path of the deep loop: the same run as the plain TorchRL loop, bit for bit, without
+TensorDicts on the hot path.
+
+* **Collection** steps the env on tensors (``FormationEnv.advance``), acts with the value network and
+  the epsilon-greedy rule of TorchRL's ``EGreedyModule`` (the same draws from torch's generator: a
+  ``rand`` of ``[B, K]`` against epsilon, then a ``randint`` of ``[B, K]`` actions), and resets the worlds
+  that are done, as the ``Collector``'s ``step_and_maybe_reset`` does.
+* **Replay** is :class:`~swarmq_torch.learn.deep.replay.CompactReplay` (states, observations rebuilt
+  when sampled).
+* **Learning** computes ``DQNLoss``'s double-DQN target and smooth-L1 (or L2) loss on plain tensors:
+  the online network picks the next action, the target network (TorchRL's target parameters, updated by
+  TorchRL's ``SoftUpdate``/``HardUpdate``) values it, ``r + gamma * (1 - terminated') * Q'``.
+* **The networks** run as plain tensor operations on their own parameters
+  (:func:`~swarmq_torch.learn.deep.networks.mlp_forward`), with no parameter swapping.
+
+``test_dqn.py::test_the_fused_loop_is_the_torchrl_loop`` trains both and compares the weights.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from swarmq_torch.learn.deep.networks import mlp_forward
+from swarmq_torch.sim.world import N_ACTIONS
+
+
+def burn_collector_draws(run) -> None:
+    """Consume the draws TorchRL's ``Collector`` makes when it is built (one call of the policy on
+    the first observation), so the fused run's generator is where the plain run's is."""
+    B, K = run.cfg.num_envs, run.K
+    torch.rand((B, K), device=run.device)
+    torch.randint(0, N_ACTIONS, (B, K), device=run.device)
+
+
+@torch.no_grad()
+def collect(run) -> dict:
+    """``steps_per_batch`` steps of every world: ``{field: [B, T, ...]}`` of the compact replay's
+    fields and the episode ends (``done``, ``success``, ``on_targets``, ``next_step``)."""
+    env, cfg, B, K = run.env, run.cfg, run.cfg.num_envs, run.K
+    out: dict[str, list] = {}
+    for _ in range(cfg.steps_per_batch):
+        rec = {"map": env.map_idx.clone(), "pos": env.pos.clone(), "taken": env.taken.clone(),
+               "step": env.steps.clone(), "terminated": env.finished.clone()}  # fmt: skip
+        greedy = mlp_forward(run.online, run.shared, run.obs).argmax(-1)
+        explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
+        rand = torch.randint(0, N_ACTIONS, (B, K), device=run.device)
+        action = torch.where(explore, rand, greedy)
+        _, reward, _ = env.advance(action)
+        term_w, trunc_w, a_term, a_trunc = env.flags()
+        done = (term_w | trunc_w)[:, 0]
+        rec.update(action=action, reward=reward, next_pos=env.pos.clone(),
+                   next_taken=env.taken.clone(), next_step=env.steps.clone(),
+                   next_terminated=a_term[..., 0].clone(), next_done=(a_term | a_trunc)[..., 0],
+                   done=done, success=term_w[:, 0], on_targets=env.taken.sum(-1))  # fmt: skip
+        if bool(done.any()):
+            env.reset_worlds(done)
+        run.obs = env.observe()
+        for k, v in rec.items():
+            out.setdefault(k, []).append(v)
+    return {k: torch.stack(v, 1) for k, v in out.items()}
+
+
+def anneal(egreedy, frames: int) -> None:
+    """``EGreedyModule.step(frames)`` (epsilon down by ``(eps_init - eps_end) / annealing_num_steps``
+    per frame, floored at ``eps_end``, in float32), as one loop over floats instead of ``frames``
+    tensor operations: the same value, bit for bit."""
+    eps, end = np.float32(egreedy.eps.item()), np.float32(egreedy.eps_end.item())
+    if eps <= end:
+        return
+    d = (np.float32(egreedy.eps_init.item()) - end) / np.float32(egreedy.annealing_num_steps)
+    for _ in range(frames):
+        eps = max(end, np.float32(eps - d))
+        if eps <= end:
+            break
+    egreedy.eps.data.copy_(torch.tensor(eps, dtype=torch.float32))
+
+
+def td_loss(run, batch: dict) -> torch.Tensor:
+    """``[N, K]`` per-agent TD losses of a sampled batch, as ``DQNLoss`` computes them."""
+    cfg = run.cfg
+    q = mlp_forward(run.online, run.shared, batch["observation"])  # [N, K, A]
+    pred = q.gather(-1, batch["action"][..., None]).squeeze(-1)
+    with torch.no_grad():
+        nxt = batch["next_observation"]
+        next_q = mlp_forward(run.target_layers, run.shared, nxt)
+        if cfg.double_dqn:
+            next_action = mlp_forward(run.online, run.shared, nxt).argmax(-1, keepdim=True)
+        else:
+            next_action = next_q.argmax(-1, keepdim=True)
+        next_value = next_q.gather(-1, next_action)  # [N, K, 1]
+        reward = batch["reward"][..., None]
+        not_terminated = (~batch["next_terminated"][..., None]).int()
+        target = (reward + run.gamma * not_terminated * next_value).squeeze(-1)
+    if cfg.loss_function == "l2":
+        return F.mse_loss(pred, target, reduction="none")
+    return F.smooth_l1_loss(pred, target, reduction="none")
