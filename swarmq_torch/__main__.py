@@ -4,4 +4,5 @@ import sys
 
 from swarmq_torch.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # spawned collector workers import this module too
+    sys.exit(main())

@@ -342,7 +342,7 @@ def run_bench(
                 f"observation {r['observation_ms']:.2f} ms of a {r['step_ms']:.2f} ms step",
                 flush=True,
             )
-    dqn_rows, dqn_large = [], None
+    dqn_rows, dqn_collection, dqn_large = [], [], None
     if only in (None, "dqn") and not smoke:
         for th in thread_opts:
             for m in ("dqn-shared", "dqn"):
@@ -353,6 +353,11 @@ def run_bench(
                           f"{r['agent_steps_per_s']:10,.0f} agent-steps/s, peak {r['peak_rss_mb']:.0f} "
                           f"MB, replay {r['replay_bytes_per_transition']:,.0f} B/transition, "
                           f"checkpoint {r['checkpoint_mb']:.1f} MB", flush=True)  # fmt: skip
+        for coll, w in (("single", 1), ("multi-sync", 2), ("multi-async", 2)):
+            r = _sub({"kind": "dqn-collection", "collector": coll, "workers": w, "threads": 1})
+            dqn_collection.append(r)
+            print(f"collection alone, {coll} ({w} process(es)): {r['frames_per_s']:,.0f} frames/s",
+                  flush=True)  # fmt: skip
         dqn_large = _sub({"kind": "dqn-large", "threads": thread_opts[-1]})
         print(f"deep, {dqn_large['world']}, {dqn_large['replay_capacity']:,} transitions: peak "
               f"{dqn_large['peak_rss_mb']:.0f} MB (replay {dqn_large['replay_mb']:.0f} MB)", flush=True)  # fmt: skip
@@ -360,6 +365,7 @@ def run_bench(
         "machine": _machine(),
         "dqn": dqn_rows,
         "dqn_large": dqn_large,
+        "dqn_collection": dqn_collection,
         "quick": quick,
         "rows": rows,
         "env": env_rows,
@@ -442,7 +448,7 @@ def bench_md(r: dict) -> str:
             for e in r["env"]
         ]
     if r.get("dqn"):
-        lines += _dqn_md(r["dqn"], r.get("dqn_large"))
+        lines += _dqn_md(r["dqn"], r.get("dqn_large"), r.get("dqn_collection") or [])
     if r.get("cold_start"):
         lines += [
             "",
@@ -487,7 +493,7 @@ def bench_md(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _dqn_md(rows: list[dict], large: dict | None) -> list[str]:
+def _dqn_md(rows: list[dict], large: dict | None, collection: list[dict]) -> list[str]:
     from swarmq_torch.bench.deep import PHASES
 
     head = ["method", "threads", "loop", "frames/s", "agent-steps/s", "x present", "peak RSS (MB)",
@@ -514,6 +520,10 @@ def _dqn_md(rows: list[dict], large: dict | None) -> list[str]:
         lines.append(
             f"| {x['method']} | {x['threads']} | {x['kind']} | " + " | ".join(cells) + " |"
         )
+    if collection:
+        lines += ["", "Collection alone (the torchrl loop, no update, 1 torch thread, 20 collections "
+                  "after 3): " + ", ".join(f"{c['collector']} with {c['workers']} process(es) "
+                                           f"{c['frames_per_s']:,.0f} frames/s" for c in collection) + "."]  # fmt: skip
     if large:
         lines += ["", f"{large['world']}, a replay of {large['replay_capacity']:,} world transitions "
                   f"({large['replay_bytes_per_transition']:,.0f} B each, {large['replay_mb']:.0f} MB), "
@@ -530,6 +540,10 @@ def point_main(argv: list[str]) -> None:
         from swarmq_torch.bench.deep import measure_loop
 
         res = measure_loop(a["method"], a["loop"], a["threads"])
+    elif a["kind"] == "dqn-collection":
+        from swarmq_torch.bench.deep import measure_collection
+
+        res = measure_collection(a["collector"], a["workers"], a["threads"])
     elif a["kind"] == "dqn-large":
         from swarmq_torch.bench.deep import measure_large
 

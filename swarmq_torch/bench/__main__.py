@@ -4,4 +4,5 @@ import sys
 
 from swarmq_torch.bench import point_main
 
-point_main(sys.argv[1:])
+if __name__ == "__main__":  # spawned collector workers import this module too
+    point_main(sys.argv[1:])

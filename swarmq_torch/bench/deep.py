@@ -169,3 +169,25 @@ def measure_large(threads: int, buffer: int = 100_000, iterations: int = 4) -> d
     }  # fmt: skip
     run.close()
     return out
+
+
+def measure_collection(collector: str, workers: int, threads: int, warmup: int = 3,
+                       iterations: int = 20) -> dict:  # fmt: skip
+    """Collection alone (no update) of the torchrl loop with ``collector``: frames per second."""
+    from swarmq_torch.learn.deep.loop import iterations as loop_of
+    from swarmq_torch.learn.deep.run import DeepRun
+
+    cfg = deep_config("dqn-shared", "torchrl", threads,
+                      {"collector": collector, "collector_workers": workers})  # fmt: skip
+    cfg = cfg.replace(learning_starts=2**30)  # no update within the measurement
+    run = DeepRun(cfg)
+    it = loop_of(run)
+    for _ in range(warmup):
+        next(it)
+    f0, t0 = run.counters.frames, time.perf_counter()
+    for _ in range(iterations):
+        next(it)
+    wall = time.perf_counter() - t0
+    run.close()
+    return {"collector": collector, "workers": workers, "threads": threads,
+            "frames_per_s": (run.counters.frames - f0) / wall}  # fmt: skip
