@@ -167,7 +167,7 @@ def test_same_seed_same_trajectory():
 def test_render_ascii_and_rgb():
     env = small_env(1)
     env.reset()
-    txt = env.render()
+    txt = env.render("ansi")
     assert len(txt.splitlines()) == 12 and "0" in txt
     pytest.importorskip("matplotlib")
     img = env.render("rgb", trajectories=True)

@@ -1,8 +1,6 @@
-"""FormationEnv for deep RL: observations, TorchRL conventions, rendering, devices, adapters, the recipe."""
+"""FormationEnv for deep RL: observations, TorchRL conventions, rendering, devices (adapters and the
+recipe: test_ecosystem.py)."""
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -207,42 +205,6 @@ def test_env_to_cuda_moves_its_state():
     env = FormationEnv(small(), batch_size=2).to("cuda")
     td = env.rollout(5)
     assert td.device.type == "cuda" and all(getattr(env, n).is_cuda for n in env.STATE)
-
-
-# --------------------------------------------------------------------------- adapters and recipes
-@pytest.mark.parametrize("obs", OBS_KINDS)
-def test_pettingzoo_parallel_api(obs):
-    from pettingzoo.test import parallel_api_test
-
-    from swarmq_torch.envs.pettingzoo import FormationParallelEnv
-
-    env = FormationParallelEnv(WorldConfig(width=10, height=10, agents=4), obs=obs, max_steps=40)
-    parallel_api_test(env, num_cycles=200)
-    obs0, _ = env.reset(seed=1)
-    assert set(obs0) == set(env.possible_agents) and env.state().shape == (8,)
-
-
-def test_the_torchrl_recipe_runs(tmp_path):
-    out = tmp_path / "dqn.json"
-    cmd = [sys.executable, str(ROOT / "scripts" / "torchrl_dqn.py"), "--frames", "1600"]
-    cmd += ["--eps-frames", "800", "--out", str(out)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    r = json.loads(out.read_text())
-    assert 0.0 <= r["success_rate"] <= 1.0 and r["team_steps"] <= r["args"]["max_steps"]
-
-
-@pytest.mark.slow
-def test_the_torchrl_recipe_learns(tmp_path):
-    out = tmp_path / "dqn.json"
-    p = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "torchrl_dqn.py"), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert json.loads(out.read_text())["success_rate"] >= 0.9
 
 
 def test_env_from_a_task_and_from_a_train_config():

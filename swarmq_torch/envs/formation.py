@@ -12,10 +12,15 @@ The specs (``print(env.full_observation_spec)`` and friends)::
                  ("agents", "took_target")  Binary          [B, K, 1]   took a target this step
                  ("agents", "entered_roi")  Binary          [B, K, 1]   entered the ROI this step
                  ("agents", "team_bonus")   Unbounded       [B, K, 1]   end-of-episode bonus, 0 before
+                 ("agents", "action_mask")  Binary          [B, K, 4]   legal moves (below)
                  "taken"                    Binary          [B, K]      targets taken
+                 "state"                    Bounded [0, 1]  [B, 3K]     every agent's (x, y), then taken
+                                                                        targets: a global state for
+                                                                        centralised critics and mixers
                  "step_index"               Unbounded int   [B, 1]      steps done this episode
                  "map_index"                Unbounded int   [B, 1]      the map the world holds
     action       ("agents", "action")       Categorical(4)  [B, K]      0 up, 1 down, 2 left, 3 right
+                                            (OneHot(4)      [B, K, 4]   with categorical_actions=False)
     reward       ("agents", "reward")       Unbounded       [B, K, 1]   the scheme's step reward
                  ("agents", "terminated")   Binary          [B, K, 1]   the agent is on a target
                  ("agents", "truncated")    Binary          [B, K, 1]   step limit, agent not on a target
@@ -38,17 +43,24 @@ terminated=("agents", "terminated"))``). The team bonus is reported, not added t
 the reward: learners choose how to apply it (see ``RewardScheme.bonus``). The state (cells, flags,
 counters) is held as tensors that follow ``env.to(device)``.
 
-Rendering: ``render_mode="rgb_array"`` makes ``env.render()`` return every world's picture as one
-``uint8`` tensor ``[B, 8 * M2, 8 * M1, 3]`` (top row first), so ``PixelRenderTransform`` and
-``VideoRecorder`` record all worlds; ``"ansi"`` (the default) returns world ``world``'s ASCII map with
-agents as digits (``k mod 10``); ``"human"`` prints every world's map.
+The action mask is True for the moves an agent may make: not into an obstacle, off the grid or (with
+``roi_border="wall"``) out of the ROI; an agent already on a target moves no more, and its mask allows
+action 0 alone (any action is ignored; one legal action keeps a masked distribution proper). With
+``agent_flags=False`` the per-agent ``terminated``/``truncated``/``done`` entries are left out: the
+form TorchRL's multi-agent example scripts expect, which write the root flags, expanded, there
+(docs/world.md, "Ecosystems").
+
+Rendering: ``render_mode="rgb_array"`` (the default) makes ``env.render()`` return every world's
+picture as one ``uint8`` tensor ``[B, 8 * M2, 8 * M1, 3]`` (top row first), so ``PixelRenderTransform``
+and ``VideoRecorder`` record all worlds; ``"ansi"`` returns world ``world``'s ASCII map with agents as
+digits (``k mod 10``); ``"human"`` prints every world's map.
 """
 
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
 from swarmq_torch.sim import dynamics
@@ -112,8 +124,10 @@ class FormationEnv(EnvBase):
         seed: int | None = None,
         obs: str = "local",
         view_radius: int = 5,
-        render_mode: str = "ansi",
+        render_mode: str = "rgb_array",
         resample_maps: bool = False,
+        categorical_actions: bool = True,
+        agent_flags: bool = True,
     ):
         if world is None:
             world = WorldConfig()
@@ -121,8 +135,11 @@ class FormationEnv(EnvBase):
             world = make_world(world)
         worlds = [world] if isinstance(world, World) else list(world)
         B = _batch_dim(batch_size)
-        if not isinstance(resample_maps, bool):
-            raise ValueError(f"resample_maps: expected True or False, got {resample_maps!r}")
+        for name, v in (("resample_maps", resample_maps), ("categorical_actions", categorical_actions),
+                        ("agent_flags", agent_flags)):  # fmt: skip
+            if not isinstance(v, bool):
+                raise ValueError(f"{name}: expected True or False, got {v!r}")
+        self.categorical_actions, self.agent_flags = categorical_actions, agent_flags
         if len(worlds) not in (1, B) and not resample_maps:
             raise ValueError(
                 f"world: give one world or batch_size={B} worlds (or a pool of maps with "
@@ -283,27 +300,29 @@ class FormationEnv(EnvBase):
             took_target=b1(K, 1),
             entered_roi=b1(K, 1),
             team_bonus=Unbounded(shape=(K, 1), dtype=torch.float32),
-            # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
-            # the env has one reset key, "_reset", that transforms infer.
-            terminated=b1(K, 1),
-            truncated=b1(K, 1),
-            done=b1(K, 1),
+            action_mask=b1(K, N_ACTIONS),
             **self.observer.specs(),
             shape=(K,),
         )
+        if self.agent_flags:
+            # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
+            # the env has one reset key, "_reset", that transforms infer.
+            for name in ("terminated", "truncated", "done"):
+                agents[name] = b1(K, 1)
         obs = Composite(
             agents=agents,
             taken=b1(K),
+            state=Bounded(low=0.0, high=1.0, shape=(3 * K,), dtype=torch.float32),
             step_index=Unbounded(shape=(1,), dtype=torch.int64),
             map_index=Unbounded(shape=(1,), dtype=torch.int64),
             shape=(),
         )
-        act = Composite(
-            agents=Composite(
-                action=Categorical(n=N_ACTIONS, shape=(K,), dtype=torch.int64), shape=(K,)
-            ),
-            shape=(),
+        action = (
+            Categorical(n=N_ACTIONS, shape=(K,), dtype=torch.int64)
+            if self.categorical_actions
+            else OneHot(n=N_ACTIONS, shape=(K, N_ACTIONS), dtype=torch.bool)
         )
+        act = Composite(agents=Composite(action=action, shape=(K,)), shape=())
         rew = Composite(
             agents=Composite(reward=Unbounded(shape=(K, 1), dtype=torch.float32), shape=(K,)),
             shape=(),
@@ -324,10 +343,25 @@ class FormationEnv(EnvBase):
         """Uniform random actions from the env's own generator (reproducible under ``set_seed``)."""
         B, K = self.batch_size[0], self.n_agents
         a = torch.randint(0, N_ACTIONS, (B, K), generator=self.rng).to(self.device)
+        if not self.categorical_actions:
+            a = torch.nn.functional.one_hot(a, N_ACTIONS).bool()
         if tensordict is None:
             tensordict = TensorDict({}, batch_size=self.batch_size, device=self.device)
         tensordict.set(("agents", "action"), a)
         return tensordict
+
+    def action_mask(self) -> torch.Tensor:
+        """``[B, K, A]`` the legal moves of every agent (see the module docstring)."""
+        legal = ~self.tables.collide[self.map_idx[:, None], self.pos]  # [B, K, A]
+        only_first = torch.zeros_like(legal)
+        only_first[..., 0] = True
+        return torch.where(self.finished[..., None], only_first, legal)
+
+    def state(self) -> torch.Tensor:
+        """``[B, 3K]`` the global state: every agent's ``(x, y)`` scaled to [0, 1], then which targets
+        are taken (for centralised critics and mixers, e.g. QMIX)."""
+        B = self.pos.shape[0]
+        return torch.cat([self.coords(self.pos).reshape(B, -1), self.taken.float()], -1)
 
     # ------------------------------------------------------------------ helpers
     def coords(self, cell: torch.Tensor) -> torch.Tensor:
@@ -356,16 +390,17 @@ class FormationEnv(EnvBase):
             "took_target": took[..., None],
             "entered_roi": entered[..., None],
             "team_bonus": bonus[..., None],
-            "terminated": a_term.clone(),
-            "truncated": a_trunc,
-            "done": a_term | a_trunc,
+            "action_mask": self.action_mask(),
         }
+        if self.agent_flags:
+            agents.update(terminated=a_term.clone(), truncated=a_trunc, done=a_term | a_trunc)
         if reward is not None:
             agents["reward"] = reward[..., None]
         return TensorDict(
             {
                 "agents": TensorDict(agents, batch_size=(B, K), device=self.device),
                 "taken": self.taken.clone(),
+                "state": self.state(),
                 "step_index": self.steps[:, None].clone(),
                 "map_index": self.map_idx[:, None].clone(),
                 "terminated": term_w,
@@ -411,6 +446,8 @@ class FormationEnv(EnvBase):
             raise ValueError("action: missing ('agents', 'action') in the input tensordict")
         if not isinstance(a, torch.Tensor):
             raise ValueError(f"action: expected a tensor, got {type(a).__name__}")
+        if not self.categorical_actions:
+            return self._one_hot_action(a)
         if a.dtype.is_floating_point or a.dtype == torch.bool or a.dtype.is_complex:
             raise ValueError(f"action: expected an integer tensor, got dtype {a.dtype}")
         if a.shape == (B, K, 1):
@@ -452,6 +489,15 @@ class FormationEnv(EnvBase):
         reset_worlds(self.st, mask, self._starts(self.st))
         self.over = self.over & ~mask
         self.trajectory = [self.pos.clone()]
+
+    def _one_hot_action(self, a: torch.Tensor) -> torch.Tensor:
+        B, K = self.pos.shape
+        if tuple(a.shape) != (B, K, N_ACTIONS):
+            raise ValueError(f"action: expected one-hot actions [B, K, 4] = [{B}, {K}, 4], got "
+                             f"{list(a.shape)}")  # fmt: skip
+        if not bool(((a == 0) | (a == 1)).all()) or not bool((a.sum(-1) == 1).all()):
+            raise ValueError("action: each agent's one-hot action must hold one 1 and three 0s")
+        return a.to(torch.int64).argmax(-1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         out, r, bonus = self.advance(tensordict.get(("agents", "action"), None))

@@ -313,16 +313,24 @@ def _multi_collector(run: DeepRun):
         from torchrl.collectors.distributed import RayCollector
 
         # Ray's collector runs until total_frames: as many as the run can ever want.
-        return RayCollector(makers, run.explorer, frames_per_batch=fpb, total_frames=2**62,
-                            num_collectors=n, sync=True, device=cfg.device,
-                            collector_kwargs={"auto_register_policy_transforms": False})  # fmt: skip
+        ray = RayCollector(makers, run.explorer, frames_per_batch=fpb, total_frames=2**62,
+                           num_collectors=n, sync=True, device=cfg.device,
+                           collector_kwargs={"auto_register_policy_transforms": False})  # fmt: skip
+        ray.update_policy_weights_(run.explorer)  # the remote copies start from the run's weights
+        return ray
     cls = (
         collectors.MultiSyncCollector
         if cfg.collector == "multi-sync"
         else collectors.MultiAsyncCollector
     )
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    # atomic: workers act with a private copy refreshed by update_policy_weights_ (after each
+    # batch's updates), never with weights half-way through an optimizer step.
+    schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
     return cls(makers, run.explorer, frames_per_batch=fpb, total_frames=-1, device=cfg.device,
-               cat_results="stack" if cfg.collector == "multi-sync" else None)  # fmt: skip
+               cat_results="stack" if cfg.collector == "multi-sync" else None,
+               weight_sync_schemes=schemes)  # fmt: skip
 
 
 def _importance_weights(batch) -> torch.Tensor:
