@@ -25,7 +25,7 @@ from swarmq_torch.sim.maps import MapDistribution
 from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import World, WorldConfig, make_world
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = [
     "DQNConfig",

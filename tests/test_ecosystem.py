@@ -263,13 +263,15 @@ def test_supersuit_vector_env_without_black_death():
     assert obs.shape == (8, F) and rew.shape == (8,)
 
 
-def test_stable_baselines3_ppo_on_the_supersuit_vector_env():
+def test_stable_baselines3_ppo_on_the_supersuit_vector_env(tmp_path):
     ss = pytest.importorskip("supersuit")
     sb3 = pytest.importorskip("stable_baselines3")
     vec = ss.pettingzoo_env_to_vec_env_v1(pz_env(inert=True, max_steps=12, obs="coords"))
     vec = ss.concat_vec_envs_v1(vec, 2, num_cpus=0, base_class="stable_baselines3")
     # No seed= here: SuperSuit's ConcatVecEnv has no seed() for SB3 to call (docs/world.md).
     model = sb3.PPO("MlpPolicy", vec, n_steps=32, batch_size=64, n_epochs=1, device="cpu")
+    # SB3's default logger makes a folder in the system temp dir; keep it in the test's own.
+    model.set_logger(sb3.common.logger.configure(str(tmp_path), []))
     model.learn(256)
     assert model.num_timesteps >= 256
 

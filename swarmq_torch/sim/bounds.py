@@ -3,31 +3,108 @@ of small maps by search is :mod:`swarmq_torch.sim.optimum`)."""
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
-#: (dx, dy) per action (0 up, 1 down, 2 left, 3 right), as in :mod:`swarmq_torch.sim.world`.
-_DELTAS = ((0, 1), (0, -1), (-1, 0), (1, 0))
+#: Fields (sources x cells) above which the compiled kernel runs, when numba is installed; below it
+#: the vectorised NumPy form is as fast and keeps numba off the tabular start-up path.
+COMPILED_ABOVE = 1 << 21
 
 
 def bfs(obstacles: np.ndarray, src: tuple[int, int]) -> np.ndarray:
-    """BFS distances on the 4-neighbour grid; obstacle cells are never entered."""
+    """BFS distances ``[W, H]`` on the 4-neighbour grid; obstacle cells are never entered; -1 where
+    unreachable (everywhere when ``src`` is an obstacle)."""
     W, H = obstacles.shape
-    dist = np.full((W, H), -1, dtype=np.int64)
-    sx, sy = src
-    if obstacles[sx, sy]:
-        return dist
-    dist[sx, sy] = 0
-    q = deque([(sx, sy)])
-    while q:
-        x, y = q.popleft()
-        for dx, dy in _DELTAS:
-            nx, ny = x + dx, y + dy
-            if 0 <= nx < W and 0 <= ny < H and not obstacles[nx, ny] and dist[nx, ny] < 0:
-                dist[nx, ny] = dist[x, y] + 1
-                q.append((nx, ny))
-    return dist
+    if obstacles[src[0], src[1]]:
+        return np.full((W, H), -1, dtype=np.int64)
+    d = bfs_fields(obstacles[None], np.asarray([[src]], dtype=np.int64))[0, 0].astype(np.int64)
+    d[d == W * H] = -1
+    return d.reshape(W, H)
+
+
+def bfs_fields(obst: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """``[M, K, S]`` int32 BFS distance from source ``src[m, k]`` to every cell ``s = x * H + y`` of
+    map ``m`` (``obst`` ``[M, W, H]`` bool, ``src`` ``[M, K, 2]``), ``S`` (more than any path) where
+    unreachable. A source is at distance 0 and expanded even on an obstacle (callers check). The
+    graph is undirected, so a field from a target is every cell's distance to that target."""
+    obst = np.ascontiguousarray(obst, dtype=np.bool_)
+    src = np.ascontiguousarray(src, dtype=np.int64)
+    M, W, H = obst.shape
+    if M * src.shape[1] * W * H > COMPILED_ABOVE:
+        kernel = _compiled()
+        if kernel is not None:
+            return kernel(obst, src)
+    return _bfs_layers(obst, src)
+
+
+def _bfs_layers(obst: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """:func:`bfs_fields` by frontier layers on whole arrays (the reference; no compiler)."""
+    M, W, H = obst.shape
+    K = src.shape[1]
+    free = ~obst[:, None]  # [M, 1, W, H]
+    front = np.zeros((M, K, W, H), dtype=np.bool_)
+    front[np.arange(M)[:, None], np.arange(K)[None], src[..., 0], src[..., 1]] = True
+    seen = front.copy()
+    dist = np.full((M, K, W, H), W * H, dtype=np.int32)
+    dist[front] = 0
+    layer = 0
+    while front.any():
+        layer += 1
+        nb = np.zeros_like(front)
+        nb[:, :, 1:] |= front[:, :, :-1]
+        nb[:, :, :-1] |= front[:, :, 1:]
+        nb[:, :, :, 1:] |= front[:, :, :, :-1]
+        nb[:, :, :, :-1] |= front[:, :, :, 1:]
+        nb &= free & ~seen
+        dist[nb] = layer
+        seen |= nb
+        front = nb
+    return dist.reshape(M, K, W * H)
+
+
+_KERNEL: list = []
+
+
+def _compiled():
+    """The numba form of :func:`_bfs_queue` (None without numba), compiled once per process."""
+    if not _KERNEL:
+        try:
+            from numba import njit
+        except ImportError:
+            _KERNEL.append(None)
+        else:
+            _KERNEL.append(njit(cache=True, nogil=True)(_bfs_queue))
+    return _KERNEL[0]
+
+
+def _bfs_queue(obst, src):
+    """:func:`bfs_fields` with a queue per field (compiled by numba)."""
+    M, W, H = obst.shape
+    K = src.shape[1]
+    S = W * H
+    out = np.full((M, K, S), S, dtype=np.int32)
+    queue = np.empty(S, dtype=np.int64)
+    dx = (0, 0, -1, 1)
+    dy = (1, -1, 0, 0)
+    for m in range(M):
+        for j in range(K):
+            d = out[m, j]
+            s0 = src[m, j, 0] * H + src[m, j, 1]
+            d[s0] = 0
+            queue[0] = s0
+            head, tail = 0, 1
+            while head < tail:
+                s = queue[head]
+                head += 1
+                x, y = s // H, s % H
+                for a in range(4):
+                    nx, ny = x + dx[a], y + dy[a]
+                    if 0 <= nx < W and 0 <= ny < H and not obst[m, nx, ny]:
+                        ns = nx * H + ny
+                        if d[ns] == S:
+                            d[ns] = d[s] + 1
+                            queue[tail] = ns
+                            tail += 1
+    return out
 
 
 def _max_matching(ok: np.ndarray) -> list[int]:

@@ -41,6 +41,7 @@ from swarmq_torch.config import (
 )
 from swarmq_torch.config import err as _err
 from swarmq_torch.rng import mix32
+from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.world import (
     World,
     WorldConfig,
@@ -252,50 +253,7 @@ def group_by_shape(worlds: list[World]) -> dict[tuple[int, int, int], list[int]]
 # --------------------------------------------------------------------------- distance fields
 def distance_fields(worlds: list[World]) -> np.ndarray:
     """``[M, K, S]`` int32 BFS distance from every cell ``s = x * M2 + y`` to target ``j`` of each map
-    (one shape), ``S`` (more than any path) where unreachable. Runs in numba (about 0.1 s for 512
-    50 x 50 maps of 16 targets)."""
-    obst = np.stack([w.obstacles for w in worlds]).astype(np.bool_)
-    tg = np.stack([w.targets for w in worlds]).astype(np.int64)
-    return _bfs_fields(obst, tg)
-
-
-def _bfs_fields(obst: np.ndarray, tg: np.ndarray) -> np.ndarray:
-    from numba import njit
-
-    global _BFS
-    if _BFS is None:
-        _BFS = njit(cache=True, nogil=True)(_bfs_fields_py)
-    return _BFS(obst, tg)
-
-
-_BFS = None
-
-
-def _bfs_fields_py(obst, tg):
-    M, W, H = obst.shape
-    K = tg.shape[1]
-    S = W * H
-    out = np.full((M, K, S), S, dtype=np.int32)
-    queue = np.empty(S, dtype=np.int64)
-    dx = (0, 0, -1, 1)
-    dy = (1, -1, 0, 0)
-    for m in range(M):
-        for j in range(K):
-            d = out[m, j]
-            s0 = tg[m, j, 0] * H + tg[m, j, 1]
-            d[s0] = 0
-            queue[0] = s0
-            head, tail = 0, 1
-            while head < tail:
-                s = queue[head]
-                head += 1
-                x, y = s // H, s % H
-                for a in range(4):
-                    nx, ny = x + dx[a], y + dy[a]
-                    if 0 <= nx < W and 0 <= ny < H and not obst[m, nx, ny]:
-                        ns = nx * H + ny
-                        if d[ns] == S:
-                            d[ns] = d[s] + 1
-                            queue[tail] = ns
-                            tail += 1
-    return out
+    (one shape), ``S`` (more than any path) where unreachable (:func:`~swarmq_torch.sim.bounds.bfs_fields`;
+    about 0.1 s for 512 50 x 50 maps of 16 targets with numba)."""
+    obst = np.stack([w.obstacles for w in worlds])
+    return bfs_fields(obst, np.stack([w.targets for w in worlds]))

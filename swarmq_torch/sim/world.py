@@ -46,7 +46,11 @@ from swarmq_torch.config import (
     validate_fields,
 )
 from swarmq_torch.config import err as _err
-from swarmq_torch.sim.bounds import bfs, bottleneck_assignment  # noqa: F401 - part of this module's API
+from swarmq_torch.sim.bounds import (  # noqa: F401 - bfs is part of this module's API
+    bfs,
+    bfs_fields,
+    bottleneck_assignment,
+)
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 ACTION_NAMES = ("up", "down", "left", "right")
@@ -202,11 +206,13 @@ class World:
 
     def distance_matrix(self) -> np.ndarray:
         """``[K, K]`` BFS distance from start ``k`` to target ``j`` (-1: unreachable)."""
-        out = np.empty((self.n_agents, self.targets.shape[0]), dtype=np.int64)
-        for k, (x, y) in enumerate(self.starts):
-            d = self.distances_from(int(x), int(y))
-            out[k] = d[self.targets[:, 0], self.targets[:, 1]]
-        return out
+        # One field per target (the grid is undirected): K BFS in one call instead of one per start.
+        f = bfs_fields(self.obstacles[None], self.targets[None])[0].astype(np.int64)  # [K, S]
+        out = f[:, self.starts[:, 0] * self.height + self.starts[:, 1]].T
+        out[out == self.width * self.height] = -1
+        out[self.obstacles[self.starts[:, 0], self.starts[:, 1]]] = -1
+        out[:, self.obstacles[self.targets[:, 0], self.targets[:, 1]]] = -1
+        return np.ascontiguousarray(out)
 
     def lower_bound(self) -> int:
         """A lower bound on the team steps (Eq. 1) of any policy: the bottleneck assignment of agents
