@@ -196,12 +196,19 @@ def cmd_train(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from swarmq_torch.io import atomic_write_text
-    from swarmq_torch.runs.evaluation import evaluate_run
+    from swarmq_torch.runs.evaluation import evaluate_policy, evaluate_run
     from swarmq_torch.runs.folder import check_output_file
 
+    if (args.run is None) == (args.policy is None):
+        raise ValueError("run: give either --run DIR (a trained run) or --policy NAME (a baseline)")
     out = check_output_file(args.out)
-    rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
-                       True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
+    if args.policy is not None:
+        if args.epsilon or args.episodes != 1:
+            raise ValueError("policy: --epsilon and --episodes apply to trained runs only")
+        rep = evaluate_policy(args.policy, args.maps, args.n_maps, bool(args.agent_blocking))
+    else:
+        rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
+                           True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
     atomic_write_text(out, json.dumps(rep, indent=2))
 
     def m(k):
@@ -286,6 +293,12 @@ def _int_list(s):
 
 
 # --------------------------------------------------------------------------- the parser
+def _family_names() -> list[str]:
+    from swarmq_torch.sim.families import FAMILIES
+
+    return list(FAMILIES)
+
+
 def _method_help() -> str:
     lines = [f"{m.name}: {m.summary}" for m in registry.METHODS.values()]
     return "; ".join(lines) + f" (default {DEFAULT_METHOD}, or the resumed run's or --config's)"
@@ -326,9 +339,14 @@ def make_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="greedy episodes of a trained run on maps: success, team "
                         "steps, sum of costs, gap")  # fmt: skip
-    ev.add_argument("--run", required=True, help="run folder written by swarmq train")
+    ev.add_argument("--run", help="run folder written by swarmq train")
+    ev.add_argument("--policy", choices=["planner"],
+                    help="a baseline that needs no run: planner (bottleneck assignment + BFS paths "
+                    "in the env under the world's rules)")  # fmt: skip
     ev.add_argument("--maps", help="heldout (deep default) | train (the run's own maps; tabular "
-                    "default) | paper | PATH (a folder of ASCII maps or a JSON list of maps)")  # fmt: skip
+                    "default) | paper (--policy default) | a map family NAME[:train|validation|"
+                    "heldout] (" + ", ".join(_family_names()) + ") | PATH (a folder of ASCII or "
+                    "MovingAI maps, or a JSON list of maps)")  # fmt: skip
     ev.add_argument("--n-maps", type=_int_ge(1), help="the first N maps (heldout default 100)")
     ev.add_argument("--episodes", type=_int_ge(1), default=1, help="greedy episodes per map")
     ev.add_argument("--agent-blocking", action="store_true",

@@ -52,8 +52,9 @@ def deep_whole(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("sig,seed", [(signal.SIGINT, 0), (signal.SIGTERM, 1),
-                                      (signal.SIGKILL, 2), (signal.SIGKILL, 3)])  # fmt: skip
+# One of each signal by default; a second kill -9 moment under -m slow (the suite's time budget).
+@pytest.mark.parametrize("sig,seed", [(signal.SIGINT, 0), (signal.SIGTERM, 1), (signal.SIGKILL, 2),
+                                      pytest.param(signal.SIGKILL, 3, marks=pytest.mark.slow)])  # fmt: skip
 def test_a_deep_run_stopped_by_any_signal_resumes_exactly(deep_whole, tmp_path, sig, seed):
     """A signal at a random moment (seeded), then --resume: the same final weights and episodes as
     the run that never stopped (SIGINT and SIGTERM checkpoint at the next consistent point; after

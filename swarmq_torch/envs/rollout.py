@@ -12,7 +12,8 @@ from swarmq_torch.sim.metrics import map_row
 @torch.no_grad()
 def greedy_episodes(policy, worlds, task, device="cpu", chunk: int = 100,
                     explore: bool = False) -> list[dict]:  # fmt: skip
-    """One episode of ``policy`` (a TensorDict module writing ``("agents", "action")``) on every map
+    """One episode of ``policy`` (a TensorDict module writing ``("agents", "action")``, or a planner
+    whose ``bind(env)`` gives the policy of each env, :mod:`swarmq_torch.envs.planner`) on every map
     of ``worlds`` (one shape), under ``task``'s rules (a resolved task: rewards, step limit, blocking,
     observation); maps are batched ``chunk`` at a time. ``explore``: run the policy's exploration
     (an epsilon-greedy policy) instead of its deterministic mode. Returns one metrics row per map."""
@@ -26,9 +27,10 @@ def greedy_episodes(policy, worlds, task, device="cpu", chunk: int = 100,
         part = worlds[lo : lo + chunk]
         env = FormationEnv.from_config(task, batch_size=len(part), worlds=part, device=device)
         td = env.reset()
+        act = policy.bind(env) if hasattr(policy, "bind") else policy
         with set_exploration_type(mode):
             while not bool(env.over.all()):
-                td = env.step(policy(td))["next"]
+                td = env.step(act(td))["next"]
         rows += episode_rows(env, part)
     return rows
 

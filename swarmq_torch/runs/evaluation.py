@@ -5,6 +5,9 @@ A deep run is evaluated on ``heldout`` (default), ``train``, ``paper`` or maps f
 (:func:`swarmq_torch.sim.maps.load_maps`); a tabular run on its own maps (``train``, the default: its
 tables hold one map each, so no other map is allowed). The run's family does the episodes (its
 registered evaluator); this module checks the request and writes the report.
+
+``evaluate_policy`` runs a policy that needs no training (the planner baseline,
+:mod:`swarmq_torch.envs.planner`) on any map set, under the paper's rules and step limit (1000).
 """
 
 from __future__ import annotations
@@ -71,3 +74,31 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
         rep["partial"] = (f"the run is not finished: evaluated at its last checkpoint "
                           f"({info.get(f'{unit}_done', '?')} {unit})")  # fmt: skip
     return rep
+
+
+def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = None,
+                    agent_blocking: bool = False, max_steps: int = 1000) -> dict:  # fmt: skip
+    """``swarmq evaluate --policy NAME``: one episode of the policy on every map of ``maps``
+    (default ``paper``; a family ``NAME[:SPLIT]``, ``paper`` or a PATH), each shape in its own env."""
+    from swarmq_torch.envs.planner import POLICIES, Planner
+    from swarmq_torch.envs.rollout import greedy_episodes
+    from swarmq_torch.sim.dynamics import sql_rewards
+    from swarmq_torch.sim.maps import group_by_shape
+    from swarmq_torch.sim.task import TaskConfig
+
+    if policy not in POLICIES:
+        raise _err("policy", f"unknown policy {policy!r}; policies: {', '.join(POLICIES)}")
+    _check(n_maps, 1, 0.0, 0)
+    spec = maps or "paper"
+    task = TaskConfig(max_steps=max_steps, agent_blocking=bool(agent_blocking), obs="cell")
+    task = task.resolved(sql_rewards(), "free")
+    worlds = task.map_set(spec, n_maps)
+    rows: list[dict] = [{}] * len(worlds)
+    for _shape, idx in group_by_shape(worlds).items():
+        part = [worlds[i] for i in idx]
+        for i, r in zip(idx, greedy_episodes(Planner(), part, task)):
+            rows[i] = r
+    per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
+    return {"policy": policy, "method": policy, "maps": spec, "episodes": 1,
+            "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
+            **summarise(rows), "per_map": per_map}  # fmt: skip

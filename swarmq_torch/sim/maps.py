@@ -43,8 +43,10 @@ from swarmq_torch.config import err as _err
 from swarmq_torch.rng import mix32
 from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.world import (
+    MAX_SIDE,
     World,
     WorldConfig,
+    layout_on,
     make_world,
     parse_ascii,
     validate_world,
@@ -216,23 +218,26 @@ def _outside(shape, roi) -> tuple[int, int, int, int]:
     raise _err("maps", "the targets cover the whole grid")
 
 
+#: MovingAI's terrain letters (https://movingai.com/benchmarks/formats.html): passable, then not.
+MOVINGAI_FREE, MOVINGAI_BLOCKED = ".GS", "@OTW"
+
+
 def load_maps(path) -> list[World]:
-    """Maps from a folder of ASCII files (sorted by name) or a JSON list; every map is validated."""
+    """Maps from a folder of map files (sorted by name), one map file, or a JSON list; every map is
+    validated. A map file is ASCII (``*.txt``/``*.map`` in the format of :mod:`~swarmq_torch.sim.world`)
+    or MovingAI's ``.map`` (a ``type`` header, :func:`movingai_obstacles`)."""
     p = Path(path)
     if p.is_dir():
         files = sorted(f for f in p.iterdir() if f.suffix in (".txt", ".map"))
         if not files:
             raise _err("maps", f"{p} holds no *.txt or *.map files")
-        out = []
-        for f in files:
-            try:
-                rows = [ln.rstrip("\n") for ln in f.read_text().splitlines() if ln.strip()]
-            except (OSError, UnicodeDecodeError) as e:
-                raise _err("maps", f"cannot read {f}: {e}") from None
-            out.append(_world_from_rows(rows, f.name))
-        return out
+        return [_world_from_file(f) for f in files]
+    if p.is_file() and p.suffix in (".txt", ".map"):
+        return [_world_from_file(p)]
     if not p.is_file():
-        raise _err("maps", f"no such file or folder: {p} (or use heldout, train, paper)")
+        raise _err(
+            "maps", f"no such file or folder: {p} (or use heldout, train, paper or a family)"
+        )
     try:
         data = json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -240,6 +245,53 @@ def load_maps(path) -> list[World]:
     if not isinstance(data, list) or not data:
         raise _err("maps", f"{p}: expected a non-empty JSON list of maps")
     return [_world_from_entry(e, f"{p.name}[{i}]") for i, e in enumerate(data)]
+
+
+def _world_from_file(f: Path) -> World:
+    try:
+        lines = [ln.rstrip("\r\n") for ln in f.read_text().splitlines()]
+    except (OSError, UnicodeDecodeError) as e:
+        raise _err("maps", f"cannot read {f}: {e}") from None
+    if lines and lines[0].startswith("type "):
+        obst = movingai_obstacles(lines, f.name)
+        W, H = obst.shape
+        try:
+            return layout_on(WorldConfig(width=W, height=H), obst, "areas", 0,
+                             {"file": f.name, "format": "movingai"})  # fmt: skip
+        except ConfigError as e:
+            raise _err("maps", f"{f.name}: {e}") from None
+    return _world_from_rows([ln for ln in lines if ln.strip()], f.name)
+
+
+def movingai_obstacles(lines: list[str], where: str) -> np.ndarray:
+    """``[W, H]`` obstacles of a MovingAI ``.map`` (``type``, ``height H``, ``width W``, ``map``,
+    then ``H`` rows of ``W`` letters, top row first, as in our ASCII maps: the top row is ``y =
+    H - 1``). The file has no agents: the default layout of its size is laid on it (16 agents, the
+    base and the ROI in opposite corners, both cleared), as the map families do."""
+    head = {}
+    i = 0
+    while i < len(lines) and lines[i].strip() != "map":
+        key, _, val = lines[i].partition(" ")
+        head[key] = val.strip()
+        i += 1
+    try:
+        W, H = int(head["width"]), int(head["height"])
+    except (KeyError, ValueError):
+        raise _err(
+            "maps", f"{where}: a MovingAI map needs 'height H', 'width W' and 'map' lines"
+        ) from None
+    if not (2 <= W <= MAX_SIDE and 2 <= H <= MAX_SIDE):
+        raise _err("maps", f"{where}: {W} x {H} is outside 2..{MAX_SIDE} cells a side")
+    rows = lines[i + 1 : i + 1 + H]
+    if len(rows) != H or any(len(r) != W for r in rows):
+        raise _err("maps", f"{where}: expected {H} rows of {W} letters after 'map'")
+    obst = np.zeros((W, H), dtype=bool)
+    for r, row in enumerate(rows):
+        bad = set(row) - set(MOVINGAI_FREE + MOVINGAI_BLOCKED)
+        if bad:
+            raise _err("maps", f"{where}: row {r + 1} has unknown letters {sorted(bad)}")
+        obst[:, H - 1 - r] = [c in MOVINGAI_BLOCKED for c in row]
+    return obst
 
 
 def group_by_shape(worlds: list[World]) -> dict[tuple[int, int, int], list[int]]:

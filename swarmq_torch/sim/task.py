@@ -122,10 +122,13 @@ class TaskConfig(ConfigBase):
 
     def map_set(self, name: str, n: int | None = None) -> list[World]:
         """The maps of ``name``: ``heldout`` (the distribution's held-out set, 100 by default),
-        ``train`` (its training pool), ``paper`` (the paper's map), or a PATH of map files
+        ``train`` (its training pool), ``paper`` (the paper's map), a map family ``NAME[:SPLIT]``
+        (:mod:`~swarmq_torch.sim.families`, 100 by default), or a PATH of map files
         (:func:`~swarmq_torch.sim.maps.load_maps`); the first ``n``."""
-        from swarmq_torch.sim import maps
+        from swarmq_torch.sim import families, maps
 
+        if families.parse_set(name) is not None:
+            return families.family_maps(name, n)
         if name in ("heldout", "train") and self.maps is None:
             raise _err("maps", f"{name!r} needs a distribution of maps (task.maps)")
         try:

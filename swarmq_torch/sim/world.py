@@ -507,6 +507,28 @@ def make_world(cfg: WorldConfig, seed: int | None = None) -> World:
     return _random_obstacles(cfg, W, H, base, roi, starts_a, targets_a, seed)
 
 
+def layout_on(cfg: WorldConfig, obstacles: np.ndarray, clear: str = "areas", seed: int = 0,
+              meta: dict | None = None) -> World:  # fmt: skip
+    """The layout of ``cfg`` (base, ROI, formation, starts) laid on the grid ``obstacles`` ``[W,
+    H]`` (from a generator or a file): ``clear="areas"`` frees the base and the ROI, ``"cells"``
+    only the start and target cells. Raises ``ValueError`` naming the field when a cell cannot be
+    reached (a generator redraws)."""
+    obst = np.array(obstacles, dtype=bool)
+    W, H = obst.shape
+    base, roi = _areas(cfg, W, H)
+    starts, targets = _starts_and_targets(cfg, base, roi, None, None)
+    starts_a = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+    targets_a = np.asarray(targets, dtype=np.int64).reshape(-1, 2)
+    if clear == "areas":
+        for x0, y0, rw, rh in (base, roi):
+            obst[x0 : x0 + rw, y0 : y0 + rh] = False
+    obst[starts_a[:, 0], starts_a[:, 1]] = False
+    obst[targets_a[:, 0], targets_a[:, 1]] = False
+    w = World(W, H, obst, starts_a, targets_a, tuple(base), tuple(roi), int(seed), dict(meta or {}))
+    validate_world(w)
+    return w
+
+
 def _areas(cfg: WorldConfig, W: int, H: int) -> tuple:
     """The base and ROI rectangles ``(x0, y0, w, h)``, checked against the grid."""
     rs = cfg.roi_size if cfg.roi_size is not None else default_area_side(W, H)

@@ -1,0 +1,136 @@
+"""The planner baseline (``swarmq evaluate --policy planner``): the bottleneck assignment of agents to
+targets on BFS distances, each agent stepping along a shortest path to its target, executed in the
+env under the world's rules.
+
+With the lower bound it brackets the optimum: ``lower bound <= optimum <= planner`` on every map the
+planner solves (the bound relaxes the rules; the planner is one feasible policy under them).
+
+The rules make a plan go stale: an agent whose path crosses another free target takes it and stops
+(targets are taken by a move). So distances avoid the other free targets where a path can (the plain
+BFS distance where none can), the assignment of the unfinished agents to the free targets is
+recomputed on those distances whenever a target is taken, and a move is chosen, among the four, by
+
+1. the smallest distance to the agent's target after the move (a collision stays in place),
+2. then a cell that is no other free target (so a path avoids taking the wrong one where it can),
+3. then the lowest action index (deterministic);
+
+with ``agent_blocking`` the finished agents are walls too, and a move onto a cell held by another agent costs as much as waiting, so an
+agent waits (by that collision) rather than step back, for at most ``PATIENCE`` steps in a row; then
+it takes the best move onto a free cell (which breaks a head-on standoff in a corridor). Agents of the planner never learn and never
+explore: one episode per map is its whole result.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from swarmq_torch.sim.bounds import bfs_fields, bottleneck_assignment
+
+#: Policies ``swarmq evaluate --policy`` runs without a trained run.
+POLICIES = ("planner",)
+#: Steps an agent waits behind another (agent_blocking) before it steps aside.
+PATIENCE = 3
+
+
+class Planner:
+    """The planner as a policy factory: ``bind(env)`` gives the policy of that env's worlds."""
+
+    name = "planner"
+
+    def bind(self, env) -> BoundPlanner:
+        return BoundPlanner(env)
+
+
+class BoundPlanner:
+    """The planner on one env: ``policy(td)`` writes ``("agents", "action")`` from the env's state."""
+
+    def __init__(self, env):
+        if not getattr(env, "categorical_actions", True):
+            raise ValueError(
+                "policy: the planner writes categorical actions (categorical_actions=True)"
+            )
+        self.env = env
+        B, K = env.pos.shape
+        self.field = torch.zeros(B, K, env.tables.n_states, dtype=torch.int32)  # [B, K, S]
+        self.waited = torch.zeros(B, K, dtype=torch.int64)
+        self.assign: torch.Tensor | None = None  # [B, K] target of each agent
+        self.seen: torch.Tensor | None = None  # [B, 2K] finished and taken at the last assignment
+
+    def __call__(self, td):
+        env = self.env
+        pos, fin, taken = env.pos.cpu(), env.finished.cpu(), env.taken.cpu()
+        m = env.map_idx.cpu()
+        key = torch.cat([fin, taken], 1)
+        if self.assign is None:
+            self.assign = torch.zeros_like(pos)
+            stale = torch.ones(pos.shape[0], dtype=torch.bool)
+        else:
+            stale = (key != self.seen).any(1)
+        for b in torch.nonzero(stale).flatten().tolist():
+            self.field[b] = self._fields_now(int(m[b]), pos[b], fin[b], taken[b])
+            self.assign[b] = self._assignment(self.field[b], pos[b], fin[b], taken[b])
+        self.seen = key
+        action = self._moves(m, pos, fin, taken)
+        td.set(("agents", "action"), action.to(env.device))
+        return td
+
+    def _fields_now(self, m: int, pos, fin, taken) -> torch.Tensor:
+        """``[K, S]`` the distance to each target of map ``m`` avoiding the other free targets (a
+        path over one would take it), and, with ``agent_blocking``, the finished agents; where no
+        such path exists, the plain BFS distance."""
+        w = self.env.worlds[m]
+        base = w.obstacles.copy()
+        if self.env.tables.agent_blocking:
+            cells = pos[fin].numpy()
+            base[cells // w.height, cells % w.height] = True
+        K = w.targets.shape[0]
+        free = ~taken.numpy()
+        jj, ii = np.nonzero(free[None, :] & ~np.eye(K, dtype=bool))  # field j avoids free target i
+        obst = np.repeat(base[None], K, 0)
+        obst[jj, w.targets[ii, 0], w.targets[ii, 1]] = True
+        avoid = bfs_fields(obst, w.targets[:, None, :])[:, 0]  # [K, S]
+        plain = bfs_fields(base[None], w.targets[None])[0]
+        return torch.from_numpy(np.where(avoid >= w.n_states, plain, avoid))
+
+    def _assignment(self, field, pos, fin, taken) -> torch.Tensor:
+        """``[K]`` the target of every unfinished agent (0 for finished ones): the bottleneck
+        assignment on the BFS distances ``field`` ``[K, S]`` (unreachable pairs forbidden)."""
+        S = field.shape[-1]
+        out = torch.zeros(pos.shape[0], dtype=torch.int64)
+        agents = torch.nonzero(~fin).flatten()
+        free = torch.nonzero(~taken).flatten()
+        if agents.numel() == 0 or free.numel() == 0:
+            return out
+        cost = field[free][:, pos[agents]].T.numpy()  # [agents, free targets]
+        cost = np.where(cost >= S, -1, cost)
+        try:
+            _, pick = bottleneck_assignment(cost)
+        except ValueError:  # no complete assignment (cut off): each agent its nearest target
+            pick = np.argmin(np.where(cost < 0, S, cost), axis=1)
+        out[agents] = free[torch.as_tensor(pick)]
+        return out
+
+    def _moves(self, m, pos, fin, taken) -> torch.Tensor:
+        """``[B, K]`` the action of every agent (rules 1-3 of the module docstring)."""
+        tables = self.env.tables
+        B, K = pos.shape
+        S = tables.n_states
+        mm = m[:, None].expand(B, K)
+        nxt = tables.next_state.cpu()[mm, pos]  # [B, K, A]
+        bb = torch.arange(B)[:, None].expand(B, K)
+        here = self.field[bb, self.assign, pos][..., None].long()  # [B, K, 1]
+        after = self.field[bb[..., None], self.assign[..., None], nxt].long()  # [B, K, A]
+        tgt = tables.target_of.cpu()[mm[..., None].expand_as(nxt), nxt]  # [B, K, A]
+        other_free = (tgt >= 0) & (tgt != self.assign[..., None])
+        other_free &= ~torch.gather(taken, 1, tgt.clamp(min=0).reshape(B, -1)).reshape(tgt.shape)
+        cost = 2 * after + other_free.long()
+        if tables.agent_blocking:
+            held = (nxt[..., None] == pos[:, None, None, :]).any(-1) & (nxt != pos[..., None])
+            patient = (self.waited < PATIENCE)[..., None]
+            cost = torch.where(held, torch.where(patient, 2 * here + 1, 4 * S), cost)
+        action = cost.argmin(-1)  # the first of equal costs: the lowest action index
+        if tables.agent_blocking:
+            waits = torch.gather(held, 2, action[..., None])[..., 0]
+            self.waited = torch.where(waits, self.waited + 1, torch.zeros_like(self.waited))
+        return torch.where(fin, torch.zeros_like(action), action)

@@ -1,0 +1,240 @@
+"""The map families (seeded generators, disjoint splits, solvable maps), MovingAI maps, the BFS's two
+forms, and the planner baseline (bound <= optimum <= planner)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections import deque
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarmq_torch.config import ConfigError
+from swarmq_torch.envs.planner import Planner
+from swarmq_torch.envs.rollout import greedy_episodes
+from swarmq_torch.runs.evaluation import evaluate_policy
+from swarmq_torch.sim import bounds
+from swarmq_torch.sim.dynamics import sql_rewards
+from swarmq_torch.sim.families import (
+    _SPLIT_RANGE,
+    FAMILIES,
+    SPLITS,
+    family_map,
+    family_maps,
+    family_seed,
+    parse_set,
+)
+from swarmq_torch.sim.maps import load_maps
+from swarmq_torch.sim.optimum import exact_optimum
+from swarmq_torch.sim.task import TaskConfig
+from swarmq_torch.sim.world import World, bfs, parse_ascii, validate_world
+
+
+def test_split_seeds_are_disjoint_and_inside_their_ranges():
+    for name in FAMILIES:
+        seen = {}
+        for split in SPLITS:
+            seeds = {family_seed(name, split, i) for i in range(500)}
+            lo, hi = _SPLIT_RANGE[split]
+            assert len(seeds) == 500 and all(lo <= s < hi for s in seeds)
+            seen[split] = seeds
+        assert not seen["train"] & seen["heldout"] and not seen["validation"] & seen["heldout"]
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_every_family_draws_solvable_maps_the_same_every_time(name):
+    ws = [family_map(name, "heldout", i) for i in range(2)]
+    for i, w in enumerate(ws):
+        validate_world(w)  # every start and target reachable
+        assert w.lower_bound() > 0 and w.meta["family"] == name and w.meta["index"] == i
+        assert w == family_map(name, "heldout", i)
+    assert ws[0] != family_map(name, "validation", 0)
+    lay = FAMILIES[name].layout
+    assert (ws[0].width, ws[0].height, ws[0].n_agents) == (lay.width, lay.height, lay.agents)
+
+
+@pytest.mark.parametrize("p", [10, 20, 30])
+def test_random_families_put_obstacles_anywhere_at_their_density(p):
+    w = family_map(f"random-{p}", "train", 3)
+    n = w.obstacles.sum()
+    target = p / 100 * w.width * w.height
+    assert target - 2 * w.n_agents <= n <= target  # only the start and target cells are cleared
+    x0, y0, rw, rh = w.roi
+    assert w.obstacles[x0 : x0 + rw, y0 : y0 + rh].any()  # the ROI is not cleared
+
+
+def _areas_mask(w: World, margin: int) -> np.ndarray:
+    m = np.zeros_like(w.obstacles)
+    for x0, y0, rw, rh in (w.base, w.roi):
+        m[max(0, x0 - margin) : x0 + rw + margin, max(0, y0 - margin) : y0 + rh + margin] = True
+    return m
+
+
+def test_maze_corridors_are_one_or_two_cells_wide():
+    for i in range(4):
+        w = family_map("maze", "heldout", i)
+        free = ~w.obstacles
+        near = _areas_mask(w, 2)
+        for x in range(w.width - 2):
+            for y in range(w.height - 2):
+                if not near[x : x + 3, y : y + 3].any():
+                    assert not free[x : x + 3, y : y + 3].all(), (i, x, y)
+
+
+def test_rooms_have_walls_with_doors():
+    w = family_map("rooms", "heldout", 0)
+    for x in range(10, w.width, 10):
+        col = w.obstacles[x, 10:40]  # away from the cleared base and ROI
+        assert col.mean() > 0.7 and not col.all()
+
+
+def test_named_sets_parse_and_bad_ones_name_the_field():
+    assert parse_set("maze") == ("maze", "heldout") and parse_set("rooms:validation")
+    assert parse_set("some/path") is None
+    with pytest.raises(ConfigError, match="maps: 'maze:test'"):
+        parse_set("maze:test")
+    assert len(family_maps("warehouse", 3)) == 3
+    assert len(TaskConfig().map_set("random-10:train", 2)) == 2
+
+
+# --------------------------------------------------------------------------- MovingAI maps
+MOVINGAI = """type octile
+height 20
+width 24
+map
+"""
+
+
+def _movingai_rows(g) -> list[str]:
+    return ["".join(g.choice(list(".@T"), p=[0.9, 0.05, 0.05]) for _ in range(24))
+            for _ in range(20)]  # fmt: skip
+
+
+def test_movingai_maps_read_as_our_ascii_reads_them(tmp_path):
+    rows = _movingai_rows(np.random.default_rng(1))
+    f = tmp_path / "den.map"
+    f.write_text(MOVINGAI + "\n".join(rows) + "\n")
+    (w,) = load_maps(f)
+    ours, _, _ = parse_ascii([r.replace("@", "#").replace("T", "#") for r in rows])
+    cleared = _areas_mask(w, 0)
+    assert np.array_equal(w.obstacles, ours & ~cleared) and w.meta["format"] == "movingai"
+    assert (w.width, w.height, w.n_agents) == (24, 20, 16)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("type octile\nheight 3\nmap\n...\n", "needs 'height H', 'width W'"),
+    ("type octile\nheight 2\nwidth 3\nmap\n...\n", "expected 2 rows of 3"),
+    ("type octile\nheight 2\nwidth 3\nmap\n...\n.x.\n", "unknown letters"),
+])  # fmt: skip
+def test_bad_movingai_maps_are_refused_naming_the_file(tmp_path, text, match):
+    f = tmp_path / "bad.map"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=f"maps: bad.map: .*{match}"):
+        load_maps(f)
+
+
+# --------------------------------------------------------------------------- BFS
+def _deque_bfs(obst, src):
+    W, H = obst.shape
+    d = np.full((W, H), -1)
+    if obst[src]:
+        return d
+    d[src] = 0
+    q = deque([src])
+    while q:
+        x, y = q.popleft()
+        for nx, ny in ((x, y + 1), (x, y - 1), (x - 1, y), (x + 1, y)):
+            if 0 <= nx < W and 0 <= ny < H and not obst[nx, ny] and d[nx, ny] < 0:
+                d[nx, ny] = d[x, y] + 1
+                q.append((nx, ny))
+    return d
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 12), st.integers(1, 12), st.floats(0, 0.6), st.integers(0, 2**31))
+def test_both_bfs_forms_equal_a_plain_queue_bfs(W, H, density, seed):
+    g = np.random.default_rng(seed)
+    obst = g.random((W, H)) < density
+    src = (int(g.integers(W)), int(g.integers(H)))
+    assert np.array_equal(bfs(obst, src), _deque_bfs(obst, src))
+    srcs = np.stack([g.integers(0, W, 3), g.integers(0, H, 3)], -1)[None]
+    layered = bounds._bfs_layers(obst[None], srcs)
+    kernel = bounds._compiled()
+    if kernel is not None:
+        assert np.array_equal(layered, kernel(obst[None].copy(), srcs))
+
+
+# --------------------------------------------------------------------------- the planner
+def _task(blocking=False, max_steps=200):
+    t = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell")
+    return t.resolved(sql_rewards(), "free")
+
+
+def _world(rows) -> World:
+    from swarmq_torch.sim.maps import _world_from_rows
+
+    return _world_from_rows(rows, "test")
+
+
+SMALL_MAPS = [
+    ["....T", ".#...", "A...."],
+    [".T", ".T", "AA"],  # the bound is loose here: 2, the optimum 3
+    ["T..#T", "..#..", "A...A"],
+    ["..T..", ".###.", "A.T.A"],
+]
+
+
+@pytest.mark.parametrize("blocking", [False, True])
+@pytest.mark.parametrize("rows", SMALL_MAPS)
+def test_the_planner_brackets_the_optimum(rows, blocking):
+    w = _world(rows)
+    (row,) = greedy_episodes(Planner(), [w], _task(blocking))
+    opt = exact_optimum(w, agent_blocking=blocking)
+    assert row["success_rate"] == 1.0
+    assert row["lower_bound"] <= opt <= row["team_steps"]
+
+
+def test_the_planner_meets_the_bound_on_open_ground():
+    from swarmq_torch.sim.world import WorldConfig, make_world
+
+    w = make_world(WorldConfig(width=16, height=16, agents=4, obstacle_density=0.0))
+    (row,) = greedy_episodes(Planner(), [w], _task())
+    assert row["team_steps"] == w.lower_bound()
+
+
+def test_the_planner_queues_through_doors_with_blocking():
+    free = evaluate_policy("planner", "rooms", 3)
+    queued = evaluate_policy("planner", "rooms", 3, agent_blocking=True)
+    assert queued["success_rate"]["mean"] == 1.0 and queued["agent_blocking"]
+    for a, b in zip(free["per_map"], queued["per_map"]):
+        assert a["lower_bound"] <= a["team_steps"] <= b["team_steps"]
+
+
+def test_evaluate_policy_reports_the_bound_beside_the_planner():
+    rep = evaluate_policy("planner", "random-20", 3)
+    assert rep["success_rate"]["n"] == 3 and len(rep["per_map"]) == 3
+    for r in rep["per_map"]:
+        assert r["lower_bound"] <= r["team_steps"] and r["success_rate"] == 1.0
+    with pytest.raises(ConfigError, match="policy: unknown policy"):
+        evaluate_policy("oracle", "paper")
+
+
+def test_cli_evaluates_the_planner_without_a_run(tmp_path, capsys):
+    out = tmp_path / "planner.json"
+    cmd = [sys.executable, "-m", "swarmq_torch", "evaluate", "--policy", "planner",
+           "--maps", "maze", "--n-maps", "2", "--out", str(out)]  # fmt: skip
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(out.read_text())
+    assert rep["policy"] == "planner" and rep["maps"] == "maze" and len(rep["per_map"]) == 2
+    # Bad requests end with one line naming the option (in-process: main() is what the CLI runs).
+    from swarmq_torch.cli import main
+
+    for extra, match in ((["--epsilon", "0.1"], "policy: --epsilon"),
+                         (["--run", str(tmp_path)], "run: give either")):  # fmt: skip
+        assert main(cmd[3:] + extra) == 2
+        assert match in capsys.readouterr().err
