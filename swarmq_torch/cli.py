@@ -205,7 +205,8 @@ def cmd_evaluate(args) -> int:
     if args.policy is not None:
         if args.epsilon or args.episodes != 1:
             raise ValueError("policy: --epsilon and --episodes apply to trained runs only")
-        rep = evaluate_policy(args.policy, args.maps, args.n_maps, bool(args.agent_blocking))
+        rep = evaluate_policy(args.policy, args.maps, args.n_maps, bool(args.agent_blocking),
+                              task=args.task)  # fmt: skip
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
@@ -215,9 +216,13 @@ def cmd_evaluate(args) -> int:
         d = rep[k]
         return f"{d['mean']:.3f}" + ("" if d["std"] is None else f" +- {d['std']:.3f}")
 
-    print(f"{rep['method']} on {rep['maps']} ({rep['success_rate']['n']} maps): success "
-          f"{m('success_rate')}, team steps {m('team_steps')}, lower bound {m('lower_bound')}, "
-          f"gap {m('optimality_gap')}")  # fmt: skip
+    head = f"{rep['method']} on {rep['maps']} ({rep['success_rate']['n']} maps): success "
+    if rep.get("task") == "move":
+        print(head + f"{m('success_rate')}, makespan {m('makespan')}, sum of costs "
+              f"{m('sum_of_costs')}, deviation {m('formation_deviation')}")  # fmt: skip
+    else:
+        print(head + f"{m('success_rate')}, team steps {m('team_steps')}, lower bound "
+              f"{m('lower_bound')}, gap {m('optimality_gap')}")  # fmt: skip
     if rep.get("partial"):
         print(f"note: {rep['partial']}", file=sys.stderr)
     print(f"wrote {out}")
@@ -340,9 +345,13 @@ def make_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="greedy episodes of a trained run on maps: success, team "
                         "steps, sum of costs, gap")  # fmt: skip
     ev.add_argument("--run", help="run folder written by swarmq train")
-    ev.add_argument("--policy", choices=["planner"],
-                    help="a baseline that needs no run: planner (bottleneck assignment + BFS paths "
-                    "in the env under the world's rules)")  # fmt: skip
+    ev.add_argument("--policy", choices=["planner", "shortest", "leader"],
+                    help="a baseline that needs no run: planner (--task form: bottleneck "
+                    "assignment + BFS paths in the env under the world's rules); shortest, leader "
+                    "(--task move: independent shortest paths; leader-follower; docs/moving.md)")  # fmt: skip
+    ev.add_argument("--task", choices=["form", "move"], default="form",
+                    help="with --policy: form (phase 1, the paper's task) | move (the formed "
+                    "formation travels to a goal region; maps default move-50-16)")  # fmt: skip
     ev.add_argument("--maps", help="heldout (deep default) | train (the run's own maps; tabular "
                     "default) | paper (--policy default) | a map family NAME[:train|validation|"
                     "heldout] (" + ", ".join(_family_names()) + ") | PATH (a folder of ASCII or "

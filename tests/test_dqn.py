@@ -411,3 +411,19 @@ def test_collection_on_a_local_ray_cluster():
         assert res.summary()["frames"] >= 256 and res.summary()["updates"] > 0
     finally:
         ray.shutdown()
+
+
+def test_a_deep_run_logs_tensorboard_events_as_tabular_runs_do(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train(tiny(frames=1024), out=tmp_path, logger="tensorboard")
+    events = list((tmp_path / "logs").rglob("events.out.tfevents*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {
+        f"train/{m}" for m in ("team_steps", "success", "on_targets", "epsilon", "loss")
+    } <= tags
+    assert len(acc.Scalars("train/team_steps")) >= 1

@@ -219,7 +219,7 @@ def test_evaluate_policy_reports_the_bound_beside_the_planner():
     assert rep["success_rate"]["n"] == 3 and len(rep["per_map"]) == 3
     for r in rep["per_map"]:
         assert r["lower_bound"] <= r["team_steps"] and r["success_rate"] == 1.0
-    with pytest.raises(ConfigError, match="policy: unknown policy"):
+    with pytest.raises(ConfigError, match="policy: .oracle. is no policy of the form task"):
         evaluate_policy("oracle", "paper")
 
 

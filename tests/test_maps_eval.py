@@ -179,7 +179,9 @@ TINY_SETS = ["--set", "task.world.width=8", "--set", "task.world.height=8",
              "--set", "threads=1"]  # fmt: skip
 
 
-def test_cli_train_and_evaluate_a_deep_run(tmp_path):
+def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
+    from swarmq_torch.cli import main
+
     out = tmp_path / "run"
     p = _cli("train", "--method", "dqn-sie", "--agents", "2", "--frames", "512", *TINY_SETS,
              "--set", "distill_every=4", "--out", str(out), "--quiet")  # fmt: skip
@@ -188,23 +190,19 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path):
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "corridor.txt").write_text("A......T\n..A....T\n")
     rep = tmp_path / "ev.json"
-    for maps, extra in (
+    # One evaluation as a subprocess (the command's smoke run), the rest in-process (what the CLI
+    # runs is main()).
+    for i, (maps, extra) in enumerate((
         ("heldout", []),
         (str(tmp_path / "m"), ["--epsilon", "0.1", "--agent-blocking"]),
-    ):
-        p = _cli(
-            "evaluate",
-            "--run",
-            str(out),
-            "--maps",
-            maps,
-            "--n-maps",
-            "3",
-            *extra,
-            "--out",
-            str(rep),
-        )
-        assert p.returncode == 0, p.stderr
+    )):  # fmt: skip
+        argv = ["evaluate", "--run", str(out), "--maps", maps, "--n-maps", "3", *extra,
+                "--out", str(rep)]  # fmt: skip
+        if i == 0:
+            p = _cli(*argv)
+            assert p.returncode == 0, p.stderr
+        else:
+            assert main(argv) == 0
         d = json.loads(rep.read_text())
         for k in ("success_rate", "agent_success_rate", "team_steps", "sum_of_costs",
                   "lower_bound", "optimality_gap"):  # fmt: skip
@@ -212,12 +210,12 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path):
         assert len(d["per_map"]) == d["team_steps"]["n"]
     # The report never replaces a file of a run folder.
     before = (out / "summary.json").read_text()
-    p = _cli("evaluate", "--run", str(out), "--out", str(out / "summary.json"))
-    assert p.returncode == 2 and "out:" in p.stderr and (out / "summary.json").read_text() == before
+    capsys.readouterr()
+    assert main(["evaluate", "--run", str(out), "--out", str(out / "summary.json")]) == 2
+    assert "out:" in capsys.readouterr().err and (out / "summary.json").read_text() == before
     # The resumed run's method is read from its folder: no --method needed.
-    p = _cli("train", "--resume", "--frames", "1024", "--out", str(out), "--quiet")
-    assert p.returncode == 0, p.stderr
-    assert "dqn-sie: 1024 frames" in p.stdout
+    assert main(["train", "--resume", "--frames", "1024", "--out", str(out), "--quiet"]) == 0
+    assert "dqn-sie: 1024 frames" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

@@ -63,6 +63,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
+from swarmq_torch.config import err as _err
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
@@ -207,6 +208,10 @@ class FormationEnv(EnvBase):
         ``resample_maps`` defaults to drawing from the distribution's pool. ``kw``: ``device``,
         ``seed``, ``render_mode``."""
         from swarmq_torch.sim.maps import train_maps
+
+        if task.kind != "form":
+            raise _err("task.kind", f"the env runs kind=form; kind={task.kind} has no env yet "
+                                    "(docs/moving.md)")  # fmt: skip
 
         if resample_maps is None:
             resample_maps = worlds is None and task.maps is not None

@@ -15,7 +15,7 @@ recomputed on those distances whenever a target is taken, and a move is chosen, 
 3. then the lowest action index (deterministic);
 
 with ``agent_blocking`` the finished agents are walls too, and a move onto a cell held by another agent costs as much as waiting, so an
-agent waits (by that collision) rather than step back, for at most ``PATIENCE`` steps in a row; then
+agent waits (by that collision) rather than step back, for at most ``sim.paths.PATIENCE`` steps in a row; then
 it takes the best move onto a free cell (which breaks a head-on standoff in a corridor). Agents of the planner never learn and never
 explore: one episode per map is its whole result.
 """
@@ -25,12 +25,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from swarmq_torch.sim import paths
 from swarmq_torch.sim.bounds import bfs_fields, bottleneck_assignment
 
-#: Policies ``swarmq evaluate --policy`` runs without a trained run.
+#: Policies ``swarmq evaluate --policy`` runs without a trained run on the phase-1 task.
 POLICIES = ("planner",)
-#: Steps an agent waits behind another (agent_blocking) before it steps aside.
-PATIENCE = 3
 
 
 class Planner:
@@ -115,7 +114,6 @@ class BoundPlanner:
         """``[B, K]`` the action of every agent (rules 1-3 of the module docstring)."""
         tables = self.env.tables
         B, K = pos.shape
-        S = tables.n_states
         mm = m[:, None].expand(B, K)
         nxt = tables.next_state.cpu()[mm, pos]  # [B, K, A]
         bb = torch.arange(B)[:, None].expand(B, K)
@@ -125,12 +123,6 @@ class BoundPlanner:
         other_free = (tgt >= 0) & (tgt != self.assign[..., None])
         other_free &= ~torch.gather(taken, 1, tgt.clamp(min=0).reshape(B, -1)).reshape(tgt.shape)
         cost = 2 * after + other_free.long()
-        if tables.agent_blocking:
-            held = (nxt[..., None] == pos[:, None, None, :]).any(-1) & (nxt != pos[..., None])
-            patient = (self.waited < PATIENCE)[..., None]
-            cost = torch.where(held, torch.where(patient, 2 * here + 1, 4 * S), cost)
-        action = cost.argmin(-1)  # the first of equal costs: the lowest action index
-        if tables.agent_blocking:
-            waits = torch.gather(held, 2, action[..., None])[..., 0]
-            self.waited = torch.where(waits, self.waited + 1, torch.zeros_like(self.waited))
+        held = paths.held_cells(nxt, pos) if tables.agent_blocking else None
+        action, self.waited = paths.choose(cost, here[..., 0], held, self.waited)
         return torch.where(fin, torch.zeros_like(action), action)

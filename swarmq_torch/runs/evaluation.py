@@ -77,20 +77,41 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
 
 
 def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = None,
-                    agent_blocking: bool = False, max_steps: int = 1000) -> dict:  # fmt: skip
-    """``swarmq evaluate --policy NAME``: one episode of the policy on every map of ``maps``
-    (default ``paper``; a family ``NAME[:SPLIT]``, ``paper`` or a PATH), each shape in its own env."""
+                    agent_blocking: bool = False, max_steps: int = 1000,
+                    task: str = "form") -> dict:  # fmt: skip
+    """``swarmq evaluate --policy NAME``: one episode of a policy that needs no training on every
+    map of ``maps``, each shape in its own env, under the paper's step limit (1000). ``task``
+    ``form`` (the planner; maps default ``paper``: a family ``NAME[:SPLIT]``, ``paper`` or a PATH)
+    or ``move`` (``shortest`` or ``leader``; maps default ``move-50-16``, a moving-task set or a
+    family, :mod:`swarmq_torch.sim.moving`)."""
+    from swarmq_torch.sim.task import TASK_KINDS
+
+    if task not in TASK_KINDS:
+        raise _err("task", f"unknown task {task!r}; tasks: {', '.join(TASK_KINDS)}")
+    _check(n_maps, 1, 0.0, 0)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise _err("max_steps", f"must be an integer >= 1, got {max_steps!r}")
+    run = _move_policy if task == "move" else _form_policy
+    worlds, rows, spec, metrics = run(policy, maps, n_maps, bool(agent_blocking), max_steps)
+    per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
+    return {"policy": policy, "method": policy, "task": task, "maps": spec, "episodes": 1,
+            "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
+            **summarise(rows, metrics), "per_map": per_map}  # fmt: skip
+
+
+def _form_policy(policy, maps, n_maps, blocking, max_steps):
     from swarmq_torch.envs.planner import POLICIES, Planner
     from swarmq_torch.envs.rollout import greedy_episodes
     from swarmq_torch.sim.dynamics import sql_rewards
     from swarmq_torch.sim.maps import group_by_shape
+    from swarmq_torch.sim.metrics import EVAL_METRICS
     from swarmq_torch.sim.task import TaskConfig
 
     if policy not in POLICIES:
-        raise _err("policy", f"unknown policy {policy!r}; policies: {', '.join(POLICIES)}")
-    _check(n_maps, 1, 0.0, 0)
+        raise _err("policy", f"{policy!r} is no policy of the form task; policies: "
+                             f"{', '.join(POLICIES)}")  # fmt: skip
     spec = maps or "paper"
-    task = TaskConfig(max_steps=max_steps, agent_blocking=bool(agent_blocking), obs="cell")
+    task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell")
     task = task.resolved(sql_rewards(), "free")
     worlds = task.map_set(spec, n_maps)
     rows: list[dict] = [{}] * len(worlds)
@@ -98,7 +119,17 @@ def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = N
         part = [worlds[i] for i in idx]
         for i, r in zip(idx, greedy_episodes(Planner(), part, task)):
             rows[i] = r
-    per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
-    return {"policy": policy, "method": policy, "maps": spec, "episodes": 1,
-            "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
-            **summarise(rows), "per_map": per_map}  # fmt: skip
+    return worlds, rows, spec, EVAL_METRICS
+
+
+def _move_policy(policy, maps, n_maps, blocking, max_steps):
+    from swarmq_torch.sim.move_policies import POLICY_MAKERS
+    from swarmq_torch.sim.moving import MOVE_METRICS, MoveConfig, move_maps, run_episodes
+
+    if policy not in POLICY_MAKERS:
+        raise _err("policy", f"{policy!r} is no policy of the move task; policies: "
+                             f"{', '.join(POLICY_MAKERS)}")  # fmt: skip
+    spec = maps or "move-50-16"
+    mms = move_maps(spec, 100 if n_maps is None else n_maps, MoveConfig())
+    rows = run_episodes(POLICY_MAKERS[policy], mms, max_steps, blocking)
+    return [m.world for m in mms], rows, spec, MOVE_METRICS

@@ -7,7 +7,7 @@ import numpy as np
 
 #: Fields (sources x cells) above which the compiled kernel runs, when numba is installed; below it
 #: the vectorised NumPy form is as fast and keeps numba off the tabular start-up path.
-COMPILED_ABOVE = 1 << 21
+COMPILED_ABOVE = 1 << 18
 
 
 def bfs(obstacles: np.ndarray, src: tuple[int, int]) -> np.ndarray:

@@ -205,8 +205,6 @@ def map_row(world, success: float, agent_success: float, team_steps: float, soc:
     }
 
 
-def summarise(rows: list[dict]) -> dict:
+def summarise(rows: list[dict], metrics=EVAL_METRICS) -> dict:
     """``{metric: {"mean", "std", "n"}}`` over the rows of maps."""
-    return {
-        k: mean_std(torch.tensor([r[k] for r in rows], dtype=torch.float64)) for k in EVAL_METRICS
-    }
+    return {k: mean_std(torch.tensor([r[k] for r in rows], dtype=torch.float64)) for k in metrics}

@@ -11,7 +11,9 @@ schemes differ between SQL and the decomposed methods) and the ROI border (``Non
 default). :meth:`TaskConfig.resolved` fills them in, so the task a run writes down is complete.
 
 Kinds: ``form`` (phase 1 of formation control, the paper's task: every agent takes a target of the
-formation in the region of interest).
+formation in the region of interest) and ``move`` (phase 2: the formed formation travels to a goal
+region and arrives formed, :mod:`swarmq_torch.sim.moving`; its baselines run through ``swarmq
+evaluate --task move``, and no learner takes it yet: a run of it is refused, naming ``task.kind``).
 """
 
 from __future__ import annotations
@@ -34,10 +36,11 @@ from swarmq_torch.config import (
 from swarmq_torch.config import err as _err
 from swarmq_torch.sim.dynamics import ROI_BORDERS, RewardScheme, sql_rewards
 from swarmq_torch.sim.maps import MapDistribution
+from swarmq_torch.sim.moving import MoveConfig
 from swarmq_torch.sim.observations import OBS_KINDS
 from swarmq_torch.sim.world import World, WorldConfig, make_world
 
-TASK_KINDS = ("form",)
+TASK_KINDS = ("form", "move")
 #: Named map sets of ``swarmq evaluate --maps`` (besides a PATH of map files).
 MAP_SETS = ("heldout", "train", "paper")
 
@@ -48,7 +51,8 @@ class TaskConfig(ConfigBase):
     steps)."""
 
     kind: str = checked("form", Choice(choices=TASK_KINDS))
-    """form: every agent takes a target of the formation in the ROI (the paper's task)."""
+    """form: every agent takes a target of the formation in the ROI (the paper's task) | move: the
+    formed formation travels to the goal region of ``move`` (no learner yet; docs/moving.md)."""
     world: WorldConfig = checked(check=Nested(WorldConfig, "world fields"), factory=WorldConfig)
     """The map (grid, base, ROI, formation, obstacles); with ``maps``, the layout every map shares
     (its obstacles are drawn by the distribution)."""
@@ -57,6 +61,8 @@ class TaskConfig(ConfigBase):
     )
     """A distribution of maps (a seeded generator with a training pool and a held-out set, maps.py),
     or None: the one world of ``world``."""
+    move: MoveConfig | None = checked(None, Nested(MoveConfig, "move fields", optional=True))
+    """kind=move: where the formation goes (None: MoveConfig's defaults, the grid's left edge)."""
     rewards: dict | None = checked(None, Table(optional=True))
     """Overrides of the method's reward scheme (keys of RewardScheme: collision, target, roi, step,
     team_success, team_fail_on_target, team_fail_off_target, bonus)."""
@@ -77,6 +83,8 @@ class TaskConfig(ConfigBase):
     def __post_init__(self) -> None:
         validate_fields(self)
         self.reward_scheme()  # validates the keys and values of rewards
+        if self.move is not None and self.kind != "move":
+            raise _err("move", f"a move table is for kind=move, not kind={self.kind}")
         if self.maps is not None and self.world._map_rows() is not None:
             raise _err(
                 "maps",

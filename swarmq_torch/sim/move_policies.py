@@ -1,0 +1,186 @@
+"""Baselines of the moving task (``swarmq evaluate --task move --policy shortest|leader``), each a
+``make(maps, tables) -> policy(pos, t)`` for :func:`swarmq_torch.sim.moving.run_episodes`.
+
+* ``shortest``: every agent follows a shortest path to its own goal slot and waits there; the
+  formation is ignored, so its makespan is the floor (without blocking, exactly the largest BFS
+  distance from a slot to its goal slot) and its deviation is what ignoring the formation costs.
+* ``leader``: leader-follower in the spirit of SWARM-MAPF's first phase (Li et al., AAMAS 2020). The
+  leader is the agent whose slot is nearest the slots' centroid (L1; the lowest index on ties). Its
+  path is the cheapest where a step costs 1 plus ``CLEARANCE`` per slot that would be a wall (or
+  off the grid) with the leader there: the formation passes whole where it can, and squeezes
+  through where it must. Each step the followers aim at their slot around the leader's next cell (L1); a
+  follower whose slot there is a wall, or that cannot get closer to it, falls back to its shortest
+  path to its goal slot, as do all once the leader is home. The leader waits while a follower lags
+  more than ``SLACK`` cells behind its slot, at most ``WAIT_MAX`` steps in a row.
+
+Moves are chosen by :func:`swarmq_torch.sim.paths.choose` (lowest cost, lowest action on ties, the
+blocking rule's patience); standing still costs more than any move along the path except on the goal.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+import torch
+
+from swarmq_torch.sim import paths
+from swarmq_torch.sim.bounds import bfs_fields
+from swarmq_torch.sim.moving import STAY
+
+SLACK = 2
+WAIT_MAX = 3
+#: The weight of a slot that would be a wall, against one step, on the leader's path.
+CLEARANCE = 4
+MOVE_POLICIES = ("shortest", "leader")
+
+
+def _moves5(tables) -> torch.Tensor:
+    """``[M, S, 5]`` the cell after each action, stay (4) included."""
+    M, S, _ = tables.next_state.shape
+    stay = torch.arange(S).expand(M, S)[..., None]
+    return torch.cat([tables.next_state.cpu(), stay], -1)
+
+
+def _goal_fields(maps) -> torch.Tensor:
+    """``[B, K, S]`` the BFS distance of every cell to agent ``k``'s goal slot (int64)."""
+    return torch.stack([torch.from_numpy(bfs_fields(m.world.obstacles[None], m.goal[None])[0])
+                        for m in maps]).long()  # fmt: skip
+
+
+def _field_cost(field, nxt, pos, home) -> tuple[torch.Tensor, torch.Tensor]:
+    """Costs ``[B, K, 5]`` of descending ``field`` ``[B, K, S]``, and the distance now ``[B, K]``:
+    twice the distance after a move; a move that collides costs more than waiting; waiting costs
+    nothing on the goal and more than a step aside elsewhere."""
+    here = torch.gather(field, 2, pos[..., None])[..., 0]
+    cost = 2 * torch.gather(field, 2, nxt)
+    collide = nxt[..., :4] == pos[..., None]
+    cost[..., :4] = torch.where(collide, 2 * here[..., None] + 4, cost[..., :4])
+    cost[..., STAY] = torch.where(home, 0, 2 * here + 3)
+    return cost, here
+
+
+class _Descent:
+    """Shared state of a policy that walks distance fields: moves, blocking, wait counters."""
+
+    def __init__(self, maps, tables):
+        self.tables = tables
+        self.moves5 = _moves5(tables)
+        self.G = _goal_fields(maps)
+        B, K = tables.starts.shape
+        self.mi = torch.arange(B)[:, None].expand(B, K)
+        self.goal = torch.as_tensor(np.stack([m.goal[:, 0] * tables.height + m.goal[:, 1]
+                                              for m in maps]))  # fmt: skip
+        self.waited = torch.zeros(B, K, dtype=torch.int64)
+
+    def pick(self, cost, here, nxt, pos) -> torch.Tensor:
+        held = paths.held_cells(nxt, pos) if self.tables.agent_blocking else None
+        action, self.waited = paths.choose(cost, here, held, self.waited)
+        return action
+
+
+def shortest(maps, tables):
+    d = _Descent(maps, tables)
+
+    def act(pos, t):
+        nxt = d.moves5[d.mi, pos]
+        cost, here = _field_cost(d.G, nxt, pos, pos == d.goal)
+        return d.pick(cost, here, nxt, pos)
+
+    return act
+
+
+def _leader_setup(maps, H):
+    """Per map: the leader, the slots relative to it ``[B, K, 2]``, and its distance field ``[B,
+    S]``: the cheapest path where a step onto cell ``c`` costs ``1 + CLEARANCE * (slots that would
+    be walls with the leader on c)``, so the path keeps the formation clear where it can."""
+    leaders, rels, fields = [], [], []
+    for m in maps:
+        off = m.offsets
+        L = int(np.argmin(np.abs(off - off.mean(0)).sum(1)))
+        rel = off - off[L]
+        w = m.world
+        W = w.width
+        clash = np.zeros((W, H), dtype=np.int64)
+        for dx, dy in rel:
+            xs, ys = np.arange(W) + dx, np.arange(H) + dy
+            okx, oky = (xs >= 0) & (xs < W), (ys >= 0) & (ys < H)
+            bad = np.ones((W, H), dtype=bool)
+            bad[np.ix_(okx, oky)] = w.obstacles[np.ix_(xs[okx], ys[oky])]
+            clash += bad
+        cost = 1 + CLEARANCE * clash
+        leaders.append(L)
+        rels.append(rel)
+        fields.append(torch.from_numpy(_dijkstra(w.obstacles, cost, tuple(m.goal[L]))))
+    return torch.tensor(leaders), torch.as_tensor(np.stack(rels)), torch.stack(fields)
+
+
+def _dijkstra(obst: np.ndarray, cost: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
+    """``[S]`` the cheapest cost from every cell to ``goal`` when entering cell ``c`` costs
+    ``cost[c]`` (walls never entered; unreachable: a cost above every path)."""
+    W, H = obst.shape
+    big = int(cost.sum()) + 1
+    dist = np.full((W, H), big, dtype=np.int64)
+    dist[goal] = 0
+    heap = [(0, goal)]
+    while heap:
+        d, (x, y) = heapq.heappop(heap)
+        if d > dist[x, y]:
+            continue
+        for nx, ny in ((x, y + 1), (x, y - 1), (x - 1, y), (x + 1, y)):
+            # Walking from (nx, ny) to (x, y) enters (x, y): the cost of the cell stepped onto.
+            if 0 <= nx < W and 0 <= ny < H and not obst[nx, ny]:
+                nd = d + int(cost[x, y])
+                if nd < dist[nx, ny]:
+                    dist[nx, ny] = nd
+                    heapq.heappush(heap, (nd, (nx, ny)))
+    return dist.reshape(-1)
+
+
+def leader(maps, tables):
+    d = _Descent(maps, tables)
+    H, W = tables.height, tables.width
+    L, rel, FL = _leader_setup(maps, H)
+    B, K = tables.starts.shape
+    b = torch.arange(B)
+    obst = np.stack([m.world.obstacles for m in maps])
+    lwait = torch.zeros(B, dtype=torch.int64)  # > 0: waits in a row; < 0: moves left before a wait
+    is_l = torch.zeros(B, K, dtype=torch.bool)
+    is_l[b, L] = True
+    aimed = [None]  # the fields the followers descended at the last step
+
+    def act(pos, t):
+        nonlocal lwait
+        nxt = d.moves5[d.mi, pos]  # [B, K, 5]
+        # The leader descends its field, and waits while a follower lags behind the slot it aimed
+        # at (its distance from it now).
+        pl, nl5 = pos[b, L], nxt[b, L]
+        lhome = (pos == d.goal)[b, L]
+        lcost, _ = _field_cost(FL[:, None], nl5[:, None], pl[:, None], lhome[:, None])
+        aL = lcost[:, 0].argmin(-1)
+        if aimed[0] is not None:
+            lag = torch.gather(aimed[0], 2, pos[..., None])[..., 0]
+            wait = (lag.amax(1) > SLACK) & (lwait >= 0) & ~lhome
+            aL = torch.where(wait, STAY, aL)
+            lwait = torch.where(wait, lwait + 1, torch.clamp(lwait + 1, max=0))
+            lwait = torch.where(lwait >= WAIT_MAX, -WAIT_MAX, lwait)
+        # Followers descend the field of their slot around the leader's next cell.
+        slot = _slots(nl5[b, aL], rel, H, W)  # [B, K, 2]
+        field = torch.from_numpy(bfs_fields(obst, slot.numpy())).long()  # [B, K, S]
+        aimed[0] = field
+        cost, here = _field_cost(field, nxt, pos, pos == slot[..., 0] * H + slot[..., 1])
+        lead = torch.full((B, K, 5), paths.RULED_OUT, dtype=torch.int64)
+        lead[b, L, aL] = 0
+        cost = torch.where(is_l[..., None], lead, cost)
+        return d.pick(cost, here, nxt, pos)
+
+    return act
+
+
+def _slots(cell: torch.Tensor, rel: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """``[B, K, 2]`` the slots around the leader at ``cell`` ``[B]``, clamped into the grid."""
+    xy = torch.stack([cell // H, cell % H], -1)[:, None] + rel
+    return torch.stack([xy[..., 0].clamp(0, W - 1), xy[..., 1].clamp(0, H - 1)], -1)
+
+
+POLICY_MAKERS = {"shortest": shortest, "leader": leader}

@@ -1,0 +1,239 @@
+"""The moving-formation task (phase 2 of formation control): a formed formation travels to a goal
+region across obstacles and must arrive formed.
+
+**The task.** Agent ``k`` holds slot ``k`` of the formation: at the start it stands on target ``k`` of
+the ROI (the formation formed, ``start="formed"``), and it must reach its goal slot, target ``k``
+moved by the shift that takes the ROI to the goal region (``goal_x``, ``goal_y``: the region's
+lower-left corner; by default the grid's left edge at the ROI's height, across the whole map).
+Slots are fixed (an agent never swaps slots). The episode succeeds when every agent is on its goal
+slot at one step; it ends then or at the step limit. Moves follow the world's rules
+(:func:`swarmq_torch.sim.dynamics.step`: a move into a wall or off the grid stays, agents block each
+other with ``agent_blocking``), with a fifth action, 4 = stay, since waiting is part of keeping a
+formation; no target is taken in this phase.
+
+**Formation deviation** (after Li et al., AAMAS 2020, who measure how far the agents' locations are
+from the desired formation placed where it fits them best): with ``p_k`` agent ``k``'s cell and
+``o_k`` its slot's offset (target ``k`` minus target 0),
+
+    D = min over translations v of  sum_k |p_k - (v + o_k)|_1,
+
+which splits into x and y and is attained at the coordinate-wise median of ``p_k - o_k`` (any point
+between the two middle values for an even K; the value is the same). ``D = 0`` exactly when the
+agents are the formation, translated. It is computed after every step.
+
+**Episode metrics** (per map): ``success_rate``; ``makespan``, the step at which the last agent
+arrives (the step limit on a failure); ``sum_of_costs``, the agents' arrival times summed (the step
+from which each stays on its goal slot, MAPF's convention; ``K`` times the limit on a failure);
+``formation_deviation`` (its mean over the steps) and ``max_deviation``; ``exact_share``, the share of steps with
+``D = 0``; ``moves``, cells changed summed over agents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from swarmq_torch.config import Choice, Int, checked, from_dict, validate_fields
+from swarmq_torch.config import err as _err
+from swarmq_torch.sim.bounds import bfs_fields
+from swarmq_torch.sim.dynamics import build_tables, step
+from swarmq_torch.sim.world import MAX_SIDE, World, WorldConfig, layout_on
+
+STAY = 4
+N_MOVE_ACTIONS = 5
+MOVE_STARTS = ("formed",)
+MOVE_METRICS = ("success_rate", "makespan", "sum_of_costs", "formation_deviation", "max_deviation",
+                "exact_share", "moves")  # fmt: skip
+
+
+@dataclass
+class MoveConfig:
+    """Where the formation goes (the task's ``move`` table)."""
+
+    goal_x: int | None = checked(None, Int(0, MAX_SIDE, optional=True))
+    """x of the goal region's lower-left corner (the region has the ROI's size); None: 0."""
+    goal_y: int | None = checked(None, Int(0, MAX_SIDE, optional=True))
+    """y of that corner; None: the ROI's own y."""
+    start: str = checked("formed", Choice(choices=MOVE_STARTS))
+    """formed: the agents start on their slots in the ROI (phase 2 alone)."""
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, prefix: str = "move") -> MoveConfig:
+        return from_dict(cls, d, prefix)
+
+    def goal_rect(self, world: World) -> tuple[int, int, int, int]:
+        x0, y0, rw, rh = world.roi
+        gx = 0 if self.goal_x is None else self.goal_x
+        gy = y0 if self.goal_y is None else self.goal_y
+        if gx + rw > world.width or gy + rh > world.height:
+            raise _err("move.goal_x", f"the goal region ({gx}, {gy}, {rw}, {rh}) leaves the "
+                                      f"{world.width}x{world.height} grid")  # fmt: skip
+        return gx, gy, rw, rh
+
+
+@dataclass(frozen=True)
+class MoveMap:
+    """One map of the moving task: the world (its starts are the formed slots) and the goal slots."""
+
+    world: World
+    goal: np.ndarray  # [K, 2] agent k's goal slot
+    offsets: np.ndarray  # [K, 2] slot offsets from slot 0
+
+
+def move_map(world: World, move: MoveConfig, clear: str = "cells") -> MoveMap:
+    """``world`` as a moving-task map: its agents start on the ROI's targets, their goal slots are
+    the targets shifted to the goal region; ``clear`` frees the goal region (``areas``) or the goal
+    slots (``cells``). Refused, naming ``move``, when a goal slot cannot be reached."""
+    gx, gy, rw, rh = move.goal_rect(world)
+    shift = np.array([gx - world.roi[0], gy - world.roi[1]], dtype=np.int64)
+    slots = world.targets.astype(np.int64)
+    goal = slots + shift
+    obst = world.obstacles.copy()
+    if clear == "areas":
+        obst[gx : gx + rw, gy : gy + rh] = False
+    obst[goal[:, 0], goal[:, 1]] = False
+    w = dataclasses.replace(world, obstacles=obst, starts=slots.copy())
+    H, S = w.height, w.n_states
+    far = bfs_fields(obst[None], goal[None])[0][np.arange(len(goal)), slots[:, 0] * H + slots[:, 1]]
+    if (far >= S).any():
+        raise _err("move", f"goal slot {goal[int(np.argmax(far >= S))].tolist()} cannot be reached "
+                           "from its agent's slot")  # fmt: skip
+    return MoveMap(w, goal, slots - slots[0])
+
+
+# --------------------------------------------------------------------------- map sets
+#: Named map sets of the moving task: the layout, obstacles anywhere outside the base, the ROI and
+#: the goal region at a density uniform in MOVE_DENSITY.
+MOVE_SETS = {
+    "move-50-9": WorldConfig(agents=9),
+    "move-50-16": WorldConfig(),
+    "move-100-16": WorldConfig(width=100, height=100, agents=16),
+}
+MOVE_DENSITY = (0.05, 0.20)
+
+
+def move_maps(spec: str, n: int, move: MoveConfig) -> list[MoveMap]:
+    """The first ``n`` maps of ``spec``: ``NAME[:SPLIT]`` of :data:`MOVE_SETS` (seeded as the map
+    families are, :func:`~swarmq_torch.sim.families.family_seed`), or of a phase-1 family (its maps
+    with the goal region cleared as that family clears its areas; a map whose goal slots cannot be
+    reached is skipped and the next one taken)."""
+    from swarmq_torch.sim import families
+
+    name, _, split = spec.partition(":")
+    split = split or "heldout"
+    if split not in families.SPLITS:
+        raise _err("maps", f"{spec!r}: the split must be one of {', '.join(families.SPLITS)}")
+    if name in MOVE_SETS:
+        return [_drawn_move_map(name, split, i, move) for i in range(n)]
+    if name not in families.FAMILIES:
+        raise _err("maps", f"{spec!r} is no map set of the moving task; sets: "
+                           f"{', '.join([*MOVE_SETS, *families.FAMILIES])}")  # fmt: skip
+    clear = families.FAMILIES[name].clear
+    out, i = [], 0
+    while len(out) < n and i < 10 * n + 10:
+        try:
+            out.append(move_map(families.family_map(name, split, i), move, clear))
+        except ValueError as e:
+            if not str(e).startswith("move:"):
+                raise
+        i += 1
+    if len(out) < n:
+        raise _err("maps", f"{spec}: only {len(out)} of the first {i} maps let the formation move")
+    return out
+
+
+def _drawn_move_map(name: str, split: str, i: int, move: MoveConfig) -> MoveMap:
+    from swarmq_torch.sim.families import MAX_TRIES, family_seed
+
+    layout = MOVE_SETS[name]
+    seed = family_seed(name, split, i)
+    for attempt in range(MAX_TRIES):
+        g = np.random.default_rng([seed, attempt])
+        W, H = layout.width, layout.height
+        d = float(g.uniform(*MOVE_DENSITY))
+        obst = np.zeros(W * H, dtype=bool)
+        obst[g.choice(W * H, int(round(d * W * H)), replace=False)] = True
+        try:
+            w = layout_on(layout, obst.reshape(W, H), "areas", seed,
+                          {"set": name, "split": split, "index": i, "density": round(d, 6)})  # fmt: skip
+            return move_map(w, move, "areas")
+        except ValueError as e:
+            if "cannot be reached" not in str(e):
+                raise
+    raise _err("maps", f"{name}: no map the formation can cross in {MAX_TRIES} draws")
+
+
+# --------------------------------------------------------------------------- the deviation
+def formation_deviation(xy: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``[...]`` the deviation (module docstring) of positions ``xy`` ``[..., K, 2]`` from the
+    formation ``offsets`` ``[..., K, 2]``: the L1 distance to the best translation, at the median."""
+    rel = (xy - offsets).to(torch.int64)
+    med = rel.median(dim=-2, keepdim=True).values  # a median of each coordinate (the lower one)
+    return (rel - med).abs().sum((-1, -2))
+
+
+# --------------------------------------------------------------------------- episodes
+Policy = Callable[[torch.Tensor, int], torch.Tensor]  # (pos [B, K], t) -> actions [B, K] in 0..4
+
+
+@torch.no_grad()
+def run_episodes(make_policy, maps: list[MoveMap], max_steps: int, agent_blocking: bool = False,
+                 chunk: int = 100) -> list[dict]:  # fmt: skip
+    """One episode of the policy ``make_policy(maps, tables) -> Policy`` on every map (one shape),
+    ``chunk`` maps at a time; one row of :data:`MOVE_METRICS` per map."""
+    rows: list[dict] = []
+    for lo in range(0, len(maps), chunk):
+        part = maps[lo : lo + chunk]
+        rows += _run_chunk(make_policy, part, max_steps, agent_blocking)
+    return rows
+
+
+def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool) -> list[dict]:
+    tables = build_tables([m.world for m in part], agent_blocking=blocking)
+    policy = make_policy(part, tables)
+    B, K = len(part), part[0].world.n_agents
+    H = tables.height
+    mi = torch.arange(B)
+    pos = tables.starts.clone()
+    goal = torch.as_tensor(np.stack([m.goal[:, 0] * H + m.goal[:, 1] for m in part]))
+    offsets = torch.as_tensor(np.stack([m.offsets for m in part]))
+    taken = torch.ones(B, K, dtype=torch.bool)  # no target is taken in this phase
+    running = torch.ones(B, dtype=torch.bool)
+    makespan = torch.full((B,), max_steps, dtype=torch.int64)
+    arrive = torch.zeros(B, K, dtype=torch.int64)
+    dev_sum, dev_max, exact, moves = (torch.zeros(B, dtype=torch.int64) for _ in range(4))
+    steps = torch.zeros(B, dtype=torch.int64)
+    for t in range(1, max_steps + 1):
+        act = policy(pos, t - 1)
+        out = step(tables, mi, pos, act.clamp(max=3), act == STAY, taken, running)
+        moves += ((out.pos != pos) & running[:, None]).sum(1)
+        was_home = pos == goal
+        pos = out.pos
+        home = pos == goal
+        arrive = torch.where(home & ~was_home, t, torch.where(home, arrive, 0))
+        dev = formation_deviation(torch.stack([pos // H, pos % H], -1), offsets)
+        dev_sum += torch.where(running, dev, 0)
+        dev_max = torch.where(running, torch.maximum(dev_max, dev), dev_max)
+        exact += (running & (dev == 0)).long()
+        steps += running.long()
+        done = running & home.all(1)
+        makespan = torch.where(done, t, makespan)
+        running &= ~done
+        if not bool(running.any()):
+            break
+    ok = ~running
+    soc = torch.where(ok, arrive.sum(1), K * max_steps)
+    return [{"success_rate": float(ok[b]), "makespan": float(makespan[b]),
+             "sum_of_costs": float(soc[b]), "formation_deviation": float(dev_sum[b]) / max(1, int(steps[b])),
+             "max_deviation": float(dev_max[b]), "exact_share": float(exact[b]) / max(1, int(steps[b])),
+             "moves": float(moves[b])} for b in range(B)]  # fmt: skip
