@@ -238,3 +238,22 @@ def test_cli_evaluates_the_planner_without_a_run(tmp_path, capsys):
                          (["--run", str(tmp_path)], "run: give either")):  # fmt: skip
         assert main(cmd[3:] + extra) == 2
         assert match in capsys.readouterr().err
+
+
+def test_a_target_behind_another_is_sealed_under_blocking(tmp_path):
+    from swarmq_torch.sim.bounds import sealed_targets
+
+    w = _world(["AATT", "####"])  # the far target is reached only over the near one
+    assert sealed_targets(w.obstacles, w.starts, w.targets).tolist() == [False, True]
+    assert exact_optimum(w, agent_blocking=True) is None  # no policy solves it with blocking
+    assert exact_optimum(w) is not None  # without blocking an agent walks over a taken target
+    (tmp_path / "m.txt").write_text("AATT\n####\n")
+    rep = evaluate_policy("planner", str(tmp_path / "m.txt"), agent_blocking=True, max_steps=30)
+    assert rep["unsolvable_under_blocking"] == [0] and rep["success_rate"]["mean"] == 0.0
+    assert "unsolvable_under_blocking" not in evaluate_policy("planner", str(tmp_path / "m.txt"))
+
+
+def test_the_planner_fails_under_blocking_only_where_no_policy_can_succeed():
+    rep = evaluate_policy("planner", "random-20", 8, agent_blocking=True)
+    failed = {r["map"] for r in rep["per_map"] if r["success_rate"] < 1}
+    assert failed and failed <= set(rep["unsolvable_under_blocking"])

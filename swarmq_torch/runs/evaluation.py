@@ -69,6 +69,8 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
                for i, (w, r) in enumerate(zip(worlds, rows))]  # fmt: skip
     rep = {"run": str(run), "method": ck.config.method, "maps": maps or ck.family.default_maps,
            "episodes": episodes, **summarise(rows), **extra, "per_map": per_map}  # fmt: skip
+    if extra.get("agent_blocking"):
+        rep["unsolvable_under_blocking"] = unsolvable_under_blocking(worlds)
     if info.get("status") != "finished":
         unit = ck.family.unit
         rep["partial"] = (f"the run is not finished: evaluated at its last checkpoint "
@@ -94,9 +96,21 @@ def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = N
     run = _move_policy if task == "move" else _form_policy
     worlds, rows, spec, metrics = run(policy, maps, n_maps, bool(agent_blocking), max_steps)
     per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
-    return {"policy": policy, "method": policy, "task": task, "maps": spec, "episodes": 1,
-            "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
-            **summarise(rows, metrics), "per_map": per_map}  # fmt: skip
+    rep = {"policy": policy, "method": policy, "task": task, "maps": spec, "episodes": 1,
+           "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
+           **summarise(rows, metrics), "per_map": per_map}  # fmt: skip
+    if agent_blocking and task == "form":
+        rep["unsolvable_under_blocking"] = unsolvable_under_blocking(worlds)
+    return rep
+
+
+def unsolvable_under_blocking(worlds) -> list[int]:
+    """The maps no policy solves when agents block each other (a target behind other targets,
+    :func:`~swarmq_torch.sim.bounds.sealed_targets`)."""
+    from swarmq_torch.sim.bounds import sealed_targets
+
+    return [i for i, w in enumerate(worlds)
+            if w is not None and sealed_targets(w.obstacles, w.starts, w.targets).any()]  # fmt: skip
 
 
 def _form_policy(policy, maps, n_maps, blocking, max_steps):

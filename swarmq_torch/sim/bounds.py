@@ -158,3 +158,17 @@ def bottleneck_assignment(dist: np.ndarray) -> tuple[int, np.ndarray]:
         if a >= 0:
             assign[a] = t
     return int(vals[lo]), assign
+
+
+def sealed_targets(obstacles: np.ndarray, starts: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``[K]`` the targets no agent can take when agents block each other: every path from every
+    start to such a target crosses another target. (Stepping onto a free target takes it and stops
+    the agent there; a taken target holds its agent, a wall under blocking; so that target is
+    never reached.) A map with one is unsolvable under blocking, whatever the policy."""
+    K = targets.shape[0]
+    W, H = obstacles.shape
+    obst = np.repeat(obstacles[None], K, 0)
+    jj, ii = np.nonzero(~np.eye(K, dtype=bool))
+    obst[jj, targets[ii, 0], targets[ii, 1]] = True  # field j: every other target a wall
+    f = bfs_fields(obst, targets[:, None, :])[:, 0]
+    return (f[:, starts[:, 0] * H + starts[:, 1]] >= W * H).all(1)
