@@ -43,3 +43,15 @@ def tabular(**kw):
     if isinstance(task.get("world"), WorldConfig):
         task["world"] = dataclasses.asdict(task["world"])
     return TrainConfig.from_dict({**kw, "task": task})
+
+
+def tensorboard_scalars(folder):
+    """The TensorBoard event accumulator of the run ``folder``'s logs (skips without tensorboard)."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = list((folder / "logs").rglob("events.out.tfevents*"))
+    assert events, "no event files"
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    return acc

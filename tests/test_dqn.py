@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from conftest import tensorboard_scalars
 from swarmq_torch.config import ConfigError, field_checks
 from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.networks import (
@@ -415,13 +416,8 @@ def test_collection_on_a_local_ray_cluster():
 
 def test_a_deep_run_logs_tensorboard_events_as_tabular_runs_do(tmp_path):
     pytest.importorskip("tensorboard")
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     train(tiny(frames=1024), out=tmp_path, logger="tensorboard")
-    events = list((tmp_path / "logs").rglob("events.out.tfevents*"))
-    assert events
-    acc = EventAccumulator(str(events[0].parent))
-    acc.Reload()
+    acc = tensorboard_scalars(tmp_path)
     tags = set(acc.Tags()["scalars"])
     assert {
         f"train/{m}" for m in ("team_steps", "success", "on_targets", "epsilon", "loss")

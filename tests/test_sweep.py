@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 
-from conftest import SMALL
+from conftest import SMALL, tensorboard_scalars
 from swarmq_torch.cli import main
 from swarmq_torch.config import ConfigError
 from swarmq_torch.study.sweep import METRICS, expand, sweep
@@ -111,16 +111,11 @@ def test_the_cli_sweep_and_its_bad_options(tmp_path, capsys):
 
 def test_tensorboard_events_have_the_expected_tags(tmp_path):
     pytest.importorskip("tensorboard")
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     from swarmq_torch.learn.tabular.config import TrainConfig
     from swarmq_torch.runs.lifecycle import train
 
     train(TrainConfig.from_dict({**BASE, "method": "sql"}), out=tmp_path, logger="tensorboard")
-    events = list((tmp_path / "logs").rglob("events.out.tfevents*"))
-    assert events
-    acc = EventAccumulator(str(events[0].parent))
-    acc.Reload()
+    acc = tensorboard_scalars(tmp_path)
     tags = set(acc.Tags()["scalars"])
     assert {
         f"trial_{i}/{m}" for i in (0, 1) for m in ("team_steps", "success", "gap", "epsilon")
