@@ -560,3 +560,13 @@ class FormationEnv(EnvBase):
         img[rows, self.pos] = col["agent"]
         img = img.reshape(B, W, H, 3).transpose(1, 2).flip(1)  # [B, H, W, 3], top row first
         return img.repeat_interleave(cell_px, 1).repeat_interleave(cell_px, 2).contiguous()
+
+
+def render_one(env: FormationEnv, mode: str | None):
+    """World 0 of ``env`` as a single-env API (Gymnasium, PettingZoo) renders it: None without a
+    mode, an ``[H, W, 3]`` uint8 array for ``rgb_array``, else the env's own rendering."""
+    if mode is None:
+        return None
+    if mode == "rgb_array":
+        return env.render("rgb_array")[0].cpu().numpy()
+    return env.render(mode)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from swarmq_torch.envs.formation import FormationEnv
+from swarmq_torch.envs.formation import FormationEnv, render_one
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig
 
 ENV_ID = "swarmq/Formation-v0"
@@ -104,11 +104,7 @@ class FormationGymEnv(gymnasium.Env):
         return obs, float(r[0, 0] + bonus[0, 0]), terminated, truncated, info
 
     def render(self):
-        if self.render_mode is None:
-            return None
-        if self.render_mode == "rgb_array":
-            return self._env.render("rgb_array")[0].cpu().numpy()
-        return self._env.render(self.render_mode)
+        return render_one(self._env, self.render_mode)
 
 
 gymnasium.register(ENV_ID, entry_point=FormationGymEnv, disable_env_checker=False)

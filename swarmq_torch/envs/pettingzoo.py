@@ -29,7 +29,7 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from swarmq_torch.envs.formation import FormationEnv
+from swarmq_torch.envs.formation import FormationEnv, render_one
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig
 
 
@@ -115,11 +115,7 @@ class FormationParallelEnv(ParallelEnv):
         return term, world_trunc & ~term
 
     def render(self):
-        if self.render_mode is None:
-            return None
-        if self.render_mode == "rgb_array":
-            return self._env.render("rgb_array")[0].cpu().numpy()
-        return self._env.render(self.render_mode)
+        return render_one(self._env, self.render_mode)
 
     def close(self):
         pass
