@@ -204,19 +204,28 @@ def family_map(name: str, split: str, i: int) -> World:
     fam = FAMILIES[name]
     seed = family_seed(name, split, i)
     meta = {"family": name, "split": split, "index": i}
+
+    def make(g, attempt):
+        drawn = fam.draw(fam.layout, g)
+        if isinstance(drawn, World):
+            return dataclasses.replace(drawn, seed=seed, meta={**drawn.meta, **meta})
+        return layout_on(fam.layout, drawn, fam.clear, seed, {**meta, "tries": attempt + 1})
+
+    return first_solvable(seed, make, f"family {name}")
+
+
+def first_solvable(seed: int, make, what: str):
+    """``make(rng, attempt)`` for attempts 0, 1, ... (``rng`` seeded by ``[seed, attempt]``) until
+    it returns without an unreachable cell; refused, naming ``maps``, after ``MAX_TRIES``."""
     last = None
     for attempt in range(MAX_TRIES):
-        g = np.random.default_rng([seed, attempt])
         try:
-            drawn = fam.draw(fam.layout, g)
-            if isinstance(drawn, World):
-                return dataclasses.replace(drawn, seed=seed, meta={**drawn.meta, **meta})
-            return layout_on(fam.layout, drawn, fam.clear, seed, {**meta, "tries": attempt + 1})
+            return make(np.random.default_rng([seed, attempt]), attempt)
         except ConfigError as e:
             if "cannot be reached" not in str(e):
                 raise
             last = e
-    raise _err("maps", f"family {name}: no solvable map in {MAX_TRIES} draws ({last})")
+    raise _err("maps", f"{what}: no solvable map in {MAX_TRIES} draws ({last})")
 
 
 def parse_set(spec: str) -> tuple[str, str] | None:

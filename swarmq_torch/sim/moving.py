@@ -153,24 +153,18 @@ def move_maps(spec: str, n: int, move: MoveConfig) -> list[MoveMap]:
 
 
 def _drawn_move_map(name: str, split: str, i: int, move: MoveConfig) -> MoveMap:
-    from swarmq_torch.sim.families import MAX_TRIES, family_seed
+    from swarmq_torch.sim.families import family_seed, first_solvable, random_anywhere
 
     layout = MOVE_SETS[name]
     seed = family_seed(name, split, i)
-    for attempt in range(MAX_TRIES):
-        g = np.random.default_rng([seed, attempt])
-        W, H = layout.width, layout.height
+
+    def make(g, attempt):
         d = float(g.uniform(*MOVE_DENSITY))
-        obst = np.zeros(W * H, dtype=bool)
-        obst[g.choice(W * H, int(round(d * W * H)), replace=False)] = True
-        try:
-            w = layout_on(layout, obst.reshape(W, H), "areas", seed,
-                          {"set": name, "split": split, "index": i, "density": round(d, 6)})  # fmt: skip
-            return move_map(w, move, "areas")
-        except ValueError as e:
-            if "cannot be reached" not in str(e):
-                raise
-    raise _err("maps", f"{name}: no map the formation can cross in {MAX_TRIES} draws")
+        w = layout_on(layout, random_anywhere(d)(layout, g), "areas", seed,
+                      {"set": name, "split": split, "index": i, "density": round(d, 6)})  # fmt: skip
+        return move_map(w, move, "areas")
+
+    return first_solvable(seed, make, f"{name} (the formation must cross it)")
 
 
 # --------------------------------------------------------------------------- the deviation
