@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmq_torch.config import ConfigError
+from swarmq_torch.envs.moving import run_episodes
 from swarmq_torch.runs.evaluation import evaluate_policy
 from swarmq_torch.sim.move_policies import POLICY_MAKERS
 from swarmq_torch.sim.moving import (
@@ -20,7 +21,6 @@ from swarmq_torch.sim.moving import (
     formation_deviation,
     move_map,
     move_maps,
-    run_episodes,
 )
 from swarmq_torch.sim.task import TaskConfig
 from swarmq_torch.sim.world import WorldConfig, make_world
@@ -132,7 +132,7 @@ def test_leader_keeps_the_formation_closer_than_independent_paths():
     assert all(s["makespan"] <= r["makespan"] for s, r in zip(rows["shortest"], rows["leader"]))
 
 
-def test_the_task_kind_move_is_a_task_no_learner_takes_yet(tmp_path):
+def test_the_task_kind_move_has_an_env_and_no_learner_yet(tmp_path):
     from swarmq_torch import TrainConfig, train
     from swarmq_torch.envs.formation import FormationEnv
 
@@ -142,8 +142,7 @@ def test_the_task_kind_move_is_a_task_no_learner_takes_yet(tmp_path):
         TaskConfig(move={"goal_x": 0})
     with pytest.raises(ConfigError, match="task.kind: no learner takes kind=move"):
         train(TrainConfig(task=t, trials=1, episodes=1))
-    with pytest.raises(ConfigError, match="task.kind: the env runs kind=form"):
-        FormationEnv.from_config(t)
+    assert type(FormationEnv.from_config(t)).__name__ == "MoveEnv"
 
 
 def test_cli_evaluates_the_moving_baselines(tmp_path, capsys):
@@ -160,3 +159,89 @@ def test_cli_evaluates_the_moving_baselines(tmp_path, capsys):
         evaluate_policy("planner", task="move")
     assert main(["evaluate", "--task", "move", "--policy", "planner", "--out", str(out)]) == 2
     assert "policy:" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- the env
+LEFT = 2
+
+
+def move_env(m=None, **kw):
+    from swarmq_torch.envs.moving import MoveEnv
+
+    return MoveEnv(m or open_map(), **kw)
+
+
+@pytest.mark.parametrize("blocking", [False, True])
+@pytest.mark.parametrize("categorical", [True, False])
+def test_the_move_env_passes_torchrls_spec_check(blocking, categorical):
+    from torchrl.envs.utils import check_env_specs
+
+    from swarmq_torch.envs.formation import FormationEnv
+
+    maps = move_maps("move-50-9:validation", 3, MoveConfig())
+    env = move_env(maps, batch_size=3, agent_blocking=blocking, categorical_actions=categorical,
+                   resample_maps=True, max_steps=40, seed=2)  # fmt: skip
+    check_env_specs(env)
+    td = env.rollout(50, break_when_any_done=False)
+    assert td["agents", "observation"].shape == (3, 50, 9, 614)
+    assert td["agents", "action_mask"].shape[-1] == 5 and td["agents", "action_mask"][..., 4].all()
+    check_env_specs(FormationEnv.from_config(TaskConfig(kind="move"), batch_size=2))
+
+
+def test_the_move_env_rules_by_hand():
+    m = open_map()
+    env = move_env(m, max_steps=100)
+    env.reset()
+    d = m.world.roi[0]
+    with pytest.raises(ValueError, match=r"action: got 5, allowed values are .*4 \(stay\)"):
+        env.advance(torch.full((1, 4), 5))
+    start = env.pos.clone()
+    _, r, _ = env.advance(torch.full((1, 4), STAY))
+    assert torch.equal(env.pos, start) and torch.allclose(r, torch.full((1, 4), -1.0))
+    # One agent steps left alone: the formation is off by one, its slot is one to the right.
+    a = torch.full((1, 4), STAY)
+    a[0, 0] = LEFT
+    td = env.step(env.rand_action().set(("agents", "action"), a))["next"]
+    assert int(td["deviation"]) == 1
+    slot = td["agents", "slot_offset"][0] * torch.tensor([20.0, 20.0])
+    assert slot[0].tolist() == [1.0, 0.0] and (slot[1:] == 0).all()
+    assert torch.allclose(td["agents", "reward"][0, :, 0], torch.full((4,), -1.0 - 0.1 / 4))
+    assert not td["terminated"].any() and not td["agents", "terminated"].any()
+    env.advance(torch.tensor([[STAY, LEFT, LEFT, LEFT]]))  # whole again, one cell on
+    for _ in range(d - 2):
+        _, r, _ = env.advance(torch.full((1, 4), LEFT))
+    assert not env.finished.all()
+    _, r, _ = env.advance(torch.full((1, 4), LEFT))
+    term, trunc, a_term, _ = env.flags()
+    assert env.finished.all() and term.all() and a_term.all() and not trunc.any()
+    assert torch.allclose(r, torch.full((1, 4), 10.0))  # home: no step cost, the success reward
+    assert int(env.steps[0]) == d + 2
+
+
+def test_the_move_env_truncates_and_renders_the_slots():
+    from swarmq_torch.envs.moving import SLOT_COLOUR
+
+    env = move_env(max_steps=3)
+    env.reset()
+    a = torch.full((1, 4), STAY)
+    a[0, 0] = LEFT
+    for _ in range(3):
+        env.advance(a)
+    term, trunc, _, a_trunc = env.flags()
+    assert trunc.all() and a_trunc.all() and not term.any() and bool(env.over.all())
+    img = env.render("rgb_array")[0]
+    assert (img == torch.tensor(SLOT_COLOUR, dtype=torch.uint8)).all(-1).any()
+    assert "0" in env.render("ansi")
+
+
+def test_the_move_env_under_pettingzoos_api_test():
+    pytest.importorskip("pettingzoo")
+    from pettingzoo.test import parallel_api_test
+
+    from swarmq_torch.envs.pettingzoo import FormationParallelEnv
+
+    pz = FormationParallelEnv(env=move_env(max_steps=30, render_mode="ansi"))
+    assert pz.action_space("agent_0").n == 5
+    parallel_api_test(pz, num_cycles=100)
+    with pytest.raises(ValueError, match="env: give one env of batch_size=1"):
+        FormationParallelEnv(env=move_env(batch_size=2))

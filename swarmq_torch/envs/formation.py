@@ -63,7 +63,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from swarmq_torch.config import err as _err
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
@@ -82,6 +81,8 @@ COLOURS = {
     "agent": (30, 90, 220),
 }
 CELL_PX = 8
+#: The env class of each task kind but ``form`` (``swarmq_torch.envs`` imports every such module).
+TASK_ENVS: dict[str, type] = {}
 
 
 def _batch_dim(batch_size) -> int:
@@ -112,6 +113,9 @@ class FormationEnv(EnvBase):
     ``coords`` or ``cell`` (see :mod:`swarmq_torch.sim.observations`)."""
 
     batch_locked = True
+    #: Actions per agent, and their names (an env of another task adds a stay action).
+    n_actions = N_ACTIONS
+    action_names = ("up", "down", "left", "right")
 
     def __init__(
         self,
@@ -209,9 +213,9 @@ class FormationEnv(EnvBase):
         ``seed``, ``render_mode``."""
         from swarmq_torch.sim.maps import train_maps
 
-        if task.kind != "form":
-            raise _err("task.kind", f"the env runs kind=form; kind={task.kind} has no env yet "
-                                    "(docs/moving.md)")  # fmt: skip
+        if task.kind != "form":  # another task's env (registered in TASK_ENVS by its module)
+            return TASK_ENVS[task.kind].from_config(task, batch_size, worlds=worlds,
+                                                    resample_maps=resample_maps, **kw)  # fmt: skip
 
         if resample_maps is None:
             resample_maps = worlds is None and task.maps is not None
@@ -305,7 +309,7 @@ class FormationEnv(EnvBase):
             took_target=b1(K, 1),
             entered_roi=b1(K, 1),
             team_bonus=Unbounded(shape=(K, 1), dtype=torch.float32),
-            action_mask=b1(K, N_ACTIONS),
+            action_mask=b1(K, self.n_actions),
             **self.observer.specs(),
             shape=(K,),
         )
@@ -323,9 +327,9 @@ class FormationEnv(EnvBase):
             shape=(),
         )
         action = (
-            Categorical(n=N_ACTIONS, shape=(K,), dtype=torch.int64)
+            Categorical(n=self.n_actions, shape=(K,), dtype=torch.int64)
             if self.categorical_actions
-            else OneHot(n=N_ACTIONS, shape=(K, N_ACTIONS), dtype=torch.bool)
+            else OneHot(n=self.n_actions, shape=(K, self.n_actions), dtype=torch.bool)
         )
         act = Composite(agents=Composite(action=action, shape=(K,)), shape=())
         rew = Composite(
@@ -347,9 +351,9 @@ class FormationEnv(EnvBase):
     def rand_action(self, tensordict: TensorDictBase | None = None):
         """Uniform random actions from the env's own generator (reproducible under ``set_seed``)."""
         B, K = self.batch_size[0], self.n_agents
-        a = torch.randint(0, N_ACTIONS, (B, K), generator=self.rng).to(self.device)
+        a = torch.randint(0, self.n_actions, (B, K), generator=self.rng).to(self.device)
         if not self.categorical_actions:
-            a = torch.nn.functional.one_hot(a, N_ACTIONS).bool()
+            a = torch.nn.functional.one_hot(a, self.n_actions).bool()
         if tensordict is None:
             tensordict = TensorDict({}, batch_size=self.batch_size, device=self.device)
         tensordict.set(("agents", "action"), a)
@@ -389,7 +393,7 @@ class FormationEnv(EnvBase):
         B, K = self.pos.shape
         term_w, trunc_w, a_term, a_trunc = self.flags()
         agents = {
-            **self.observer(self.map_idx, self.pos, self.taken, self.steps),
+            **self.observation(),
             "cell": self.pos.clone(),
             "coords": self.coords(self.pos),
             "took_target": took[..., None],
@@ -459,11 +463,10 @@ class FormationEnv(EnvBase):
             a = a.squeeze(-1)
         if tuple(a.shape) != (B, K):
             raise ValueError(f"action: expected shape [B, K] = [{B}, {K}], got {list(a.shape)}")
-        if bool(((a < 0) | (a >= N_ACTIONS)).any()):
-            bad = a[(a < 0) | (a >= N_ACTIONS)][0].item()
-            raise ValueError(
-                f"action: got {bad}, allowed values are 0 (up), 1 (down), 2 (left), 3 (right)"
-            )
+        if bool(((a < 0) | (a >= self.n_actions)).any()):
+            bad = a[(a < 0) | (a >= self.n_actions)][0].item()
+            names = ", ".join(f"{i} ({n})" for i, n in enumerate(self.action_names))
+            raise ValueError(f"action: got {bad}, allowed values are {names}")
         return a.to(torch.int64)
 
     def advance(self, action: torch.Tensor):
@@ -481,9 +484,14 @@ class FormationEnv(EnvBase):
         self.trajectory.append(self.pos.clone())
         return out, r, bonus
 
+    def observation(self) -> dict:
+        """The agents' observation entries of the current state (``"observation"`` ``[B, K, F]``,
+        and ``"view"``, ``"vector"`` for the local view)."""
+        return self.observer(self.map_idx, self.pos, self.taken, self.steps)
+
     def observe(self) -> torch.Tensor:
         """``[B, K, F]`` the agents' observation of the current state."""
-        return self.observer(self.map_idx, self.pos, self.taken, self.steps)["observation"]
+        return self.observation()["observation"]
 
     def reset_worlds(self, mask: torch.Tensor) -> None:
         """Start new episodes in the masked ``[B]`` worlds (a map drawn for each with
@@ -497,11 +505,12 @@ class FormationEnv(EnvBase):
 
     def _one_hot_action(self, a: torch.Tensor) -> torch.Tensor:
         B, K = self.pos.shape
-        if tuple(a.shape) != (B, K, N_ACTIONS):
-            raise ValueError(f"action: expected one-hot actions [B, K, 4] = [{B}, {K}, 4], got "
-                             f"{list(a.shape)}")  # fmt: skip
+        A = self.n_actions
+        if tuple(a.shape) != (B, K, A):
+            raise ValueError(f"action: expected one-hot actions [B, K, {A}] = [{B}, {K}, {A}], "
+                             f"got {list(a.shape)}")  # fmt: skip
         if not bool(((a == 0) | (a == 1)).all()) or not bool((a.sum(-1) == 1).all()):
-            raise ValueError("action: each agent's one-hot action must hold one 1 and three 0s")
+            raise ValueError(f"action: each agent's one-hot action must hold one 1 and {A - 1} 0s")
         return a.to(torch.int64).argmax(-1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -557,9 +566,13 @@ class FormationEnv(EnvBase):
         tg = self.tables.targets[m]
         img[rows[~self.taken], tg[~self.taken]] = col["free_target"]
         img[rows[self.taken], tg[self.taken]] = col["taken_target"]
+        self._paint_extra(img, col)
         img[rows, self.pos] = col["agent"]
         img = img.reshape(B, W, H, 3).transpose(1, 2).flip(1)  # [B, H, W, 3], top row first
         return img.repeat_interleave(cell_px, 1).repeat_interleave(cell_px, 2).contiguous()
+
+    def _paint_extra(self, img: torch.Tensor, col: dict) -> None:
+        """Paint what a task adds (``img`` ``[B, S, 3]``) under the agents; nothing here."""
 
 
 def render_one(env: FormationEnv, mode: str | None):

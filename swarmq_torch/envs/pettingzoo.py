@@ -18,6 +18,11 @@ Two ways an agent leaves, chosen by ``inert_agents``:
   its reward is 0 but for the team bonus) until the episode ends for all: all terminated when every
   target is taken, all truncated at the step limit. No ``black_death`` wrapper is needed.
 
+``env=`` wraps an env already built (batch size 1), e.g. the moving task's
+``MoveEnv.from_config(TaskConfig(kind="move"))``: ``Discrete(env.n_actions)`` actions (5 there, 4 =
+stay), and agents terminate as that env's per-agent ``terminated`` says (all together, in the
+moving task).
+
 ``state()`` is the env's global ``"state"`` (every agent's ``(x, y)`` in [0, 1], then which targets are
 taken), described by ``state_space``, so TorchRL's ``PettingZooWrapper`` carries a ``"state"`` key.
 """
@@ -30,7 +35,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from swarmq_torch.envs.formation import FormationEnv, render_one
-from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig
+from swarmq_torch.sim.world import World, WorldConfig
 
 
 class FormationParallelEnv(ParallelEnv):
@@ -41,11 +46,17 @@ class FormationParallelEnv(ParallelEnv):
         world: WorldConfig | World | None = None,
         render_mode: str | None = None,
         inert_agents: bool = False,
+        env: FormationEnv | None = None,
         **kw,
     ):
         if not isinstance(inert_agents, bool):
             raise ValueError(f"inert_agents: expected True or False, got {inert_agents!r}")
-        self._env = FormationEnv(world, batch_size=1, render_mode=render_mode or "ansi", **kw)
+        if env is None:
+            env = FormationEnv(world, batch_size=1, render_mode=render_mode or "ansi", **kw)
+        elif not isinstance(env, FormationEnv) or env.batch_size[0] != 1 or world is not None or kw:
+            raise ValueError("env: give one env of batch_size=1 (a FormationEnv or MoveEnv) and "
+                             "no world or env options beside it")  # fmt: skip
+        self._env = env
         self.render_mode = render_mode
         self.inert_agents = inert_agents
         self.possible_agents = list(self._env.agent_names)
@@ -53,7 +64,7 @@ class FormationParallelEnv(ParallelEnv):
         F, K = self._env.observer.size, self._env.n_agents
         high = float(max(K, 1))
         self._obs_space = spaces.Box(low=-1.0, high=high, shape=(F,), dtype=np.float32)
-        self._act_space = spaces.Discrete(N_ACTIONS)
+        self._act_space = spaces.Discrete(env.n_actions)
         self.state_space = spaces.Box(low=0.0, high=1.0, shape=(3 * K,), dtype=np.float32)
         self._last = None
 
@@ -110,7 +121,7 @@ class FormationParallelEnv(ParallelEnv):
         if self.inert_agents:
             K = self._env.n_agents
             return world_term.expand(K), (world_trunc & ~world_term).expand(K)
-        finished = self._env.finished[0]
+        finished = self._env.flags()[2][0, :, 0]  # the env's own per-agent terminated
         term = finished | world_term
         return term, world_trunc & ~term
 

@@ -137,8 +137,9 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
 
 
 def _move_policy(policy, maps, n_maps, blocking, max_steps):
+    from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.sim.move_policies import POLICY_MAKERS
-    from swarmq_torch.sim.moving import MOVE_METRICS, MoveConfig, move_maps, run_episodes
+    from swarmq_torch.sim.moving import MOVE_METRICS, MoveConfig, move_maps
 
     if policy not in POLICY_MAKERS:
         raise _err("policy", f"{policy!r} is no policy of the move task; policies: "

@@ -23,53 +23,61 @@ _KERNEL = None
 
 
 def _local_obs_py(map_idx, pos, taken, steps, static, targets, roi_centre, W, H, r, max_steps, out):
+    # Indices are unsigned where they index: numba checks a signed index for wrap-around on every
+    # access, which kept the view's copy loops from vectorising (3-5x slower, measured).
+    u64 = np.uint64
     N, K = pos.shape
-    side = 2 * r + 1
+    side = u64(2 * r + 1)
     A = side * side
-    Hp = H + 2 * r
-    f0 = 5 * A
+    Hp = u64(H + 2 * r)
+    f0 = u64(5) * A
     fW, fH, fT = np.float32(W), np.float32(H), np.float32(max_steps)
     single = static.shape[0] == 1
+    # Every cell split into (x, y) once per world, not once per pair of agents.
+    ax, ay = np.empty(K, np.int64), np.empty(K, np.int64)
+    tx, ty = np.empty(K, np.int64), np.empty(K, np.int64)
     for n in range(N):
         m = 0 if single else map_idx[n]
+        obst, roi = static[m, 0], static[m, 1]
+        for k in range(K):
+            ax[k], ay[k] = pos[n, k] // H, pos[n, k] % H
+            tx[k], ty[k] = targets[m, k] // H, targets[m, k] % H
         for k in range(K):
             o = out[n, k]
-            for i in range(f0):
+            for i in range(A, u64(4) * A):  # the moving channels; the static ones are written whole
                 o[i] = np.float32(0.0)
-            x, y = pos[n, k] // H, pos[n, k] % H
+            x, y = ax[k], ay[k]
             for u in range(side):
-                row = (x + u) * Hp + y
+                row, b = u64(x + u) * Hp + u64(y), u * side
                 for v in range(side):
-                    o[u * side + v] = static[m, 0, row + v]  # obstacles, the outside included
-                    o[4 * A + u * side + v] = static[m, 1, row + v]  # the ROI
+                    o[b + v] = obst[row + v]  # obstacles, the outside included
+                    o[u64(4) * A + b + v] = roi[row + v]
             for i in range(K):  # the other agents
                 if i == k:
                     continue
-                dx, dy = pos[n, i] // H - x, pos[n, i] % H - y
+                dx, dy = ax[i] - x, ay[i] - y
                 if -r <= dx <= r and -r <= dy <= r:
-                    o[A + (dx + r) * side + (dy + r)] += np.float32(1.0)
+                    o[A + u64(dx + r) * side + u64(dy + r)] += np.float32(1.0)
             best, jbest, free = np.inf, 0, False
             for j in range(K):  # free and taken targets, and the nearest free one
-                tx, ty = targets[m, j] // H, targets[m, j] % H
-                dx, dy = tx - x, ty - y
-                c = 3 if taken[n, j] else 2
+                dx, dy = tx[j] - x, ty[j] - y
+                c = u64(3) if taken[n, j] else u64(2)
                 if -r <= dx <= r and -r <= dy <= r:
-                    o[c * A + (dx + r) * side + (dy + r)] += np.float32(1.0)
+                    o[c * A + u64(dx + r) * side + u64(dy + r)] += np.float32(1.0)
                 if not taken[n, j]:
                     free = True
                     d = np.float32(abs(dx) + abs(dy))
                     if d < best:
                         best, jbest = d, j
             o[f0] = (roi_centre[m, 0] - np.float32(x)) / fW
-            o[f0 + 1] = (roi_centre[m, 1] - np.float32(y)) / fH
+            o[f0 + u64(1)] = (roi_centre[m, 1] - np.float32(y)) / fH
             if free:
-                tx, ty = targets[m, jbest] // H, targets[m, jbest] % H
-                o[f0 + 2] = np.float32(tx - x) / fW
-                o[f0 + 3] = np.float32(ty - y) / fH
+                o[f0 + u64(2)] = np.float32(tx[jbest] - x) / fW
+                o[f0 + u64(3)] = np.float32(ty[jbest] - y) / fH
             else:
-                o[f0 + 2] = np.float32(0.0) / fW
-                o[f0 + 3] = np.float32(0.0) / fH
-            o[f0 + 4] = np.float32(steps[n]) / fT
+                o[f0 + u64(2)] = np.float32(0.0) / fW
+                o[f0 + u64(3)] = np.float32(0.0) / fH
+            o[f0 + u64(4)] = np.float32(steps[n]) / fT
 
 
 def local_obs(map_idx, pos, taken, steps, static, targets, roi_centre, W, H, r, max_steps, out):

@@ -1,5 +1,5 @@
 """Baselines of the moving task (``swarmq evaluate --task move --policy shortest|leader``), each a
-``make(maps, tables) -> policy(pos, t)`` for :func:`swarmq_torch.sim.moving.run_episodes`.
+``make(maps, tables) -> policy(pos, t)`` for :func:`swarmq_torch.envs.moving.run_episodes`.
 
 * ``shortest``: every agent follows a shortest path to its own goal slot and waits there; the
   formation is ignored, so its makespan is the floor (without blocking, exactly the largest BFS

@@ -31,16 +31,14 @@ from which each stays on its goal slot, MAPF's convention; ``K`` times the limit
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from swarmq_torch.config import Choice, Int, checked, from_dict, validate_fields
+from swarmq_torch.config import Choice, Float, Int, checked, from_dict, validate_fields
 from swarmq_torch.config import err as _err
 from swarmq_torch.sim.bounds import bfs_fields
-from swarmq_torch.sim.dynamics import build_tables, step
 from swarmq_torch.sim.world import MAX_SIDE, World, WorldConfig, layout_on
 
 STAY = 4
@@ -60,6 +58,12 @@ class MoveConfig:
     """y of that corner; None: the ROI's own y."""
     start: str = checked("formed", Choice(choices=MOVE_STARTS))
     """formed: the agents start on their slots in the ROI (phase 2 alone)."""
+    step_reward: float = checked(-1.0, Float())
+    """The env's reward, per agent and step, for an agent off its goal slot."""
+    deviation_reward: float = checked(-0.1, Float())
+    """Per agent and step, times the formation's deviation per agent (``D / K``)."""
+    success_reward: float = checked(10.0, Float())
+    """Per agent, on the step the formation arrives formed."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -168,66 +172,48 @@ def _drawn_move_map(name: str, split: str, i: int, move: MoveConfig) -> MoveMap:
 
 
 # --------------------------------------------------------------------------- the deviation
-def formation_deviation(xy: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-    """``[...]`` the deviation (module docstring) of positions ``xy`` ``[..., K, 2]`` from the
-    formation ``offsets`` ``[..., K, 2]``: the L1 distance to the best translation, at the median."""
+def formation_fit(xy: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(D [...], v [..., 1, 2])``: the deviation (module docstring) of positions ``xy`` ``[..., K,
+    2]`` from the formation ``offsets`` ``[..., K, 2]``, and the translation ``v`` that attains it (the
+    lower median of each coordinate of ``xy - offsets``), so the slots it fits are ``v + offsets``."""
     rel = (xy - offsets).to(torch.int64)
-    med = rel.median(dim=-2, keepdim=True).values  # a median of each coordinate (the lower one)
-    return (rel - med).abs().sum((-1, -2))
+    med = rel.median(dim=-2, keepdim=True).values
+    return (rel - med).abs().sum((-1, -2)), med
 
 
-# --------------------------------------------------------------------------- episodes
-Policy = Callable[[torch.Tensor, int], torch.Tensor]  # (pos [B, K], t) -> actions [B, K] in 0..4
+def formation_deviation(xy: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``[...]`` the deviation of positions ``xy`` ``[..., K, 2]`` from the formation ``offsets``:
+    the L1 distance to the best translation (:func:`formation_fit`)."""
+    return formation_fit(xy, offsets)[0]
 
 
-@torch.no_grad()
-def run_episodes(make_policy, maps: list[MoveMap], max_steps: int, agent_blocking: bool = False,
-                 chunk: int = 100) -> list[dict]:  # fmt: skip
-    """One episode of the policy ``make_policy(maps, tables) -> Policy`` on every map (one shape),
-    ``chunk`` maps at a time; one row of :data:`MOVE_METRICS` per map."""
-    rows: list[dict] = []
-    for lo in range(0, len(maps), chunk):
-        part = maps[lo : lo + chunk]
-        rows += _run_chunk(make_policy, part, max_steps, agent_blocking)
-    return rows
+def move_rewards(move: MoveConfig, home, deviation, success, running) -> torch.Tensor:
+    """``[B, K]`` float32 rewards of one step of the moving task (:class:`MoveConfig`'s
+    ``*_reward`` fields): ``step_reward`` for an agent off its goal slot, ``deviation_reward`` times
+    the deviation ``[B]`` per agent (``D / K``) for every agent, ``success_reward`` for every agent
+    on the step the formation arrives; 0 in worlds not running."""
+    K = home.shape[1]
+    r = torch.where(home, 0.0, move.step_reward)
+    r = r + (move.deviation_reward * deviation.float() / K)[:, None]
+    r = r + torch.where(success, move.success_reward, 0.0)[:, None]
+    return torch.where(running[:, None], r, 0.0).to(torch.float32)
 
 
-def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool) -> list[dict]:
-    tables = build_tables([m.world for m in part], agent_blocking=blocking)
-    policy = make_policy(part, tables)
-    B, K = len(part), part[0].world.n_agents
-    H = tables.height
-    mi = torch.arange(B)
-    pos = tables.starts.clone()
-    goal = torch.as_tensor(np.stack([m.goal[:, 0] * H + m.goal[:, 1] for m in part]))
-    offsets = torch.as_tensor(np.stack([m.offsets for m in part]))
-    taken = torch.ones(B, K, dtype=torch.bool)  # no target is taken in this phase
-    running = torch.ones(B, dtype=torch.bool)
-    makespan = torch.full((B,), max_steps, dtype=torch.int64)
-    arrive = torch.zeros(B, K, dtype=torch.int64)
-    dev_sum, dev_max, exact, moves = (torch.zeros(B, dtype=torch.int64) for _ in range(4))
-    steps = torch.zeros(B, dtype=torch.int64)
-    for t in range(1, max_steps + 1):
-        act = policy(pos, t - 1)
-        out = step(tables, mi, pos, act.clamp(max=3), act == STAY, taken, running)
-        moves += ((out.pos != pos) & running[:, None]).sum(1)
-        was_home = pos == goal
-        pos = out.pos
-        home = pos == goal
-        arrive = torch.where(home & ~was_home, t, torch.where(home, arrive, 0))
-        dev = formation_deviation(torch.stack([pos // H, pos % H], -1), offsets)
-        dev_sum += torch.where(running, dev, 0)
-        dev_max = torch.where(running, torch.maximum(dev_max, dev), dev_max)
-        exact += (running & (dev == 0)).long()
-        steps += running.long()
-        done = running & home.all(1)
-        makespan = torch.where(done, t, makespan)
-        running &= ~done
-        if not bool(running.any()):
-            break
-    ok = ~running
-    soc = torch.where(ok, arrive.sum(1), K * max_steps)
-    return [{"success_rate": float(ok[b]), "makespan": float(makespan[b]),
-             "sum_of_costs": float(soc[b]), "formation_deviation": float(dev_sum[b]) / max(1, int(steps[b])),
-             "max_deviation": float(dev_max[b]), "exact_share": float(exact[b]) / max(1, int(steps[b])),
-             "moves": float(moves[b])} for b in range(B)]  # fmt: skip
+def close_move_step(st, out, r, goal, running, max_steps: int):
+    """Book one step of the moving task into the episode state ``st`` (the fields of
+    :class:`~swarmq_torch.sim.episode.EpisodeState`): positions, return, collisions, moves;
+    ``finished`` (and ``taken``, the goal slots held) is "on its goal slot", ``finish_step`` the step
+    from which it has been there (MAPF's arrival time, 0 while away). Returns ``(success, end)``
+    ``[B]``: every agent home, and the worlds whose episode ends with this step."""
+    home = out.pos == goal
+    st.ret.add_(r)
+    st.coll.add_(out.collided.long())
+    st.ep_agent_steps.add_((out.pos != st.pos).long().sum(1))
+    arrived = torch.where(home & ~st.finished, (st.step + 1)[:, None], st.finish_step)
+    st.finish_step.copy_(torch.where(home, arrived, 0))
+    st.pos.copy_(out.pos)
+    st.finished.copy_(home)
+    st.taken.copy_(home)
+    st.step.add_(running.long())
+    success = home.all(1)
+    return success, running & (success | (st.step >= max_steps))
