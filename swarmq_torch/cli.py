@@ -205,8 +205,9 @@ def cmd_evaluate(args) -> int:
     if args.policy is not None:
         if args.epsilon or args.episodes != 1:
             raise ValueError("policy: --epsilon and --episodes apply to trained runs only")
+        route = {"seed": args.seed, "sharing": args.route_sharing} if args.task == "move" else None
         rep = evaluate_policy(args.policy, args.maps, args.n_maps, bool(args.agent_blocking),
-                              task=args.task)  # fmt: skip
+                              task=args.task, route=route)  # fmt: skip
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
@@ -345,10 +346,12 @@ def make_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="greedy episodes of a trained run on maps: success, team "
                         "steps, sum of costs, gap")  # fmt: skip
     ev.add_argument("--run", help="run folder written by swarmq train")
-    ev.add_argument("--policy", choices=["planner", "shortest", "leader"],
-                    help="a baseline that needs no run: planner (--task form: bottleneck "
+    ev.add_argument("--policy", choices=["planner", "shortest", "leader", "sql-move"],
+                    help="a policy that needs no run: planner (--task form: bottleneck "
                     "assignment + BFS paths in the env under the world's rules); shortest, leader "
-                    "(--task move: independent shortest paths; leader-follower; docs/moving.md)")  # fmt: skip
+                    "(--task move: independent shortest paths; leader-follower); sql-move (--task "
+                    "move: leader-follower on a route learned per map by K explorers with SIE "
+                    "sharing; docs/moving.md)")  # fmt: skip
     ev.add_argument("--task", choices=["form", "move"], default="form",
                     help="with --policy: form (phase 1, the paper's task) | move (the formed "
                     "formation travels to a goal region; maps default move-50-16)")  # fmt: skip
@@ -364,7 +367,10 @@ def make_parser() -> argparse.ArgumentParser:
     ev.add_argument("--epsilon", type=float, default=0.0,
                     help="deep runs: act at random with this probability (0: greedy, the default); "
                     "breaks the deterministic loops of a greedy network (docs/dqn.md)")  # fmt: skip
-    ev.add_argument("--seed", type=_int_ge(0), default=0, help="seed of those random actions")
+    ev.add_argument("--seed", type=_int_ge(0), default=0,
+                    help="seed of those random actions, and of sql-move's explorers")  # fmt: skip
+    ev.add_argument("--route-sharing", choices=["sie", "none"], default="sie",
+                    help="sql-move: the explorers share their tables (sie, the default) or not")  # fmt: skip
     ev.add_argument("--out", required=True, help="FILE.json")
     ev.set_defaults(func=cmd_evaluate)
 

@@ -12,10 +12,12 @@ registered evaluator); this module checks the request and writes the report.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
 from swarmq_torch.config import err as _err
+from swarmq_torch.config import from_dict
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.runs.lifecycle import check_start_files
 from swarmq_torch.sim.metrics import summarise
@@ -80,12 +82,17 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
 
 def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = None,
                     agent_blocking: bool = False, max_steps: int = 1000,
-                    task: str = "form") -> dict:  # fmt: skip
+                    task: str = "form", route: dict | None = None) -> dict:  # fmt: skip
     """``swarmq evaluate --policy NAME``: one episode of a policy that needs no training on every
     map of ``maps``, each shape in its own env, under the paper's step limit (1000). ``task``
     ``form`` (the planner; maps default ``paper``: a family ``NAME[:SPLIT]``, ``paper`` or a PATH)
-    or ``move`` (``shortest`` or ``leader``; maps default ``move-50-16``, a moving-task set or a
-    family, :mod:`swarmq_torch.sim.moving`)."""
+    or ``move`` (``shortest``, ``leader`` or ``sql-move``, which learns a route on every map first,
+    with ``route`` the fields of its ``RouteConfig``; maps default ``move-50-16``, a moving-task set
+    or a family, :mod:`swarmq_torch.sim.moving`). ``wall_s``: the seconds it took, learning
+    included."""
+    import time
+
+    t0 = time.perf_counter()
     from swarmq_torch.sim.task import TASK_KINDS
 
     if task not in TASK_KINDS:
@@ -94,13 +101,18 @@ def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = N
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise _err("max_steps", f"must be an integer >= 1, got {max_steps!r}")
     run = _move_policy if task == "move" else _form_policy
-    worlds, rows, spec, metrics = run(policy, maps, n_maps, bool(agent_blocking), max_steps)
+    if route is not None and task != "move":
+        raise _err("route", "applies to --task move (sql-move) only")
+    extra = {"route": route} if task == "move" else {}
+    worlds, rows, spec, metrics, info = run(policy, maps, n_maps, bool(agent_blocking), max_steps,
+                                            **extra)  # fmt: skip
     per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
     rep = {"policy": policy, "method": policy, "task": task, "maps": spec, "episodes": 1,
            "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
-           **summarise(rows, metrics), "per_map": per_map}  # fmt: skip
+           **info, **summarise(rows, metrics), "per_map": per_map}  # fmt: skip
     if agent_blocking and task == "form":
         rep["unsolvable_under_blocking"] = unsolvable_under_blocking(worlds)
+    rep["wall_s"] = round(time.perf_counter() - t0, 3)
     return rep
 
 
@@ -133,18 +145,27 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
         part = [worlds[i] for i in idx]
         for i, r in zip(idx, greedy_episodes(Planner(), part, task)):
             rows[i] = r
-    return worlds, rows, spec, EVAL_METRICS
+    return worlds, rows, spec, EVAL_METRICS, {}
 
 
-def _move_policy(policy, maps, n_maps, blocking, max_steps):
+def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None):
     from swarmq_torch.envs.moving import run_episodes
-    from swarmq_torch.sim.move_policies import POLICY_MAKERS
+    from swarmq_torch.sim.move_policies import POLICY_MAKERS, sql_move
+    from swarmq_torch.sim.move_route import RouteConfig
     from swarmq_torch.sim.moving import MOVE_METRICS, MoveConfig, move_maps
 
     if policy not in POLICY_MAKERS:
         raise _err("policy", f"{policy!r} is no policy of the move task; policies: "
                              f"{', '.join(POLICY_MAKERS)}")  # fmt: skip
+    maker, info = POLICY_MAKERS[policy], {}
+    if policy == "sql-move":
+        cfg = from_dict(
+            RouteConfig, {**dataclasses.asdict(RouteConfig()), **(route or {})}, "route"
+        )
+        maker, info = sql_move(cfg), {"route": dataclasses.asdict(cfg)}
+    elif route is not None and set(route) - {"seed", "sharing"}:
+        raise _err("route", f"applies to sql-move only, not to {policy}")
     spec = maps or "move-50-16"
     mms = move_maps(spec, 100 if n_maps is None else n_maps, MoveConfig())
-    rows = run_episodes(POLICY_MAKERS[policy], mms, max_steps, blocking)
-    return [m.world for m in mms], rows, spec, MOVE_METRICS
+    rows = run_episodes(maker, mms, max_steps, blocking)
+    return [m.world for m in mms], rows, spec, MOVE_METRICS, info

@@ -26,13 +26,14 @@ import torch
 
 from swarmq_torch.sim import paths
 from swarmq_torch.sim.bounds import bfs_fields
+from swarmq_torch.sim.move_route import RouteConfig, as_field, learn_routes, route_costs
 from swarmq_torch.sim.moving import STAY
 
 SLACK = 2
 WAIT_MAX = 3
 #: The weight of a slot that would be a wall, against one step, on the leader's path.
 CLEARANCE = 4
-MOVE_POLICIES = ("shortest", "leader")
+MOVE_POLICIES = ("shortest", "leader", "sql-move")
 
 
 def _moves5(tables) -> torch.Tensor:
@@ -90,11 +91,10 @@ def shortest(maps, tables):
     return act
 
 
-def _leader_setup(maps, H):
-    """Per map: the leader, the slots relative to it ``[B, K, 2]``, and its distance field ``[B,
-    S]``: the cheapest path where a step onto cell ``c`` costs ``1 + CLEARANCE * (slots that would
-    be walls with the leader on c)``, so the path keeps the formation clear where it can."""
-    leaders, rels, fields = [], [], []
+def _formation(maps, H):
+    """Per map: the leader, the slots relative to it ``[B, K, 2]``, and ``clash`` ``[B, S]``: the
+    slots that would be walls (or off the grid) with the leader on each cell."""
+    leaders, rels, clashes = [], [], []
     for m in maps:
         off = m.offsets
         L = int(np.argmin(np.abs(off - off.mean(0)).sum(1)))
@@ -108,11 +108,20 @@ def _leader_setup(maps, H):
             bad = np.ones((W, H), dtype=bool)
             bad[np.ix_(okx, oky)] = w.obstacles[np.ix_(xs[okx], ys[oky])]
             clash += bad
-        cost = 1 + CLEARANCE * clash
         leaders.append(L)
         rels.append(rel)
-        fields.append(torch.from_numpy(_dijkstra(w.obstacles, cost, tuple(m.goal[L]))))
-    return torch.tensor(leaders), torch.as_tensor(np.stack(rels)), torch.stack(fields)
+        clashes.append(torch.from_numpy(clash.reshape(-1)))
+    return torch.tensor(leaders), torch.as_tensor(np.stack(rels)), torch.stack(clashes)
+
+
+def planned_field(maps, tables, L, clash) -> torch.Tensor:
+    """``[B, S]`` the leader's distance field: the cheapest path where a step onto cell ``c`` costs
+    ``1 + CLEARANCE * clash(c)``, so the path keeps the formation clear where it can."""
+    W, H = tables.width, tables.height
+    return torch.stack([
+        torch.from_numpy(_dijkstra(m.world.obstacles, (1 + CLEARANCE * clash[i]).reshape(W, H).numpy(),
+                                   tuple(m.goal[int(L[i])])))
+        for i, m in enumerate(maps)])  # fmt: skip
 
 
 def _dijkstra(obst: np.ndarray, cost: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
@@ -138,9 +147,16 @@ def _dijkstra(obst: np.ndarray, cost: np.ndarray, goal: tuple[int, int]) -> np.n
 
 
 def leader(maps, tables):
+    return follow_leader(maps, tables, planned_field)
+
+
+def follow_leader(maps, tables, leader_field):
+    """The leader-follower rule (module docstring) with the leader descending ``leader_field(maps,
+    tables, L, clash) -> [B, S]`` (``planned_field``: the ``leader`` baseline)."""
     d = _Descent(maps, tables)
     H, W = tables.height, tables.width
-    L, rel, FL = _leader_setup(maps, H)
+    L, rel, clash = _formation(maps, H)
+    FL = leader_field(maps, tables, L, clash)
     B, K = tables.starts.shape
     b = torch.arange(B)
     obst = np.stack([m.world.obstacles for m in maps])
@@ -183,4 +199,28 @@ def _slots(cell: torch.Tensor, rel: torch.Tensor, H: int, W: int) -> torch.Tenso
     return torch.stack([xy[..., 0].clamp(0, W - 1), xy[..., 1].clamp(0, H - 1)], -1)
 
 
-POLICY_MAKERS = {"shortest": shortest, "leader": leader}
+def learned_field(cfg):
+    """``leader_field`` of ``sql-move``: the route learned on every map by
+    :func:`~swarmq_torch.sim.move_route.learn_routes` (``cfg``, a ``RouteConfig``)."""
+
+    def field(maps, tables, L, clash):
+        B = len(maps)
+        H = tables.height
+        start = tables.starts[torch.arange(B), L].cpu()
+        goal = torch.as_tensor([int(m.goal[int(L[i]), 0]) * H + int(m.goal[int(L[i]), 1])
+                                for i, m in enumerate(maps)])  # fmt: skip
+        K = tables.starts.shape[1]
+        tau = route_costs(clash, CLEARANCE)
+        out = learn_routes(tables.next_state.cpu(), tau, start, goal, K, L, cfg)
+        return as_field(out["Q"], goal)
+
+    return field
+
+
+def sql_move(cfg=None):
+    """The ``sql-move`` policy maker: the leader-follower rule on a route learned per map."""
+    cfg = cfg or RouteConfig()
+    return lambda maps, tables: follow_leader(maps, tables, learned_field(cfg))
+
+
+POLICY_MAKERS = {"shortest": shortest, "leader": leader, "sql-move": sql_move()}
