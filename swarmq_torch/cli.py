@@ -194,6 +194,16 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _points(text: str | None, name: str) -> list | None:
+    """``'x,y;x,y'`` as ``[[x, y], ...]`` (None stays None)."""
+    if text is None:
+        return None
+    try:
+        return [[int(c) for c in p.split(",")] for p in text.split(";") if p.strip()]
+    except ValueError:
+        raise ValueError(f"{name}: expected 'x,y;x,y' integer pairs, got {text!r}") from None
+
+
 def cmd_evaluate(args) -> int:
     from swarmq_torch.io import atomic_write_text
     from swarmq_torch.runs.evaluation import evaluate_policy, evaluate_run
@@ -205,9 +215,14 @@ def cmd_evaluate(args) -> int:
     if args.policy is not None:
         if args.epsilon or args.episodes != 1:
             raise ValueError("policy: --epsilon and --episodes apply to trained runs only")
-        route = {"seed": args.seed, "sharing": args.route_sharing} if args.task == "move" else None
+        route = move = None
+        if args.task == "move":
+            route = {"seed": args.seed, "sharing": args.route_sharing}
+            move = {"start": args.move_start, "waypoints": _points(args.waypoints, "waypoints")}
+        elif args.move_start != "formed" or args.waypoints:
+            raise ValueError("task: --move-start and --waypoints apply to --task move only")
         rep = evaluate_policy(args.policy, args.maps, args.n_maps, bool(args.agent_blocking),
-                              task=args.task, route=route)  # fmt: skip
+                              task=args.task, route=route, move=move)  # fmt: skip
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
@@ -369,6 +384,10 @@ def make_parser() -> argparse.ArgumentParser:
                     "breaks the deterministic loops of a greedy network (docs/dqn.md)")  # fmt: skip
     ev.add_argument("--seed", type=_int_ge(0), default=0,
                     help="seed of those random actions, and of sql-move's explorers")  # fmt: skip
+    ev.add_argument("--move-start", choices=["formed", "base"], default="formed",
+                    help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
+    ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "
+                    "lower-left corners 'x,y;x,y' (each region the ROI's size)")  # fmt: skip
     ev.add_argument("--route-sharing", choices=["sie", "none"], default="sie",
                     help="sql-move: the explorers share their tables (sie, the default) or not")  # fmt: skip
     ev.add_argument("--out", required=True, help="FILE.json")

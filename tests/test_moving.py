@@ -71,7 +71,7 @@ def test_a_move_map_shifts_the_slots_to_the_goal_region():
     walled[gx, gy] = False
     import dataclasses
 
-    with pytest.raises(ConfigError, match="move: goal slot"):
+    with pytest.raises(ConfigError, match="move: slot .* cannot be reached"):
         move_map(dataclasses.replace(m.world, obstacles=walled), MoveConfig())
 
 
@@ -86,20 +86,20 @@ def test_on_open_ground_both_baselines_translate_the_formation_whole(policy):
 
 def test_staying_is_an_action_and_a_failure_is_scored_at_the_limit():
     def stay(maps, tables):
-        return lambda pos, t: torch.full_like(pos, STAY)
+        return lambda pos, t, stage: torch.full_like(pos, STAY)
 
     (row,) = run_episodes(stay, [open_map()], 30)
     assert row == {"success_rate": 0.0, "makespan": 30.0, "sum_of_costs": 120.0,
                    "formation_deviation": 0.0, "max_deviation": 0.0, "exact_share": 1.0,
-                   "moves": 0.0}  # fmt: skip
+                   "moves": 0.0, "stages_done": 0.0}  # fmt: skip
 
 
 def test_sum_of_costs_counts_arrivals_that_stay():
     def one_agent_detours(maps, tables):
         go = POLICY_MAKERS["shortest"](maps, tables)
 
-        def act(pos, t):
-            a = go(pos, t)
+        def act(pos, t, stage):
+            a = go(pos, t, stage)
             if t < 2:  # agent 0 steps left and back first: it arrives 2 steps late
                 a[:, 0] = 2 if t == 0 else 3
             return a
@@ -245,3 +245,145 @@ def test_the_move_env_under_pettingzoos_api_test():
     parallel_api_test(pz, num_cycles=100)
     with pytest.raises(ValueError, match="env: give one env of batch_size=1"):
         FormationParallelEnv(env=move_env(batch_size=2))
+
+
+# --------------------------------------------------------------------------- the learned route
+def route_inputs(spec="move-50-9:validation", n=3):
+    from swarmq_torch.sim import move_policies as mp
+    from swarmq_torch.sim.dynamics import build_tables
+    from swarmq_torch.sim.move_route import route_costs
+
+    maps = move_maps(spec, n, MoveConfig())
+    tables = build_tables([m.world for m in maps])
+    B, H = len(maps), tables.height
+    L, _, clash = mp._formation(maps, H)
+    goal = torch.as_tensor([int(m.goal[int(L[i]), 0]) * H + int(m.goal[int(L[i]), 1])
+                            for i, m in enumerate(maps)])  # fmt: skip
+    start = tables.starts[torch.arange(B), L]
+    optimal = mp.planned_field(maps, tables, L, clash)[:, -1]  # one stage: the goal
+    return (tables.next_state, route_costs(clash, mp.CLEARANCE), start, goal,
+            tables.starts.shape[1], L), optimal  # fmt: skip
+
+
+@pytest.mark.parametrize("sharing", ["sie", "none"])
+def test_the_route_kernel_learns_the_torch_references_tables(sharing):
+    from swarmq_torch.sim import route_kernel
+    from swarmq_torch.sim.move_route import RouteConfig, learn_routes
+
+    if not route_kernel.AVAILABLE:
+        pytest.skip("numba is not installed")
+    args, _ = route_inputs(n=2)
+    cfg = RouteConfig(episodes=3, epsilon=0.6, episode_steps=700, sharing=sharing, seed=5)
+    a = learn_routes(*args, cfg, backend="numba")
+    b = learn_routes(*args, cfg, backend="torch")
+    assert torch.equal(a["Q"], b["Q"]) and a["steps"] == b["steps"]
+    assert torch.equal(a["found_at"], b["found_at"])
+    with pytest.raises(ValueError, match="backend: got 'gpu'"):
+        learn_routes(*args, cfg, backend="gpu")
+
+
+def test_the_learned_route_is_never_optimistic_and_sharing_reaches_the_optimum():
+    from swarmq_torch.sim.move_route import UNKNOWN, RouteConfig, as_field, learn_routes
+
+    args, optimal = route_inputs(n=4)
+    nxt, tau, start, goal, K, L = args
+    b = torch.arange(4)
+    shared = learn_routes(*args, RouteConfig())  # the defaults: 50 episodes, epsilon 0.9
+    alone = learn_routes(*args, RouteConfig(sharing="none"))
+    for out in (shared, alone):
+        Q = out["Q"]
+        # Every known estimate is the cost of a walked path: never below the optimum's Q.
+        q_opt = tau[b[:, None, None], nxt] + optimal[b[:, None, None], nxt]
+        known = Q < UNKNOWN
+        assert (Q[known] >= q_opt[known]).all()
+    f_shared = as_field(shared["Q"], goal)[b, start]
+    f_alone = as_field(alone["Q"], goal)[b, start]
+    assert torch.equal(f_shared, optimal[b, start])  # the route found is an optimal one
+    assert (f_alone >= f_shared).all()
+
+
+def test_sql_move_evaluates_from_the_command_line_and_repeats(tmp_path):
+    from swarmq_torch.cli import main
+
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"sql-move-{i}.json"
+        assert main(["evaluate", "--task", "move", "--policy", "sql-move", "--maps",
+                     "move-50-9:validation", "--n-maps", "2", "--seed", "3", "--out", str(out)]) == 0  # fmt: skip
+        outs.append(json.loads(out.read_text()))
+    assert outs[0]["per_map"] == outs[1]["per_map"]
+    assert outs[0]["route"] == {"episodes": 50, "epsilon": 0.9, "episode_steps": None,
+                                "sharing": "sie", "seed": 3}  # fmt: skip
+    assert outs[0]["success_rate"]["mean"] == 1.0 and outs[0]["wall_s"] > 0
+    with pytest.raises(ConfigError, match="route.episodes"):
+        evaluate_policy("sql-move", "move-50-9", 1, task="move", route={"episodes": 0})
+    with pytest.raises(ConfigError, match="route: applies to --task move"):
+        evaluate_policy("planner", None, 1, route={"seed": 1})
+
+
+# --------------------------------------------------------------------------- stages
+def test_waypoints_and_a_start_in_the_base_are_stages_in_order():
+    w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
+    m = move_map(w, MoveConfig(start="base", waypoints=[[6, 2]]))
+    x0, y0 = w.roi[:2]
+    assert m.stages.shape == (3, 4, 2) and np.array_equal(m.stages[0], w.targets)
+    assert np.array_equal(m.stages[1] - w.targets, np.tile([6 - x0, 2 - y0], (4, 1)))
+    assert np.array_equal(m.goal, m.stages[-1]) and np.array_equal(m.world.starts, w.starts)
+    with pytest.raises(ConfigError, match=r"move.waypoints\[0\]: waypoint 0 .* leaves the 20x20"):
+        move_map(w, MoveConfig(waypoints=[[19, 0]]))
+    with pytest.raises(ConfigError, match="waypoints: expected a list of"):
+        MoveConfig(waypoints=[[1.5, 2]])
+    with pytest.raises(ConfigError, match="move.waypoints: expected a list of"):
+        TaskConfig(kind="move", move={"waypoints": "3,4"})
+
+
+@pytest.mark.parametrize("policy", ["shortest", "leader", "sql-move"])
+def test_every_policy_completes_every_stage_in_order(policy):
+    w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
+    m = move_map(w, MoveConfig(start="base", waypoints=[[6, 2]]))
+    (row,) = run_episodes(POLICY_MAKERS[policy], [m], 400)
+    assert row["success_rate"] == 1.0 and row["stages_done"] == 3.0
+    (short,) = run_episodes(POLICY_MAKERS[policy], [m], 10)
+    assert short["success_rate"] == 0.0 and short["stages_done"] < 3.0
+
+
+def test_the_env_goes_stage_by_stage_and_keeps_the_stage_in_its_state():
+    w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
+    m = move_map(w, MoveConfig(waypoints=[[6, 12]]))
+    env = move_env(m, max_steps=200)
+    env.reset()
+    assert env.n_stages == 2 and int(env.stage) == 0
+    H = env.tables.height
+    assert env.goal()[0].tolist() == (m.stages[0][:, 0] * H + m.stages[0][:, 1]).tolist()
+    go = POLICY_MAKERS["shortest"]([m], env.tables)
+    rewards = []
+    while int(env.stage) == 0:
+        _, r, _ = env.advance(go(env.pos.clone(), 0, env.stage.clone()))
+        rewards.append(r)
+    assert torch.allclose(rewards[-1], torch.full((1, 4), 10.0))  # the waypoint completed
+    assert not env.flags()[0].any() and not env.finished.any()  # on to the goal's slots
+    saved = env.get_state()
+    assert int(saved["stage"]) == 1
+    env.reset()
+    assert int(env.stage) == 0
+    env.set_state(saved)
+    assert int(env.stage) == 1
+    with pytest.raises(ValueError, match="env state stage: outside 0..1"):
+        env.set_state({**saved, "stage": torch.tensor([2])})
+    while not bool(env.over.all()):
+        env.advance(go(env.pos.clone(), 0, env.stage.clone()))
+    assert env.flags()[0].all()
+
+
+def test_the_command_line_takes_waypoints_and_a_start_in_the_base(tmp_path):
+    from swarmq_torch.cli import main
+
+    out = tmp_path / "st.json"
+    assert main(["evaluate", "--task", "move", "--policy", "shortest", "--maps",
+                 "move-50-9:validation", "--n-maps", "1", "--move-start", "base",
+                 "--waypoints", "20,10", "--out", str(out)]) == 0  # fmt: skip
+    rep = json.loads(out.read_text())
+    assert rep["move"]["waypoints"] == [[20, 10]] and rep["stages_done"]["mean"] == 3.0
+    for bad in (["--waypoints", "1;2"], ["--task", "form", "--move-start", "base"]):
+        args = ["evaluate", "--task", "move", "--policy", "shortest", *bad, "--out", str(tmp_path / "x.json")]
+        assert main(args) != 0

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torchrl.data import Unbounded
 
@@ -77,6 +78,8 @@ class MoveEnv(FormationEnv):
             raise ValueError("maps: expected a MoveMap or a non-empty list of MoveMap")
         if len({m.offsets.tobytes() for m in maps}) != 1:
             raise ValueError("maps: every map of one env must hold the same formation (offsets)")
+        if len({m.stages.shape[0] for m in maps}) != 1:
+            raise ValueError("maps: every map of one env must hold the same number of stages")
         self.maps, self.move = maps, move or MoveConfig()
         self._offsets = torch.as_tensor(maps[0].offsets, dtype=torch.int64)  # [K, 2]
         super().__init__([task_world(m) for m in maps], batch_size=batch_size, max_steps=max_steps,
@@ -84,6 +87,11 @@ class MoveEnv(FormationEnv):
                          obs="local", view_radius=view_radius, render_mode=render_mode,
                          resample_maps=resample_maps, categorical_actions=categorical_actions,
                          agent_flags=agent_flags)  # fmt: skip
+        H = self.tables.height
+        st = torch.as_tensor(np.stack([m.stages for m in maps]), dtype=torch.int64)
+        self._stage_cells = (st[..., 0] * H + st[..., 1]).to(self.device)  # [M, n, K]
+        self.n_stages = int(self._stage_cells.shape[1])
+        self.stage = torch.zeros(self.batch_size[0], dtype=torch.int64, device=self.device)
 
     @classmethod
     def from_config(cls, task, batch_size=1, worlds=None, maps: list[MoveMap] | None = None,
@@ -102,7 +110,27 @@ class MoveEnv(FormationEnv):
     def to(self, device) -> MoveEnv:
         super().to(device)
         self._offsets = self._offsets.to(self.device)
+        self._stage_cells = self._stage_cells.to(self.device)
+        self.stage = self.stage.to(self.device)
         return self
+
+    def get_state(self) -> dict:
+        return {**super().get_state(), "stage": self.stage.detach().cpu()}
+
+    def set_state(self, d: dict) -> None:
+        stage = d.get("stage") if isinstance(d, dict) else None
+        B = self.batch_size[0]
+        if not isinstance(stage, torch.Tensor) or stage.shape != (B,) or stage.dtype != torch.int64:
+            raise ValueError(f"env state stage: expected ({B},) int64")
+        if bool(((stage < 0) | (stage >= self.n_stages)).any()):
+            raise ValueError(f"env state stage: outside 0..{self.n_stages - 1}")
+        super().set_state({k: v for k, v in d.items() if k != "stage"})
+        self.stage = stage.to(self.device)
+
+    def reset_worlds(self, mask: torch.Tensor) -> None:
+        super().reset_worlds(mask)
+        if hasattr(self, "stage"):  # the parent's constructor resets before the stages exist
+            self.stage = torch.where(mask.to(self.device), 0, self.stage)
 
     # ------------------------------------------------------------------ specs
     def _make_spec(self) -> None:
@@ -118,8 +146,9 @@ class MoveEnv(FormationEnv):
 
     # ------------------------------------------------------------------ state
     def goal(self) -> torch.Tensor:
-        """``[B, K]`` every agent's goal slot (cell)."""
-        return self.tables.targets[self.map_idx]
+        """``[B, K]`` every agent's slot (cell) in the world's current stage (the goal slot in the
+        last)."""
+        return self._stage_cells[self.map_idx, self.stage]
 
     def xy(self, cell: torch.Tensor) -> torch.Tensor:
         H = self.tables.height
@@ -136,7 +165,7 @@ class MoveEnv(FormationEnv):
 
     def flags(self):
         B, K = self.pos.shape
-        term_w = self.finished.all(1, keepdim=True)
+        term_w = (self.finished.all(1) & (self.stage == self.n_stages - 1))[:, None]
         trunc_w = (self.steps[:, None] >= self.max_steps) & ~term_w
         a_term = term_w[:, None, :].expand(B, K, 1)
         return term_w, trunc_w, a_term.clone(), trunc_w[:, None, :].expand(B, K, 1).clone()
@@ -153,10 +182,23 @@ class MoveEnv(FormationEnv):
         home = out.pos == goal
         D, _ = formation_fit(self.xy(out.pos), self._offsets)
         r = move_rewards(self.move, home, D, home.all(1) & running, running)
-        success, end = close_move_step(st, out, r, goal, running, self.max_steps)
+        last = self.stage == self.n_stages - 1
+        done, success, end = close_move_step(st, out, r, goal, running, self.max_steps, last)
         self.over = self.over | end
+        self._next_stage(done & ~last & ~end)
         self.trajectory.append(self.pos.clone())
         return out, r, torch.zeros_like(r)
+
+    def _next_stage(self, worlds: torch.Tensor) -> None:
+        """Worlds whose formation completed a stage go on to the next: the slots held and their
+        arrival steps are those of the new stage."""
+        self.stage = torch.where(worlds, self.stage + 1, self.stage)
+        st = self.st
+        home = st.pos == self.goal()
+        w = worlds[:, None]
+        st.finished.copy_(torch.where(w, home, st.finished))
+        st.taken.copy_(torch.where(w, home, st.taken))
+        st.finish_step.copy_(torch.where(w, torch.where(home, st.step[:, None], 0), st.finish_step))
 
     def observation(self) -> dict:
         d = super().observation()
@@ -192,7 +234,8 @@ TASK_ENVS["move"] = MoveEnv
 
 
 # --------------------------------------------------------------------------- episodes
-Policy = Callable[[torch.Tensor, int], torch.Tensor]  # (pos [B, K], t) -> actions [B, K] in 0..4
+#: ``(pos [B, K], t, stage [B]) -> actions [B, K]`` in 0..4 (``stage``: each world's current stage).
+Policy = Callable[[torch.Tensor, int, torch.Tensor], torch.Tensor]
 
 
 @torch.no_grad()
@@ -215,19 +258,19 @@ def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool)
     dev_sum, dev_max, exact, steps = (torch.zeros(B, dtype=torch.int64) for _ in range(4))
     for t in range(1, max_steps + 1):
         running = ~env.over
-        env.advance(policy(env.pos.clone(), t - 1))
+        env.advance(policy(env.pos.clone(), t - 1, env.stage.clone()))
         dev, _ = env.fit()
         dev_sum += torch.where(running, dev, 0)
         dev_max = torch.where(running, torch.maximum(dev_max, dev), dev_max)
         exact += (running & (dev == 0)).long()
         steps += running.long()
-        makespan = torch.where(running & env.finished.all(1), t, makespan)
+        ok = env.flags()[0][:, 0]
+        makespan = torch.where(running & ok, t, makespan)
         if bool(env.over.all()):
             break
-    ok = env.finished.all(1)
     soc = torch.where(ok, env.st.finish_step.sum(1), K * max_steps)
-    moves = env.st.ep_agent_steps
+    moves, stages = env.st.ep_agent_steps, env.stage + ok.long()
     return [{"success_rate": float(ok[b]), "makespan": float(makespan[b]),
              "sum_of_costs": float(soc[b]), "formation_deviation": float(dev_sum[b]) / max(1, int(steps[b])),
              "max_deviation": float(dev_max[b]), "exact_share": float(exact[b]) / max(1, int(steps[b])),
-             "moves": float(moves[b])} for b in range(B)]  # fmt: skip
+             "moves": float(moves[b]), "stages_done": float(stages[b])} for b in range(B)]  # fmt: skip

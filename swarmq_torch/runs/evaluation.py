@@ -82,13 +82,15 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
 
 def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = None,
                     agent_blocking: bool = False, max_steps: int = 1000,
-                    task: str = "form", route: dict | None = None) -> dict:  # fmt: skip
+                    task: str = "form", route: dict | None = None,
+                    move: dict | None = None) -> dict:  # fmt: skip
     """``swarmq evaluate --policy NAME``: one episode of a policy that needs no training on every
     map of ``maps``, each shape in its own env, under the paper's step limit (1000). ``task``
     ``form`` (the planner; maps default ``paper``: a family ``NAME[:SPLIT]``, ``paper`` or a PATH)
     or ``move`` (``shortest``, ``leader`` or ``sql-move``, which learns a route on every map first,
     with ``route`` the fields of its ``RouteConfig``; maps default ``move-50-16``, a moving-task set
-    or a family, :mod:`swarmq_torch.sim.moving`). ``wall_s``: the seconds it took, learning
+    or a family, :mod:`swarmq_torch.sim.moving`; ``move``: the fields of its ``MoveConfig``, e.g.
+    ``{"start": "base", "waypoints": [[20, 30]]}``). ``wall_s``: the seconds it took, learning
     included."""
     import time
 
@@ -101,9 +103,10 @@ def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = N
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise _err("max_steps", f"must be an integer >= 1, got {max_steps!r}")
     run = _move_policy if task == "move" else _form_policy
-    if route is not None and task != "move":
-        raise _err("route", "applies to --task move (sql-move) only")
-    extra = {"route": route} if task == "move" else {}
+    for name, v in (("route", route), ("move", move)):
+        if v is not None and task != "move":
+            raise _err(name, "applies to --task move only")
+    extra = {"route": route, "move": move} if task == "move" else {}
     worlds, rows, spec, metrics, info = run(policy, maps, n_maps, bool(agent_blocking), max_steps,
                                             **extra)  # fmt: skip
     per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
@@ -148,7 +151,7 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
     return worlds, rows, spec, EVAL_METRICS, {}
 
 
-def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None):
+def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None, move=None):
     from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.sim.move_policies import POLICY_MAKERS, sql_move
     from swarmq_torch.sim.move_route import RouteConfig
@@ -166,6 +169,9 @@ def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None):
     elif route is not None and set(route) - {"seed", "sharing"}:
         raise _err("route", f"applies to sql-move only, not to {policy}")
     spec = maps or "move-50-16"
-    mms = move_maps(spec, 100 if n_maps is None else n_maps, MoveConfig())
+    mc = MoveConfig.from_dict(move or {})
+    if move:
+        info["move"] = dataclasses.asdict(mc)
+    mms = move_maps(spec, 100 if n_maps is None else n_maps, mc)
     rows = run_episodes(maker, mms, max_steps, blocking)
     return [m.world for m in mms], rows, spec, MOVE_METRICS, info

@@ -43,10 +43,10 @@ def _moves5(tables) -> torch.Tensor:
     return torch.cat([tables.next_state.cpu(), stay], -1)
 
 
-def _goal_fields(maps) -> torch.Tensor:
-    """``[B, K, S]`` the BFS distance of every cell to agent ``k``'s goal slot (int64)."""
-    return torch.stack([torch.from_numpy(bfs_fields(m.world.obstacles[None], m.goal[None])[0])
-                        for m in maps]).long()  # fmt: skip
+def _stage_fields(maps) -> torch.Tensor:
+    """``[B, n, K, S]`` the BFS distance of every cell to agent ``k``'s slot of stage ``i``."""
+    return torch.stack([torch.from_numpy(bfs_fields(m.world.obstacles[None].repeat(len(m.stages), 0),
+                                                    m.stages)) for m in maps]).long()  # fmt: skip
 
 
 def _field_cost(field, nxt, pos, home) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,12 +67,18 @@ class _Descent:
     def __init__(self, maps, tables):
         self.tables = tables
         self.moves5 = _moves5(tables)
-        self.G = _goal_fields(maps)
+        self.G = _stage_fields(maps)  # [B, n, K, S]
         B, K = tables.starts.shape
-        self.mi = torch.arange(B)[:, None].expand(B, K)
-        self.goal = torch.as_tensor(np.stack([m.goal[:, 0] * tables.height + m.goal[:, 1]
-                                              for m in maps]))  # fmt: skip
+        self.b = torch.arange(B)
+        self.mi = self.b[:, None].expand(B, K)
+        H = tables.height
+        self.goals = torch.as_tensor(np.stack([m.stages[..., 0] * H + m.stages[..., 1]
+                                               for m in maps]))  # fmt: skip  # [B, n, K]
         self.waited = torch.zeros(B, K, dtype=torch.int64)
+
+    def now(self, stage) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fields ``[B, K, S]`` and slots ``[B, K]`` of each world's current stage."""
+        return self.G[self.b, stage], self.goals[self.b, stage]
 
     def pick(self, cost, here, nxt, pos) -> torch.Tensor:
         held = paths.held_cells(nxt, pos) if self.tables.agent_blocking else None
@@ -83,9 +89,10 @@ class _Descent:
 def shortest(maps, tables):
     d = _Descent(maps, tables)
 
-    def act(pos, t):
+    def act(pos, t, stage):
         nxt = d.moves5[d.mi, pos]
-        cost, here = _field_cost(d.G, nxt, pos, pos == d.goal)
+        G, goal = d.now(stage)
+        cost, here = _field_cost(G, nxt, pos, pos == goal)
         return d.pick(cost, here, nxt, pos)
 
     return act
@@ -115,13 +122,14 @@ def _formation(maps, H):
 
 
 def planned_field(maps, tables, L, clash) -> torch.Tensor:
-    """``[B, S]`` the leader's distance field: the cheapest path where a step onto cell ``c`` costs
-    ``1 + CLEARANCE * clash(c)``, so the path keeps the formation clear where it can."""
+    """``[B, n, S]`` the leader's distance field to its slot of each stage: the cheapest path where
+    a step onto cell ``c`` costs ``1 + CLEARANCE * clash(c)``, so the path keeps the formation clear
+    where it can."""
     W, H = tables.width, tables.height
-    return torch.stack([
+    return torch.stack([torch.stack([
         torch.from_numpy(_dijkstra(m.world.obstacles, (1 + CLEARANCE * clash[i]).reshape(W, H).numpy(),
-                                   tuple(m.goal[int(L[i])])))
-        for i, m in enumerate(maps)])  # fmt: skip
+                                   tuple(cells[int(L[i])])))
+        for cells in m.stages]) for i, m in enumerate(maps)])  # fmt: skip
 
 
 def _dijkstra(obst: np.ndarray, cost: np.ndarray, goal: tuple[int, int]) -> np.ndarray:
@@ -152,7 +160,8 @@ def leader(maps, tables):
 
 def follow_leader(maps, tables, leader_field):
     """The leader-follower rule (module docstring) with the leader descending ``leader_field(maps,
-    tables, L, clash) -> [B, S]`` (``planned_field``: the ``leader`` baseline)."""
+    tables, L, clash) -> [B, n, S]``, a field per stage (``planned_field``: the ``leader``
+    baseline)."""
     d = _Descent(maps, tables)
     H, W = tables.height, tables.width
     L, rel, clash = _formation(maps, H)
@@ -165,14 +174,15 @@ def follow_leader(maps, tables, leader_field):
     is_l[b, L] = True
     aimed = [None]  # the fields the followers descended at the last step
 
-    def act(pos, t):
+    def act(pos, t, stage):
         nonlocal lwait
         nxt = d.moves5[d.mi, pos]  # [B, K, 5]
         # The leader descends its field, and waits while a follower lags behind the slot it aimed
         # at (its distance from it now).
         pl, nl5 = pos[b, L], nxt[b, L]
-        lhome = (pos == d.goal)[b, L]
-        lcost, _ = _field_cost(FL[:, None], nl5[:, None], pl[:, None], lhome[:, None])
+        _, goal = d.now(stage)
+        lhome = (pos == goal)[b, L]
+        lcost, _ = _field_cost(FL[b, stage][:, None], nl5[:, None], pl[:, None], lhome[:, None])
         aL = lcost[:, 0].argmin(-1)
         if aimed[0] is not None:
             lag = torch.gather(aimed[0], 2, pos[..., None])[..., 0]
@@ -204,15 +214,19 @@ def learned_field(cfg):
     :func:`~swarmq_torch.sim.move_route.learn_routes` (``cfg``, a ``RouteConfig``)."""
 
     def field(maps, tables, L, clash):
-        B = len(maps)
+        B, K = tables.starts.shape
         H = tables.height
-        start = tables.starts[torch.arange(B), L].cpu()
-        goal = torch.as_tensor([int(m.goal[int(L[i]), 0]) * H + int(m.goal[int(L[i]), 1])
-                                for i, m in enumerate(maps)])  # fmt: skip
-        K = tables.starts.shape[1]
+        b = torch.arange(B)
+        cells = torch.as_tensor(np.stack([m.stages[..., 0] * H + m.stages[..., 1] for m in maps]))
+        lead = cells[b, :, L]  # [B, n] the leader's slot of each stage
+        start = tables.starts[b, L].cpu()
         tau = route_costs(clash, CLEARANCE)
-        out = learn_routes(tables.next_state.cpu(), tau, start, goal, K, L, cfg)
-        return as_field(out["Q"], goal)
+        fields = []
+        for i in range(lead.shape[1]):  # stage i's route runs from the leader's slot of stage i-1
+            out = learn_routes(tables.next_state.cpu(), tau, start, lead[:, i], K, L, cfg, stream=i)
+            fields.append(as_field(out["Q"], lead[:, i]))
+            start = lead[:, i]
+        return torch.stack(fields, 1)
 
     return field
 

@@ -73,16 +73,17 @@ def route_costs(clash: torch.Tensor, clearance: int) -> torch.Tensor:
 @torch.no_grad()
 def learn_routes(nxt: torch.Tensor, tau: torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
                  explorers: int, leader: torch.Tensor, cfg: RouteConfig,
-                 backend: str = "auto") -> dict:  # fmt: skip
+                 backend: str = "auto", stream: int = 0) -> dict:  # fmt: skip
     """Learn the route of ``B`` maps at once: ``nxt`` ``[B, S, 4]`` the leader's move table,
     ``tau`` ``[B, S]`` entry costs, ``start``/``goal`` ``[B]`` cells, ``explorers`` ``E``, ``leader``
-    ``[B]`` the explorer whose table is the route without sharing. ``backend``: ``torch`` (the
+    ``[B]`` the explorer whose table is the route without sharing; ``stream`` numbers the learning
+    (the route of stage ``i`` is stream ``i``: its explorers draw their own numbers). ``backend``: ``torch`` (the
     reference), ``numba`` (the same numbers, tested; ~100x faster) or ``auto`` (numba if installed).
     Returns ``{"Q": [B, S, 4]`` the route's table, ``"steps"``: explorer steps walked,
     ``"found_at"`` ``[B]``: the first episode whose shared table reached the start (-1: never)}."""
     B, S, A = nxt.shape
     args = _Inputs(nxt.cpu().contiguous(), tau.cpu().contiguous(), start.cpu(), goal.cpu(),
-                   int(explorers), leader.cpu(), cfg)  # fmt: skip
+                   int(explorers), leader.cpu(), cfg, int(stream))  # fmt: skip
     if backend == "auto":
         backend = "numba" if route_kernel.AVAILABLE else "torch"
     if backend == "numba":
@@ -103,6 +104,7 @@ class _Inputs:
     E: int
     leader: torch.Tensor  # [B]
     cfg: RouteConfig
+    stream: int = 0
 
     @property
     def T(self) -> int:
@@ -111,8 +113,9 @@ class _Inputs:
 
     def keys(self) -> torch.Tensor:
         """``[B, E]`` the explorers' world keys (:mod:`swarmq_torch.rng`)."""
-        B = self.nxt.shape[0]
-        return rng.world_key(self.cfg.seed, torch.arange(B * self.E, dtype=torch.int64)).view(B, -1)
+        n = self.nxt.shape[0] * self.E
+        ids = torch.arange(n, dtype=torch.int64) + self.stream * n
+        return rng.world_key(self.cfg.seed, ids).view(-1, self.E)
 
     def threshold(self) -> int:
         return int(rng.eps_thresholds(torch.tensor(self.cfg.epsilon)))

@@ -36,16 +36,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from swarmq_torch.config import Choice, Float, Int, checked, from_dict, validate_fields
+from swarmq_torch.config import Choice, Float, Int, Points, checked, from_dict, validate_fields
 from swarmq_torch.config import err as _err
 from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.world import MAX_SIDE, World, WorldConfig, layout_on
 
 STAY = 4
 N_MOVE_ACTIONS = 5
-MOVE_STARTS = ("formed",)
+MOVE_STARTS = ("formed", "base")
 MOVE_METRICS = ("success_rate", "makespan", "sum_of_costs", "formation_deviation", "max_deviation",
-                "exact_share", "moves")  # fmt: skip
+                "exact_share", "moves", "stages_done")  # fmt: skip
 
 
 @dataclass
@@ -57,13 +57,18 @@ class MoveConfig:
     goal_y: int | None = checked(None, Int(0, MAX_SIDE, optional=True))
     """y of that corner; None: the ROI's own y."""
     start: str = checked("formed", Choice(choices=MOVE_STARTS))
-    """formed: the agents start on their slots in the ROI (phase 2 alone)."""
+    """formed: the agents start on their slots in the ROI (phase 2 alone) | base: they start in the
+    base and form the formation in the ROI first (phase 1, agent k to target k), then move."""
+    waypoints: list | None = checked(None, Points(optional=True))
+    """Regions to pass through formed, in order, before the goal: each a lower-left corner [x, y]
+    of a region of the ROI's size (None: none)."""
     step_reward: float = checked(-1.0, Float())
     """The env's reward, per agent and step, for an agent off its goal slot."""
     deviation_reward: float = checked(-0.1, Float())
     """Per agent and step, times the formation's deviation per agent (``D / K``)."""
     success_reward: float = checked(10.0, Float())
-    """Per agent, on the step the formation arrives formed."""
+    """Per agent, on the step the formation completes a stage (a waypoint, the ROI with
+    ``start="base"``, the goal)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -79,40 +84,64 @@ class MoveConfig:
         x0, y0, rw, rh = world.roi
         gx = 0 if self.goal_x is None else self.goal_x
         gy = y0 if self.goal_y is None else self.goal_y
-        if gx + rw > world.width or gy + rh > world.height:
-            raise _err("move.goal_x", f"the goal region ({gx}, {gy}, {rw}, {rh}) leaves the "
-                                      f"{world.width}x{world.height} grid")  # fmt: skip
-        return gx, gy, rw, rh
+        return _region(world, gx, gy, "move.goal_x", "the goal region")
+
+    def stage_rects(self, world: World) -> list[tuple[int, int, int, int]]:
+        """The regions the formation must fill in order: the ROI (``start="base"``), the
+        waypoints, the goal region."""
+        ways = [_region(world, x, y, f"move.waypoints[{i}]", f"waypoint {i}")
+                for i, (x, y) in enumerate(self.waypoints or [])]  # fmt: skip
+        first = [tuple(world.roi)] if self.start == "base" else []
+        return [*first, *ways, self.goal_rect(world)]
+
+
+def _region(world: World, x: int, y: int, field: str, what: str) -> tuple[int, int, int, int]:
+    _, _, rw, rh = world.roi
+    if x < 0 or y < 0 or x + rw > world.width or y + rh > world.height:
+        raise _err(field, f"{what} ({x}, {y}, {rw}, {rh}) leaves the {world.width}x{world.height} "
+                          "grid")  # fmt: skip
+    return x, y, rw, rh
 
 
 @dataclass(frozen=True)
 class MoveMap:
-    """One map of the moving task: the world (its starts are the formed slots) and the goal slots."""
+    """One map of the moving task: the world (its starts are where the agents begin) and the slots
+    of every stage (the regions of :meth:`MoveConfig.stage_rects`, the goal last)."""
 
     world: World
-    goal: np.ndarray  # [K, 2] agent k's goal slot
+    stages: np.ndarray  # [n, K, 2] agent k's slot in stage i
     offsets: np.ndarray  # [K, 2] slot offsets from slot 0
+
+    @property
+    def goal(self) -> np.ndarray:
+        """``[K, 2]`` the goal slots (the last stage's)."""
+        return self.stages[-1]
 
 
 def move_map(world: World, move: MoveConfig, clear: str = "cells") -> MoveMap:
-    """``world`` as a moving-task map: its agents start on the ROI's targets, their goal slots are
-    the targets shifted to the goal region; ``clear`` frees the goal region (``areas``) or the goal
-    slots (``cells``). Refused, naming ``move``, when a goal slot cannot be reached."""
-    gx, gy, rw, rh = move.goal_rect(world)
-    shift = np.array([gx - world.roi[0], gy - world.roi[1]], dtype=np.int64)
+    """``world`` as a moving-task map: its agents start on the ROI's targets (or in the base, with
+    ``start="base"``), their slots in each stage are the targets shifted to that stage's region;
+    ``clear`` frees those regions (``areas``) or their slots (``cells``). Refused, naming ``move``,
+    when a slot cannot be reached from its agent's start."""
     slots = world.targets.astype(np.int64)
-    goal = slots + shift
     obst = world.obstacles.copy()
-    if clear == "areas":
-        obst[gx : gx + rw, gy : gy + rh] = False
-    obst[goal[:, 0], goal[:, 1]] = False
-    w = dataclasses.replace(world, obstacles=obst, starts=slots.copy())
+    stages = []
+    for x, y, rw, rh in move.stage_rects(world):
+        cells = slots + np.array([x - world.roi[0], y - world.roi[1]], dtype=np.int64)
+        if clear == "areas":
+            obst[x : x + rw, y : y + rh] = False
+        obst[cells[:, 0], cells[:, 1]] = False
+        stages.append(cells)
+    starts = world.starts.copy() if move.start == "base" else slots.copy()
+    w = dataclasses.replace(world, obstacles=obst, starts=starts)
     H, S = w.height, w.n_states
-    far = bfs_fields(obst[None], goal[None])[0][np.arange(len(goal)), slots[:, 0] * H + slots[:, 1]]
-    if (far >= S).any():
-        raise _err("move", f"goal slot {goal[int(np.argmax(far >= S))].tolist()} cannot be reached "
-                           "from its agent's slot")  # fmt: skip
-    return MoveMap(w, goal, slots - slots[0])
+    k = np.arange(len(slots))
+    for cells in stages:
+        far = bfs_fields(obst[None], cells[None])[0][k, starts[:, 0] * H + starts[:, 1]]
+        if (far >= S).any():
+            raise _err("move", f"slot {cells[int(np.argmax(far >= S))].tolist()} cannot be "
+                               "reached from its agent's start")  # fmt: skip
+    return MoveMap(w, np.stack(stages), slots - slots[0])
 
 
 # --------------------------------------------------------------------------- map sets
@@ -191,7 +220,7 @@ def move_rewards(move: MoveConfig, home, deviation, success, running) -> torch.T
     """``[B, K]`` float32 rewards of one step of the moving task (:class:`MoveConfig`'s
     ``*_reward`` fields): ``step_reward`` for an agent off its goal slot, ``deviation_reward`` times
     the deviation ``[B]`` per agent (``D / K``) for every agent, ``success_reward`` for every agent
-    on the step the formation arrives; 0 in worlds not running."""
+    on the step the formation completes a stage (``success``); 0 in worlds not running."""
     K = home.shape[1]
     r = torch.where(home, 0.0, move.step_reward)
     r = r + (move.deviation_reward * deviation.float() / K)[:, None]
@@ -199,12 +228,13 @@ def move_rewards(move: MoveConfig, home, deviation, success, running) -> torch.T
     return torch.where(running[:, None], r, 0.0).to(torch.float32)
 
 
-def close_move_step(st, out, r, goal, running, max_steps: int):
+def close_move_step(st, out, r, goal, running, max_steps: int, last):
     """Book one step of the moving task into the episode state ``st`` (the fields of
     :class:`~swarmq_torch.sim.episode.EpisodeState`): positions, return, collisions, moves;
-    ``finished`` (and ``taken``, the goal slots held) is "on its goal slot", ``finish_step`` the step
-    from which it has been there (MAPF's arrival time, 0 while away). Returns ``(success, end)``
-    ``[B]``: every agent home, and the worlds whose episode ends with this step."""
+    ``finished`` (and ``taken``, the slots held) is "on its slot of the stage", ``finish_step`` the
+    step from which it has been there (MAPF's arrival time, 0 while away). ``last`` ``[B]``: the
+    stage is the goal. Returns ``(stage done, success, end)`` ``[B]``: every agent on its slot,
+    that in the last stage, and the worlds whose episode ends with this step."""
     home = out.pos == goal
     st.ret.add_(r)
     st.coll.add_(out.collided.long())
@@ -215,5 +245,6 @@ def close_move_step(st, out, r, goal, running, max_steps: int):
     st.finished.copy_(home)
     st.taken.copy_(home)
     st.step.add_(running.long())
-    success = home.all(1)
-    return success, running & (success | (st.step >= max_steps))
+    done = home.all(1) & running
+    success = done & last
+    return done, success, running & (success | (st.step >= max_steps))
