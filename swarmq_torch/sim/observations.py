@@ -126,6 +126,8 @@ class Observer:
     def __call__(self, map_idx, pos, taken, steps) -> dict:
         """Observations of ``B`` worlds: ``map_idx`` ``[B]``, ``pos`` ``[B, K]`` cells, ``taken``
         ``[B, K]`` targets, ``steps`` ``[B]`` steps done this episode."""
+        if self.kind == "local" and self.fast and self.device.type == "cpu" and local_view.AVAILABLE:
+            return self._local_fast(map_idx, pos, taken, steps)
         frac = (steps.float() / self.max_steps)[:, None, None].expand(*pos.shape, 1)
         if self.kind == "cell":
             return {"observation": torch.nn.functional.one_hot(pos, self.S).float()}
@@ -136,8 +138,6 @@ class Observer:
             ids = torch.eye(K, device=pos.device).expand(B, K, K)
             free = (~taken).float()[:, None, :].expand(B, K, K)
             return {"observation": torch.cat([xy, frac, ids, free], -1)}
-        if self.fast and self.device.type == "cpu" and local_view.AVAILABLE:
-            return self._local_fast(map_idx, pos, taken, steps)
         view = self._view(map_idx, x, y, taken)
         vec = torch.cat(
             [self._roi_offset(map_idx, x, y), self._target_offset(map_idx, x, y, taken), frac], -1
