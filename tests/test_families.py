@@ -250,6 +250,7 @@ def test_a_target_behind_another_is_sealed_under_blocking(tmp_path):
     (tmp_path / "m.txt").write_text("AATT\n####\n")
     rep = evaluate_policy("planner", str(tmp_path / "m.txt"), agent_blocking=True, max_steps=30)
     assert rep["unsolvable_under_blocking"] == [0] and rep["success_rate"]["mean"] == 0.0
+    assert rep["success_rate_solvable"] is None  # no map left to score
     assert "unsolvable_under_blocking" not in evaluate_policy("planner", str(tmp_path / "m.txt"))
 
 
@@ -257,3 +258,5 @@ def test_the_planner_fails_under_blocking_only_where_no_policy_can_succeed():
     rep = evaluate_policy("planner", "random-20", 8, agent_blocking=True)
     failed = {r["map"] for r in rep["per_map"] if r["success_rate"] < 1}
     assert failed and failed <= set(rep["unsolvable_under_blocking"])
+    n = 8 - len(rep["unsolvable_under_blocking"])
+    assert rep["success_rate_solvable"] == {"mean": 1.0, "std": 0.0 if n > 1 else None, "n": n}

@@ -72,7 +72,7 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
     rep = {"run": str(run), "method": ck.config.method, "maps": maps or ck.family.default_maps,
            "episodes": episodes, **summarise(rows), **extra, "per_map": per_map}  # fmt: skip
     if extra.get("agent_blocking"):
-        rep["unsolvable_under_blocking"] = unsolvable_under_blocking(worlds)
+        rep.update(blocking_report(worlds, rows))
     if info.get("status") != "finished":
         unit = ck.family.unit
         rep["partial"] = (f"the run is not finished: evaluated at its last checkpoint "
@@ -114,9 +114,19 @@ def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = N
            "agent_blocking": bool(agent_blocking), "max_steps": max_steps,
            **info, **summarise(rows, metrics), "per_map": per_map}  # fmt: skip
     if agent_blocking and task == "form":
-        rep["unsolvable_under_blocking"] = unsolvable_under_blocking(worlds)
+        rep.update(blocking_report(worlds, rows))
     rep["wall_s"] = round(time.perf_counter() - t0, 3)
     return rep
+
+
+def blocking_report(worlds, rows) -> dict:
+    """With agent blocking: the maps no policy solves (``unsolvable_under_blocking``) and the
+    success rate over the others (``success_rate_solvable``, ``{mean, std, n}``), the fair score
+    where some maps are unsolvable by the rules (docs/maps.md)."""
+    sealed = unsolvable_under_blocking(worlds)
+    kept = [r for i, r in enumerate(rows) if i not in set(sealed)]
+    solvable = summarise(kept, ("success_rate",))["success_rate"] if kept else None
+    return {"unsolvable_under_blocking": sealed, "success_rate_solvable": solvable}
 
 
 def unsolvable_under_blocking(worlds) -> list[int]:
