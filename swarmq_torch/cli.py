@@ -259,9 +259,18 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from swarmq_torch.runs.render import render_run
+    from swarmq_torch.runs.render import render_move_policy, render_run
 
-    path = render_run(args.run, args.out, trial=args.trial, max_frames=args.frames)
+    if (args.run is None) == (args.policy is None):
+        raise ValueError("run: give either --run DIR (a trained run) or --task move --policy NAME")
+    if args.policy is not None:
+        if args.task != "move":
+            raise ValueError("policy: swarmq render --policy draws the moving task (--task move)")
+        move = {"start": args.move_start, "waypoints": _points(args.waypoints, "waypoints")}
+        path = render_move_policy(args.policy, args.out, args.maps, args.trial, args.frames, move,
+                                  args.seed)  # fmt: skip
+    else:
+        path = render_run(args.run, args.out, trial=args.trial, max_frames=args.frames)
     print(f"wrote {path}")
     return 0
 
@@ -424,14 +433,22 @@ def make_parser() -> argparse.ArgumentParser:
     sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=cmd_sweep)
 
-    r = sub.add_parser("render", help="animate the greedy policy of a trained run (.gif or .png)")
-    r.add_argument("--run", required=True, help="run folder written by swarmq train")
+    r = sub.add_parser("render", help="animate the greedy policy of a trained run, or a policy of "
+                       "the moving task (.gif or .png)")  # fmt: skip
+    r.add_argument("--run", help="run folder written by swarmq train")
+    r.add_argument("--task", choices=["move"], help="with --policy: the moving task")
+    r.add_argument("--policy", choices=["shortest", "leader", "sql-move"],
+                   help="a moving-task policy to draw (no run needed)")  # fmt: skip
+    r.add_argument("--maps", help="with --policy: a moving-task map set (default move-50-16)")
+    r.add_argument("--move-start", choices=["formed", "base"], default="formed")
+    r.add_argument("--waypoints", help="with --policy: 'x,y;x,y' (see swarmq evaluate)")
+    r.add_argument("--seed", type=_int_ge(0), default=0, help="sql-move's explorers")
     r.add_argument("--out", required=True, help="FILE.gif or FILE.png")
     r.add_argument(
         "--trial",
         type=_int_ge(0),
         default=0,
-        help="the trial's world (tabular) or the held-out map (deep) to show",
+        help="the trial's world (tabular), the held-out map (deep) or the map of --maps to show",
     )
     r.add_argument("--frames", type=_int_ge(2), default=120, help="at most this many GIF frames")
     r.set_defaults(func=cmd_render)

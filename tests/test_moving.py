@@ -385,5 +385,33 @@ def test_the_command_line_takes_waypoints_and_a_start_in_the_base(tmp_path):
     rep = json.loads(out.read_text())
     assert rep["move"]["waypoints"] == [[20, 10]] and rep["stages_done"]["mean"] == 3.0
     for bad in (["--waypoints", "1;2"], ["--task", "form", "--move-start", "base"]):
-        args = ["evaluate", "--task", "move", "--policy", "shortest", *bad, "--out", str(tmp_path / "x.json")]
+        args = [
+            "evaluate",
+            "--task",
+            "move",
+            "--policy",
+            "shortest",
+            *bad,
+            "--out",
+            str(tmp_path / "x.json"),
+        ]
         assert main(args) != 0
+
+
+def test_swarmq_render_draws_a_moving_task_policy(tmp_path):
+    from PIL import Image
+
+    from swarmq_torch.cli import main
+
+    gif, png = tmp_path / "leader.gif", tmp_path / "leader.png"
+    for out in (gif, png):
+        assert main(["render", "--task", "move", "--policy", "leader", "--maps",
+                     "move-50-9:validation", "--frames", "10", "--out", str(out)]) == 0  # fmt: skip
+    assert 2 <= Image.open(gif).n_frames <= 11 and Image.open(png).size == (300, 300)
+    assert (
+        main(["render", "--task", "move", "--policy", "leader", "--out", str(tmp_path / "x.txt")])
+        != 0
+    )
+    assert (
+        main(["render", "--policy", "leader", "--out", str(tmp_path / "x.gif")]) != 0
+    )  # no --task

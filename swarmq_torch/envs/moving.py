@@ -240,19 +240,23 @@ Policy = Callable[[torch.Tensor, int, torch.Tensor], torch.Tensor]
 
 @torch.no_grad()
 def run_episodes(make_policy, maps: list[MoveMap], max_steps: int, agent_blocking: bool = False,
-                 chunk: int = 100) -> list[dict]:  # fmt: skip
+                 chunk: int = 100, on_step=None) -> list[dict]:  # fmt: skip
     """One episode of the policy ``make_policy(maps, tables) -> Policy`` on every map (one shape),
-    ``chunk`` maps at a time; one row of :data:`~swarmq_torch.sim.moving.MOVE_METRICS` per map."""
+    ``chunk`` maps at a time; one row of :data:`~swarmq_torch.sim.moving.MOVE_METRICS` per map.
+    ``on_step(env)`` is called at the start and after every step (e.g. to draw frames)."""
     rows: list[dict] = []
     for lo in range(0, len(maps), chunk):
         part = maps[lo : lo + chunk]
-        rows += _run_chunk(make_policy, part, max_steps, agent_blocking)
+        rows += _run_chunk(make_policy, part, max_steps, agent_blocking, on_step)
     return rows
 
 
-def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool) -> list[dict]:
+def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool,
+               on_step=None) -> list[dict]:  # fmt: skip
     env = MoveEnv(part, batch_size=len(part), max_steps=max_steps, agent_blocking=blocking)
     policy = make_policy(part, env.tables)
+    watch = on_step or (lambda env: None)
+    watch(env)
     B, K = env.pos.shape
     makespan = torch.full((B,), max_steps, dtype=torch.int64)
     dev_sum, dev_max, exact, steps = (torch.zeros(B, dtype=torch.int64) for _ in range(4))
@@ -266,6 +270,7 @@ def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool)
         steps += running.long()
         ok = env.flags()[0][:, 0]
         makespan = torch.where(running & ok, t, makespan)
+        watch(env)
         if bool(env.over.all()):
             break
     soc = torch.where(ok, env.st.finish_step.sum(1), K * max_steps)

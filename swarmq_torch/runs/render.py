@@ -1,6 +1,7 @@
 """``swarmq render``: one greedy episode of a trained run as an animation (``.gif``) or a picture
 (``.png``), for every method (the family replays its own policy: the tables' episode, or the
-network's in the env)."""
+network's in the env); or, with ``--task move --policy NAME``, one episode of a moving-task policy
+drawn by the env (the slots the formation would fill in yellow)."""
 
 from __future__ import annotations
 
@@ -31,4 +32,49 @@ def render_run(run, out, trial: int = 0, max_frames: int = 120) -> Path:
         save_png(out, world, agents=agents, trajectories=tr, title=title)
     else:
         save_gif(out, world, tr, every=max(1, len(tr) // max_frames))
+    return out
+
+
+def render_move_policy(policy: str, out, maps: str | None = None, index: int = 0,
+                       max_frames: int = 120, move: dict | None = None, seed: int = 0) -> Path:  # fmt: skip
+    """Animate (``.gif``) or draw the last step (``.png``) of policy ``policy`` of the moving task on
+    map ``index`` of ``maps`` (default ``move-50-16``), through :class:`~swarmq_torch.envs.moving.MoveEnv`'s
+    own pictures; ``seed``: sql-move's explorers. Returns the path."""
+    import dataclasses
+    import io
+
+    from PIL import Image
+
+    from swarmq_torch.config import err as _err
+    from swarmq_torch.config import from_dict
+    from swarmq_torch.envs.moving import run_episodes
+    from swarmq_torch.io import atomic_write_bytes
+    from swarmq_torch.sim.move_policies import POLICY_MAKERS, sql_move
+    from swarmq_torch.sim.move_route import RouteConfig
+    from swarmq_torch.sim.moving import MoveConfig, move_maps
+
+    out = check_output_file(out)
+    if out.suffix not in (".gif", ".png"):
+        raise ValueError(f"out: expected a .gif or .png file, got {out.name!r}")
+    if policy not in POLICY_MAKERS:
+        raise _err("policy", f"{policy!r} is no policy of the move task; policies: "
+                             f"{', '.join(POLICY_MAKERS)}")  # fmt: skip
+    maker = POLICY_MAKERS[policy]
+    if policy == "sql-move":
+        maker = sql_move(from_dict(RouteConfig, {**dataclasses.asdict(RouteConfig()), "seed": seed},
+                                   "route"))  # fmt: skip
+    m = move_maps(maps or "move-50-16", index + 1, MoveConfig.from_dict(move or {}))[index]
+    frames: list = []
+    (row,) = run_episodes(maker, [m], 1000, on_step=lambda env: frames.append(env.pixels(6)[0]))
+    n, k = len(frames), min(max_frames, len(frames))
+    idx = sorted({round(i * (n - 1) / max(1, k - 1)) for i in range(k)})  # the first and the last
+    images = [Image.fromarray(frames[i].numpy()) for i in idx]
+    buf = io.BytesIO()
+    if out.suffix == ".png":
+        images[-1].save(buf, format="PNG")
+    else:
+        images[0].save(
+            buf, format="GIF", save_all=True, append_images=images[1:], duration=100, loop=0
+        )
+    atomic_write_bytes(out, buf.getvalue())
     return out

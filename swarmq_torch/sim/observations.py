@@ -126,7 +126,12 @@ class Observer:
     def __call__(self, map_idx, pos, taken, steps) -> dict:
         """Observations of ``B`` worlds: ``map_idx`` ``[B]``, ``pos`` ``[B, K]`` cells, ``taken``
         ``[B, K]`` targets, ``steps`` ``[B]`` steps done this episode."""
-        if self.kind == "local" and self.fast and self.device.type == "cpu" and local_view.AVAILABLE:
+        if (
+            self.kind == "local"
+            and self.fast
+            and self.device.type == "cpu"
+            and local_view.AVAILABLE
+        ):
             return self._local_fast(map_idx, pos, taken, steps)
         frac = (steps.float() / self.max_steps)[:, None, None].expand(*pos.shape, 1)
         if self.kind == "cell":
