@@ -52,3 +52,26 @@ def pick(v, n):
 def eps_thresholds(eps: torch.Tensor) -> torch.Tensor:
     """Explore iff ``u < threshold``; ``threshold = floor(eps * 2**24)`` (float64 on the host)."""
     return torch.floor(eps.double() * U24).long()
+
+
+_TWINS = None
+
+
+def numba_twins():
+    """``(mix, draws)``: :func:`mix32` and :func:`draws` compiled by numba for scalar kernels (the
+    same integer arithmetic; every numba kernel draws through these). numba is imported on the
+    first call, so importing this module stays cheap."""
+    global _TWINS
+    if _TWINS is None:
+        from numba import njit
+
+        mix = njit(inline="always")(mix32)
+
+        @njit(inline="always")
+        def draws_nb(ekey, counter):
+            h1 = mix(ekey ^ (counter & MASK32))
+            h2 = mix(h1 ^ GOLDEN)
+            return h1 >> 8, h2 >> 8
+
+        _TWINS = (mix, draws_nb)
+    return _TWINS

@@ -15,34 +15,11 @@ try:
 except ImportError:  # pragma: no cover - exercised on machines without the [fast] extra
     AVAILABLE = False
 
-from swarmq_torch.rng import _M, GOLDEN, MASK32
+from swarmq_torch.rng import GOLDEN, MASK32, numba_twins
 
 UNKNOWN = 2**40  # the same as move_route.UNKNOWN (imported there from here would be a cycle)
 _KERNEL = None
-
-
-def _jit(f):
-    return njit(cache=True, inline="always")(f) if AVAILABLE else f
-
-
-def _mix(x):
-    x = x ^ (x >> 16)
-    x = (x * _M) & MASK32
-    x = x ^ (x >> 16)
-    x = (x * _M) & MASK32
-    return x ^ (x >> 16)
-
-
-_mix = _jit(_mix)
-
-
-def _draws(ekey, counter):
-    h1 = _mix(ekey ^ (counter & MASK32))
-    h2 = _mix(h1 ^ GOLDEN)
-    return h1 >> 8, h2 >> 8
-
-
-_draws = _jit(_draws)
+_mix = _draws = None  # rng's numba twins, bound when the kernel is first compiled
 
 
 def _routes_py(nxt, tau, start, goal, keys, leader, episodes, T, thr, sie, Q, V, found_at):
@@ -110,8 +87,9 @@ def _routes_py(nxt, tau, start, goal, keys, leader, episodes, T, thr, sie, Q, V,
 
 def run(x):
     """``(Q [B, E, S, A], steps, found_at [B])`` of ``move_route._Inputs`` ``x``."""
-    global _KERNEL
+    global _KERNEL, _mix, _draws
     if _KERNEL is None:
+        _mix, _draws = numba_twins()
         _KERNEL = njit(cache=True, nogil=True)(_routes_py)
     B, S, A = x.nxt.shape
     Q = np.full((B, x.E, S, A), UNKNOWN, dtype=np.int64)

@@ -26,29 +26,13 @@ except ImportError:  # pragma: no cover - exercised on machines without the [fas
 
 import torch
 
+from swarmq_torch import rng
 from swarmq_torch.learn.tabular.state import Context, RunState, steps_so_far
-
-MASK = 0xFFFFFFFF
-MUL = 0x45D9F3B
-GOLDEN = 0x9E3779B9
+from swarmq_torch.rng import GOLDEN
+from swarmq_torch.rng import MASK32 as MASK
 
 if AVAILABLE:
-
-    @njit(inline="always")
-    def _mix(x):
-        x = x ^ (x >> 16)
-        x = (x * MUL) & MASK
-        x = x ^ (x >> 16)
-        x = (x * MUL) & MASK
-        x = x ^ (x >> 16)
-        return x
-
-    @njit(inline="always")
-    def _draws(ekey, ctr):
-        """rng.draws: two 24-bit integers for draw ``ctr`` of an episode."""
-        h1 = _mix(ekey ^ (ctr & MASK))
-        h2 = _mix(h1 ^ GOLDEN)
-        return h1 >> 8, h2 >> 8
+    _mix, _draws = rng.numba_twins()  # rng.mix32 and rng.draws, compiled
 
     @njit(inline="always")
     def _qmax(q, b, k, s):
