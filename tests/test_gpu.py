@@ -73,3 +73,19 @@ def test_the_fused_deep_loop_runs_on_one_cuda_device():
             e.advance(a.to(e.device))
         assert torch.equal(envs[0].pos, envs[1].pos.cpu())
         assert torch.equal(envs[0].observe(), envs[1].observe().cpu())
+
+
+@pytest.mark.gpu
+def test_the_move_env_on_cuda_matches_cpu():
+    from swarmq_torch.envs.moving import MoveEnv
+    from swarmq_torch.sim.moving import MoveConfig, move_maps
+
+    maps = move_maps("move-50-9:validation", 3, MoveConfig(waypoints=[[20, 10]]))
+    out = {}
+    for dev in ("cpu", "cuda"):
+        env = MoveEnv(maps, batch_size=3, max_steps=60, seed=4, device=dev)
+        td = env.rollout(70, break_when_any_done=False)
+        out[dev] = {k: td.get(k).cpu() for k in (("agents", "cell"), ("next", "deviation"),
+                                                 ("next", "agents", "observation"))}  # fmt: skip
+    for k in out["cpu"]:
+        assert torch.equal(out["cpu"][k], out["cuda"][k]), k
