@@ -415,3 +415,19 @@ def test_swarmq_render_draws_a_moving_task_policy(tmp_path):
     assert (
         main(["render", "--policy", "leader", "--out", str(tmp_path / "x.gif")]) != 0
     )  # no --task
+
+
+@pytest.mark.filterwarnings("ignore:The env passed to Collector is missing:FutureWarning")
+@pytest.mark.parametrize("name", ["iql", "qmix", "mappo"])
+def test_torchrls_multiagent_scripts_train_on_the_move_env_unchanged(name):
+    import math
+
+    import torchrl_paths as paths
+
+    env = move_env(
+        open_map(width=12, agents=4), batch_size=4, max_steps=15, seed=0, agent_flags=False
+    )
+    run = {"iql": lambda: paths.iql(env), "qmix": lambda: paths.qmix_vdn(env, "qmix", state_key="state"),
+           "mappo": lambda: paths.mappo_ippo(env, centralised=True)}[name]  # fmt: skip
+    losses = run()
+    assert len(losses) == 6 and all(math.isfinite(x) for x in losses)
