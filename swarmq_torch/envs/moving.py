@@ -15,9 +15,12 @@ drawn per reset with ``resample_maps=True``). What differs from phase 1:
   translation of the deviation) and ``("agents", "goal_offset")`` (its goal slot, ``g_k - p_k``),
   each divided by ``(M1, M2)``; the root ``"deviation"`` ``[B, 1]`` is the formation deviation ``D``
   after the step.
-* **Flags**: an agent on its goal slot is not frozen (it may have to step aside); the world
-  terminates when every agent is on its goal slot at once, and every agent's ``terminated`` is the
-  world's. ``taken`` says which goal slots are held (``finished`` too).
+* **Stages** (waypoints, or the ROI first with ``start="base"``; ``env.stage`` ``[B]``, in the env's
+  state): a stage completes when every agent stands on its slot of it at once, and the world goes on
+  to the next; ``goal_offset`` points at the current stage's slot.
+* **Flags**: an agent on its slot is not frozen (it may have to step aside); the world terminates
+  when the last stage (the goal) completes, and every agent's ``terminated`` is the world's.
+  ``taken`` says which slots of the current stage are held (``finished`` too).
 * **Rewards**: :func:`~swarmq_torch.sim.moving.move_rewards` with the task's ``move`` weights; no
   team bonus (``team_bonus`` is 0).
 * **Render**: goal slots as targets (held ones grey), the goal region as the ROI, and the slots the
