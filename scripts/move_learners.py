@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("--sets", default="move-50-9,move-50-16,move-100-16")
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--sharing", default="sie,none", help="comma-separated: sie, none")
+    ap.add_argument("--episodes", type=int, help="route episodes per map (default: RouteConfig's)")
     ap.add_argument("--out", required=True, help="output folder (must not hold reports yet)")
     args = ap.parse_args()
     out = Path(args.out)
@@ -66,7 +67,8 @@ def main() -> None:
             reps = []
             for s in seeds:
                 rep = evaluate_policy("sql-move", name, args.n_maps, task="move",
-                                      route={"seed": s, "sharing": sharing})  # fmt: skip
+                                      route={"seed": s, "sharing": sharing,
+                                             **({"episodes": args.episodes} if args.episodes else {})})  # fmt: skip
                 (out / f"sql-move-{sharing}-{name}-s{s}.json").write_text(json.dumps(rep, indent=2))
                 reps.append(rep)
             by_rule[sharing] = reps

@@ -44,7 +44,9 @@ def main() -> None:
     best = optimum[b, start].double()
     tau = route_costs(clash, mp.CLEARANCE)
     print(f"{args.set}, {B} maps, K = {K} explorers, seed {args.seed}")
-    print("| epsilon | episodes | sharing | route found | cost / optimum | optimal | steps | seconds |")
+    print(
+        "| epsilon | episodes | sharing | route found | cost / optimum | optimal | steps | seconds |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for eps in [float(e) for e in args.epsilon.split(",")]:
         for ep in [int(e) for e in args.episodes.split(",")]:

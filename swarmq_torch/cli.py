@@ -218,6 +218,8 @@ def cmd_evaluate(args) -> int:
         route = move = None
         if args.task == "move":
             route = {"seed": args.seed, "sharing": args.route_sharing}
+            if args.route_episodes is not None:
+                route["episodes"] = args.route_episodes
             move = {"start": args.move_start, "waypoints": _points(args.waypoints, "waypoints")}
         elif args.move_start != "formed" or args.waypoints:
             raise ValueError("task: --move-start and --waypoints apply to --task move only")
@@ -397,6 +399,8 @@ def make_parser() -> argparse.ArgumentParser:
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
     ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "
                     "lower-left corners 'x,y;x,y' (each region the ROI's size)")  # fmt: skip
+    ev.add_argument("--route-episodes", type=_int_ge(1),
+                    help="sql-move: episodes of route learning per map (default 100)")  # fmt: skip
     ev.add_argument("--route-sharing", choices=["sie", "none"], default="sie",
                     help="sql-move: the explorers share their tables (sie, the default) or not")  # fmt: skip
     ev.add_argument("--out", required=True, help="FILE.json")

@@ -288,8 +288,8 @@ def test_the_learned_route_is_never_optimistic_and_sharing_reaches_the_optimum()
     args, optimal = route_inputs(n=4)
     nxt, tau, start, goal, K, L = args
     b = torch.arange(4)
-    shared = learn_routes(*args, RouteConfig())  # the defaults: 50 episodes, epsilon 0.9
-    alone = learn_routes(*args, RouteConfig(sharing="none"))
+    shared = learn_routes(*args, RouteConfig())  # the defaults: 100 episodes, epsilon 0.9
+    alone = learn_routes(*args, RouteConfig(sharing="none", episodes=50))
     for out in (shared, alone):
         Q = out["Q"]
         # Every known estimate is the cost of a walked path: never below the optimum's Q.
@@ -312,7 +312,7 @@ def test_sql_move_evaluates_from_the_command_line_and_repeats(tmp_path):
                      "move-50-9:validation", "--n-maps", "2", "--seed", "3", "--out", str(out)]) == 0  # fmt: skip
         outs.append(json.loads(out.read_text()))
     assert outs[0]["per_map"] == outs[1]["per_map"]
-    assert outs[0]["route"] == {"episodes": 50, "epsilon": 0.9, "episode_steps": None,
+    assert outs[0]["route"] == {"episodes": 100, "epsilon": 0.9, "episode_steps": None,
                                 "sharing": "sie", "seed": 3}  # fmt: skip
     assert outs[0]["success_rate"]["mean"] == 1.0 and outs[0]["wall_s"] > 0
     with pytest.raises(ConfigError, match="route.episodes"):

@@ -50,7 +50,7 @@ ROUTE_SHARING = ("sie", "none")
 class RouteConfig:
     """How ``sql-move`` learns its route on every map."""
 
-    episodes: int = checked(50, Int(1, 10**6))
+    episodes: int = checked(100, Int(1, 10**6))
     """Episodes per map (each explorer walks one per episode)."""
     epsilon: float = checked(0.9, Float(0.0, 1.0))
     """Probability of a random move at each step of an episode."""
