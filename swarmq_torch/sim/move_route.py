@@ -78,7 +78,7 @@ def learn_routes(nxt: torch.Tensor, tau: torch.Tensor, start: torch.Tensor, goal
     ``tau`` ``[B, S]`` entry costs, ``start``/``goal`` ``[B]`` cells, ``explorers`` ``E``, ``leader``
     ``[B]`` the explorer whose table is the route without sharing; ``stream`` numbers the learning
     (the route of stage ``i`` is stream ``i``: its explorers draw their own numbers). ``backend``: ``torch`` (the
-    reference), ``numba`` (the same numbers, tested; ~100x faster) or ``auto`` (numba if installed).
+    reference), ``numba`` (the same numbers, tested; far faster) or ``auto`` (numba if installed).
     Returns ``{"Q": [B, S, 4]`` the route's table, ``"steps"``: explorer steps walked,
     ``"found_at"`` ``[B]``: the first episode whose shared table reached the start (-1: never)}."""
     B, S, A = nxt.shape
