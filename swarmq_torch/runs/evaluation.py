@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from swarmq_torch.config import err as _err
-from swarmq_torch.config import from_dict
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.runs.lifecycle import check_start_files
 from swarmq_torch.sim.metrics import summarise
@@ -163,21 +162,11 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
 
 def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None, move=None):
     from swarmq_torch.envs.moving import run_episodes
-    from swarmq_torch.sim.move_policies import POLICY_MAKERS, sql_move
-    from swarmq_torch.sim.move_route import RouteConfig
+    from swarmq_torch.sim.move_policies import policy_maker
     from swarmq_torch.sim.moving import MOVE_METRICS, MoveConfig, move_maps
 
-    if policy not in POLICY_MAKERS:
-        raise _err("policy", f"{policy!r} is no policy of the move task; policies: "
-                             f"{', '.join(POLICY_MAKERS)}")  # fmt: skip
-    maker, info = POLICY_MAKERS[policy], {}
-    if policy == "sql-move":
-        cfg = from_dict(
-            RouteConfig, {**dataclasses.asdict(RouteConfig()), **(route or {})}, "route"
-        )
-        maker, info = sql_move(cfg), {"route": dataclasses.asdict(cfg)}
-    elif route is not None and set(route) - {"seed", "sharing"}:
-        raise _err("route", f"applies to sql-move only, not to {policy}")
+    maker, used = policy_maker(policy, route)
+    info = {} if used is None else {"route": used}
     spec = maps or "move-50-16"
     mc = MoveConfig.from_dict(move or {})
     if move:

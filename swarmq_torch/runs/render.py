@@ -40,29 +40,19 @@ def render_move_policy(policy: str, out, maps: str | None = None, index: int = 0
     """Animate (``.gif``) or draw the last step (``.png``) of policy ``policy`` of the moving task on
     map ``index`` of ``maps`` (default ``move-50-16``), through :class:`~swarmq_torch.envs.moving.MoveEnv`'s
     own pictures; ``seed``: sql-move's explorers. Returns the path."""
-    import dataclasses
     import io
 
     from PIL import Image
 
-    from swarmq_torch.config import err as _err
-    from swarmq_torch.config import from_dict
     from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.io import atomic_write_bytes
-    from swarmq_torch.sim.move_policies import POLICY_MAKERS, sql_move
-    from swarmq_torch.sim.move_route import RouteConfig
+    from swarmq_torch.sim.move_policies import policy_maker
     from swarmq_torch.sim.moving import MoveConfig, move_maps
 
     out = check_output_file(out)
     if out.suffix not in (".gif", ".png"):
         raise ValueError(f"out: expected a .gif or .png file, got {out.name!r}")
-    if policy not in POLICY_MAKERS:
-        raise _err("policy", f"{policy!r} is no policy of the move task; policies: "
-                             f"{', '.join(POLICY_MAKERS)}")  # fmt: skip
-    maker = POLICY_MAKERS[policy]
-    if policy == "sql-move":
-        maker = sql_move(from_dict(RouteConfig, {**dataclasses.asdict(RouteConfig()), "seed": seed},
-                                   "route"))  # fmt: skip
+    maker, _ = policy_maker(policy, {"seed": seed})
     m = move_maps(maps or "move-50-16", index + 1, MoveConfig.from_dict(move or {}))[index]
     frames: list = []
     (row,) = run_episodes(maker, [m], 1000, on_step=lambda env: frames.append(env.pixels(6)[0]))

@@ -238,3 +238,23 @@ def sql_move(cfg=None):
 
 
 POLICY_MAKERS = {"shortest": shortest, "leader": leader, "sql-move": sql_move()}
+
+
+def policy_maker(name: str, route: dict | None = None):
+    """``(make, route)``: the maker of policy ``name`` (``POLICY_MAKERS``; ``sql-move`` built from
+    ``route``, fields of :class:`~swarmq_torch.sim.move_route.RouteConfig` over its defaults) and
+    the route config used as a dict (None for the other policies). Errors name ``policy`` or
+    ``route``."""
+    import dataclasses
+
+    from swarmq_torch.config import err, from_dict
+
+    if name not in POLICY_MAKERS:
+        raise err("policy", f"{name!r} is no policy of the move task; policies: "
+                            f"{', '.join(POLICY_MAKERS)}")  # fmt: skip
+    if name != "sql-move":
+        if route is not None and set(route) - {"seed", "sharing"}:
+            raise err("route", f"applies to sql-move only, not to {name}")
+        return POLICY_MAKERS[name], None
+    cfg = from_dict(RouteConfig, {**dataclasses.asdict(RouteConfig()), **(route or {})}, "route")
+    return sql_move(cfg), dataclasses.asdict(cfg)
