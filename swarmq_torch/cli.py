@@ -132,7 +132,8 @@ def build_config(args, base: dict | None = None, **fixed):
         raise ValueError(f"preset: the presets hold tabular readings of the paper; {m.name} takes "
                          "--config and --set")  # fmt: skip
     presets.apply_preset(d, preset)
-    opts = {"seed": "seed", "device": "device", "threads": "threads", "agents": "task.world.agents"}
+    opts = {"seed": "seed", "device": "device", "threads": "threads", "agents": "task.world.agents",
+            "train_task": "task.kind"}  # fmt: skip
     lay(
         (field, getattr(args, dest))
         for dest, field in opts.items()
@@ -350,6 +351,9 @@ def make_parser() -> argparse.ArgumentParser:
         "--method", choices=list(registry.METHODS), metavar="METHOD", help=_method_help()
     )
     _add_common(t)
+    t.add_argument("--task", dest="train_task", choices=["form", "move"],
+                   help="task.kind: form (the paper's task, default) | move (the formed formation "
+                   "travels to a goal region; the deep methods; docs/moving.md)")  # fmt: skip
     _add_family_options(t)
     t.add_argument("--out", required=True, help="run folder")
     resume_free = "; ".join(

@@ -77,7 +77,9 @@ def test_train_render_and_resume(tmp_path):
     assert s2["team_steps_after"] == s["team_steps_after"]
 
 
-@pytest.mark.parametrize("what", ["roi", "exp1", "exp2", "exp3", "sensitivity"])
+# sensitivity (the longest part, about 25 s) under -m slow
+@pytest.mark.parametrize("what", ["roi", "exp1", "exp2", "exp3",
+                                  pytest.param("sensitivity", marks=pytest.mark.slow)])  # fmt: skip
 def test_reproduce_parts(tmp_path, what):
     args = [
         "reproduce",

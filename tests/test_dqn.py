@@ -341,7 +341,7 @@ def test_the_compact_replay_rebuilds_the_stored_observations():
     plain.close()
     flat = data.reshape(-1)
     n = flat.shape[0]
-    compact = CompactReplay(1000, 16, plain.env.observer, len(plain.worlds), 40, "cpu")
+    compact = CompactReplay(1000, 16, plain.env, len(plain.worlds), "cpu")
     compact.extend({
         "map": flat["map_index"][:, 0], "pos": flat["agents", "cell"], "taken": flat["taken"],
         "step": flat["step_index"][:, 0], "terminated": flat["agents", "terminated"][..., 0],
@@ -365,7 +365,7 @@ def test_a_compact_replay_checkpoint_is_checked_and_the_ring_keeps_the_newest():
         run.store(next(run.batches()))
     assert len(run.replay) == 50 and run.replay.write_count == 128
     d = run.replay.state_dict()
-    other = CompactReplay(50, 16, run.env.observer, len(run.worlds), 40, "cpu")
+    other = CompactReplay(50, 16, run.env, len(run.worlds), "cpu")
     other.load_state_dict(d)
     assert all(torch.equal(a, b) for a, b in zip(other.fields.values(), run.replay.fields.values()))
     for name, bad in (("pos", 10**6), ("map", -1), ("action", 9), ("step", 10**4)):
@@ -391,7 +391,10 @@ def test_epsilon_annealing_in_one_loop_is_egreedys():
             assert torch.equal(a.eps, b.eps)
 
 
-@pytest.mark.parametrize("collector", ["multi-sync", "multi-async"])
+# multi-async under -m slow (the suite's time budget; both collectors share the code tested here)
+@pytest.mark.parametrize(
+    "collector", ["multi-sync", pytest.param("multi-async", marks=pytest.mark.slow)]
+)
 def test_multi_process_collection_trains(collector):
     """TorchRL's multi-process collectors (2 workers, each with its own worlds and seed) feed the
     same loop; the workers act with the weights of the last update."""
@@ -403,6 +406,7 @@ def test_multi_process_collection_trains(collector):
         tiny(collector=collector, loop="fused")  # the fused loop collects in this process
 
 
+@pytest.mark.slow  # starts a local Ray cluster (about 30 s)
 def test_collection_on_a_local_ray_cluster():
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -423,3 +427,16 @@ def test_a_deep_run_logs_tensorboard_events_as_tabular_runs_do(tmp_path):
         f"train/{m}" for m in ("team_steps", "success", "on_targets", "epsilon", "loss")
     } <= tags
     assert len(acc.Scalars("train/team_steps")) >= 1
+
+
+def test_swarmq_renders_a_deep_run(tmp_path):
+    """``swarmq render --run`` on a deep run: its greedy episode on a held-out map."""
+    from swarmq_torch.runs.render import render_run
+
+    cfg = tiny(frames=256, eval_maps=1, learning_starts=128)
+    train(cfg, out=tmp_path / "run")
+    png = render_run(tmp_path / "run", tmp_path / "ep.png", trial=1)
+    gif = render_run(tmp_path / "run", tmp_path / "ep.gif", trial=0, max_frames=5)
+    assert png.stat().st_size > 0 and gif.stat().st_size > 0
+    with pytest.raises(ConfigError, match="^trial: "):
+        render_run(tmp_path / "run", tmp_path / "x.png", trial=-1)

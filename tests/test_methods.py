@@ -140,3 +140,15 @@ def test_sie_shares_only_at_period_boundaries(period):
             seen.append(same)
             assert same == ((e + 1) % period == 0), (e, same)
     assert any(seen) and (period == 1 or not all(seen))
+
+
+@pytest.mark.parametrize("family", ["tabular", "deep"])
+def test_every_hook_of_every_family_resolves(family):
+    """Each ``"module:attr"`` the registry names is importable: a renamed or deleted function is a
+    failing test, not a traceback when a user first renders or evaluates a run."""
+    from swarmq_torch.learn import registry
+
+    fam = registry.FAMILIES[family]
+    for hook in ("trainer", "evaluator", "loader", "trajectory", "start_files"):
+        if getattr(fam, hook) is not None:
+            assert callable(fam.load(hook)), hook

@@ -132,16 +132,20 @@ def test_leader_keeps_the_formation_closer_than_independent_paths():
     assert all(s["makespan"] <= r["makespan"] for s, r in zip(rows["shortest"], rows["leader"]))
 
 
-def test_the_task_kind_move_has_an_env_and_no_learner_yet(tmp_path):
-    from swarmq_torch import TrainConfig, train
+def test_the_task_kind_move_has_an_env_and_refuses_the_tabular_methods(tmp_path):
+    from swarmq_torch import TrainConfig
     from swarmq_torch.envs.formation import FormationEnv
 
     t = TaskConfig(kind="move", move={"goal_x": 0})
     assert t.move == MoveConfig(goal_x=0)
     with pytest.raises(ConfigError, match="move: a move table is for kind=move"):
         TaskConfig(move={"goal_x": 0})
-    with pytest.raises(ConfigError, match="task.kind: no learner takes kind=move"):
-        train(TrainConfig(task=t, trials=1, episodes=1))
+    with pytest.raises(ConfigError, match="task.kind: the tabular methods learn kind=form"):
+        TrainConfig(task=t, trials=1, episodes=1)
+    with pytest.raises(ConfigError, match="^obs: kind=move observes the local view"):
+        TaskConfig(kind="move", obs="coords")
+    with pytest.raises(ConfigError, match="^roi_border: kind=move"):
+        TaskConfig(kind="move", roi_border="wall")
     assert type(FormationEnv.from_config(t)).__name__ == "MoveEnv"
 
 

@@ -63,6 +63,7 @@ def test_switching_backend_mid_run_is_bit_identical(monkeypatch, method, after):
     assert run_hash(res) == PINNED[method]  # = the numba-only and the torch-only runs
 
 
+@pytest.mark.slow  # compiles the kernel from a cold cache in a subprocess (about 30 s)
 def test_a_cold_cache_really_starts_on_torch_and_ends_on_numba(tmp_path):
     from swarmq_torch.bench import cold_cache_env
 

@@ -484,10 +484,33 @@ class FormationEnv(EnvBase):
         self.trajectory.append(self.pos.clone())
         return out, r, bonus
 
+    @property
+    def obs_size(self) -> int:
+        """F, the features of one agent's ``("agents", "observation")``."""
+        return self.observer.size
+
+    def obs_state(self) -> dict[str, torch.Tensor]:
+        """The world state an observation is a function of, besides the map (what the deep loop's
+        compact replay stores, :meth:`observe_state` rebuilds the observation from it)."""
+        return {"pos": self.pos, "taken": self.taken, "step": self.steps}
+
+    def obs_state_spec(self) -> dict[str, tuple[tuple, torch.dtype, int | None]]:
+        """``{field: (shape of one world's, storage dtype, largest value or None)}`` of
+        :meth:`obs_state`."""
+        K = self.n_agents
+        return {"pos": ((K,), torch.int32, self.tables.n_states - 1),
+                "taken": ((K,), torch.bool, None),
+                "step": ((), torch.int32, self.max_steps)}  # fmt: skip
+
+    def observe_state(self, map_idx: torch.Tensor, state: dict) -> dict:
+        """The observation entries (``"observation"`` ``[N, K, F]``, and ``"view"``, ``"vector"``
+        for the local view) of the states ``state`` (:meth:`obs_state`'s fields, ``[N, ...]``) on
+        maps ``map_idx`` ``[N]``: a pure function of them."""
+        return self.observer(map_idx, state["pos"].long(), state["taken"], state["step"].long())
+
     def observation(self) -> dict:
-        """The agents' observation entries of the current state (``"observation"`` ``[B, K, F]``,
-        and ``"view"``, ``"vector"`` for the local view)."""
-        return self.observer(self.map_idx, self.pos, self.taken, self.steps)
+        """The agents' observation entries of the current state."""
+        return self.observe_state(self.map_idx, self.obs_state())
 
     def observe(self) -> torch.Tensor:
         """``[B, K, F]`` the agents' observation of the current state."""

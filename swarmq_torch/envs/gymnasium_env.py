@@ -38,7 +38,7 @@ def observation_box(env: FormationEnv) -> spaces.Box:
     """One agent's observation space: every observation kind lies in ``[-1, K]`` (local view
     counts agents per cell, relative offsets and scaled coordinates lie in [-1, 1])."""
     high = float(max(env.n_agents, 1))
-    return spaces.Box(low=-1.0, high=high, shape=(env.observer.size,), dtype=np.float32)
+    return spaces.Box(low=-1.0, high=high, shape=(env.obs_size,), dtype=np.float32)
 
 
 def _world(world, fields: dict) -> WorldConfig | World:

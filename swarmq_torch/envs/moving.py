@@ -42,6 +42,7 @@ from torchrl.data import Unbounded
 from swarmq_torch.envs.formation import TASK_ENVS, FormationEnv
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim.moving import (
+    MOVE_FEATURES,
     N_MOVE_ACTIONS,
     STAY,
     MoveConfig,
@@ -99,13 +100,22 @@ class MoveEnv(FormationEnv):
     @classmethod
     def from_config(cls, task, batch_size=1, worlds=None, maps: list[MoveMap] | None = None,
                     resample_maps=None, **kw) -> MoveEnv:  # fmt: skip
-        """The env of a ``kind="move"`` task: its world as a moving-task map (``move_map``), or
-        ``maps`` (``worlds`` are refused: a moving-task map needs its goal slots)."""
-        if worlds is not None:
-            raise ValueError("worlds: a moving-task env takes maps= (MoveMap), not worlds")
+        """The env of a ``kind="move"`` task: ``maps`` (or ``worlds``, moving-task maps too: a
+        method's pool or evaluation maps), else with a distribution its training pool (a map drawn
+        per world at every reset), else its world as a moving-task map (``move_map``)."""
+        if worlds is not None and maps is not None:
+            raise ValueError("maps: give maps or worlds, not both")
+        maps = worlds if maps is None else maps
+        if maps is not None and not all(isinstance(m, MoveMap) for m in maps):
+            raise ValueError("worlds: a moving-task env takes moving-task maps (MoveMap), not "
+                             "worlds: task.map_set and task.train_pool give them")  # fmt: skip
         move = task.move or MoveConfig()
+        if resample_maps is None:
+            resample_maps = maps is None and task.maps is not None
         if maps is None:
-            maps = [move_map(task.make_world(), move)]
+            maps = (
+                task.train_pool() if task.maps is not None else [move_map(task.make_world(), move)]
+            )
         return cls(maps, batch_size=batch_size, move=move, max_steps=task.max_steps,
                    agent_blocking=task.agent_blocking, view_radius=task.view_radius,
                    resample_maps=bool(resample_maps), **kw)  # fmt: skip
@@ -159,7 +169,10 @@ class MoveEnv(FormationEnv):
 
     def fit(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(D [B], slots [B, K, 2])``: the deviation now and the slots it fits."""
-        D, v = formation_fit(self.xy(self.pos), self._offsets)
+        return self._fit(self.pos)
+
+    def _fit(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        D, v = formation_fit(self.xy(pos), self._offsets)
         return D, v + self._offsets
 
     def action_mask(self) -> torch.Tensor:
@@ -203,14 +216,26 @@ class MoveEnv(FormationEnv):
         st.taken.copy_(torch.where(w, home, st.taken))
         st.finish_step.copy_(torch.where(w, torch.where(home, st.step[:, None], 0), st.finish_step))
 
-    def observation(self) -> dict:
-        d = super().observation()
+    @property
+    def obs_size(self) -> int:
+        return self.observer.size + MOVE_FEATURES
+
+    def obs_state(self) -> dict[str, torch.Tensor]:
+        return {**super().obs_state(), "stage": self.stage}
+
+    def obs_state_spec(self) -> dict:
+        return {**super().obs_state_spec(), "stage": ((), torch.int32, self.n_stages - 1)}
+
+    def observe_state(self, map_idx: torch.Tensor, state: dict) -> dict:
+        d = super().observe_state(map_idx, state)
         W, H = self.tables.width, self.tables.height
         scale = torch.tensor([W, H], dtype=torch.float32, device=self.device)
-        p = self.xy(self.pos)
-        D, slots = self.fit()
+        pos = state["pos"].long()
+        p = self.xy(pos)
+        _, slots = self._fit(pos)
         slot = (slots - p).float() / scale
-        goal = (self.xy(self.goal()) - p).float() / scale
+        goal_cells = self._stage_cells[map_idx, state["stage"].long()]
+        goal = (self.xy(goal_cells) - p).float() / scale
         d["observation"] = torch.cat([d["observation"], slot, goal], -1)
         d["slot_offset"], d["goal_offset"] = slot, goal
         return d
@@ -243,33 +268,41 @@ Policy = Callable[[torch.Tensor, int, torch.Tensor], torch.Tensor]
 
 @torch.no_grad()
 def run_episodes(make_policy, maps: list[MoveMap], max_steps: int, agent_blocking: bool = False,
-                 chunk: int = 100, on_step=None) -> list[dict]:  # fmt: skip
-    """One episode of the policy ``make_policy(maps, tables) -> Policy`` on every map (one shape),
+                 chunk: int = 100, on_step=None, **env_kw) -> list[dict]:  # fmt: skip
+    """One episode of the policy ``make_policy(maps, tables) -> Policy`` (or of
+    ``make_policy.bind(env)``, a policy that reads the env's observation) on every map (one shape),
     ``chunk`` maps at a time; one row of :data:`~swarmq_torch.sim.moving.MOVE_METRICS` per map.
-    ``on_step(env)`` is called at the start and after every step (e.g. to draw frames)."""
+    ``on_step(env)`` is called at the start and after every step (e.g. to draw frames); ``env_kw``
+    go to the env (``view_radius``, ``move``, ``device``)."""
     rows: list[dict] = []
     for lo in range(0, len(maps), chunk):
         part = maps[lo : lo + chunk]
-        rows += _run_chunk(make_policy, part, max_steps, agent_blocking, on_step)
+        rows += _run_chunk(make_policy, part, max_steps, agent_blocking, on_step, env_kw)
     return rows
 
 
 def _run_chunk(make_policy, part: list[MoveMap], max_steps: int, blocking: bool,
-               on_step=None) -> list[dict]:  # fmt: skip
-    env = MoveEnv(part, batch_size=len(part), max_steps=max_steps, agent_blocking=blocking)
-    policy = make_policy(part, env.tables)
+               on_step, env_kw: dict) -> list[dict]:  # fmt: skip
+    env = MoveEnv(part, batch_size=len(part), max_steps=max_steps, agent_blocking=blocking,
+                  **env_kw)  # fmt: skip
+    policy = (
+        make_policy.bind(env) if hasattr(make_policy, "bind") else make_policy(part, env.tables)
+    )
     watch = on_step or (lambda env: None)
     watch(env)
     B, K = env.pos.shape
-    makespan = torch.full((B,), max_steps, dtype=torch.int64)
-    dev_sum, dev_max, exact, steps = (torch.zeros(B, dtype=torch.int64) for _ in range(4))
+    dev = env.device
+    makespan = torch.full((B,), max_steps, dtype=torch.int64, device=dev)
+    dev_sum, dev_max, exact, steps = (
+        torch.zeros(B, dtype=torch.int64, device=dev) for _ in range(4)
+    )
     for t in range(1, max_steps + 1):
         running = ~env.over
         env.advance(policy(env.pos.clone(), t - 1, env.stage.clone()))
-        dev, _ = env.fit()
-        dev_sum += torch.where(running, dev, 0)
-        dev_max = torch.where(running, torch.maximum(dev_max, dev), dev_max)
-        exact += (running & (dev == 0)).long()
+        D, _ = env.fit()
+        dev_sum += torch.where(running, D, 0)
+        dev_max = torch.where(running, torch.maximum(dev_max, D), dev_max)
+        exact += (running & (D == 0)).long()
         steps += running.long()
         ok = env.flags()[0][:, 0]
         makespan = torch.where(running & ok, t, makespan)

@@ -61,7 +61,7 @@ class FormationParallelEnv(ParallelEnv):
         self.inert_agents = inert_agents
         self.possible_agents = list(self._env.agent_names)
         self.agents: list[str] = []
-        F, K = self._env.observer.size, self._env.n_agents
+        F, K = self._env.obs_size, self._env.n_agents
         high = float(max(K, 1))
         self._obs_space = spaces.Box(low=-1.0, high=high, shape=(F,), dtype=np.float32)
         self._act_space = spaces.Discrete(env.n_actions)

@@ -11,12 +11,13 @@ from swarmq_torch.sim.metrics import map_row
 
 @torch.no_grad()
 def greedy_episodes(policy, worlds, task, device="cpu", chunk: int = 100,
-                    explore: bool = False) -> list[dict]:  # fmt: skip
+                    explore: bool = False, on_step=None) -> list[dict]:  # fmt: skip
     """One episode of ``policy`` (a TensorDict module writing ``("agents", "action")``, or a planner
     whose ``bind(env)`` gives the policy of each env, :mod:`swarmq_torch.envs.planner`) on every map
     of ``worlds`` (one shape), under ``task``'s rules (a resolved task: rewards, step limit, blocking,
     observation); maps are batched ``chunk`` at a time. ``explore``: run the policy's exploration
-    (an epsilon-greedy policy) instead of its deterministic mode. Returns one metrics row per map."""
+    (an epsilon-greedy policy) instead of its deterministic mode; ``on_step(env)`` is called after
+    the reset and after every step. Returns one metrics row per map."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from swarmq_torch.envs.formation import FormationEnv
@@ -27,10 +28,13 @@ def greedy_episodes(policy, worlds, task, device="cpu", chunk: int = 100,
         part = worlds[lo : lo + chunk]
         env = FormationEnv.from_config(task, batch_size=len(part), worlds=part, device=device)
         td = env.reset()
+        watch = on_step or (lambda env: None)
+        watch(env)
         act = policy.bind(env) if hasattr(policy, "bind") else policy
         with set_exploration_type(mode):
             while not bool(env.over.all()):
                 td = env.step(act(td))["next"]
+                watch(env)
         rows += episode_rows(env, part)
     return rows
 

@@ -66,11 +66,13 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
     info = folder.run_info() or {}
     req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where)
     worlds, rows, extra = ck.family.load("evaluator")(ck.config, ck.payload, req)
+    task = ck.config.task
     per_map = [{"map": i, "seed": None if w is None else int(w.seed), **r}
                for i, (w, r) in enumerate(zip(worlds, rows))]  # fmt: skip
-    rep = {"run": str(run), "method": ck.config.method, "maps": maps or ck.family.default_maps,
-           "episodes": episodes, **summarise(rows), **extra, "per_map": per_map}  # fmt: skip
-    if extra.get("agent_blocking"):
+    rep = {"run": str(run), "method": ck.config.method, "task": task.kind,
+           "maps": maps or ck.family.default_maps, "episodes": episodes,
+           **summarise(rows, task.metrics), **extra, "per_map": per_map}  # fmt: skip
+    if extra.get("agent_blocking") and task.kind == "form":
         rep.update(blocking_report(worlds, rows))
     if info.get("status") != "finished":
         unit = ck.family.unit

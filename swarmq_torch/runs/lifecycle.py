@@ -119,10 +119,6 @@ def train(cfg, out=None, resume: bool = False, force: bool = False, progress: bo
     TorchRL's loggers under ``out/logs``. Returns the family's result."""
     cfg = cfg.checked()
     family = registry.family_of(cfg)
-    if cfg.task.kind != "form":
-        raise _err("task.kind", f"no learner takes kind={cfg.task.kind} yet; its baselines run "
-                                "through swarmq evaluate --task move --policy shortest|leader "
-                                "(docs/moving.md)")  # fmt: skip
     if resume and force:
         raise _err("resume", "resume and force: give one (continue the run, or start it over)")
     if resume and out is None:

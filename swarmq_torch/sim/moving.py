@@ -44,6 +44,8 @@ from swarmq_torch.sim.world import MAX_SIDE, World, WorldConfig, layout_on
 STAY = 4
 N_MOVE_ACTIONS = 5
 MOVE_STARTS = ("formed", "base")
+#: Features the moving task's observation adds after the local view: slot_offset and goal_offset.
+MOVE_FEATURES = 4
 MOVE_METRICS = ("success_rate", "makespan", "sum_of_costs", "formation_deviation", "max_deviation",
                 "exact_share", "moves", "stages_done")  # fmt: skip
 
@@ -135,6 +137,10 @@ def move_map(world: World, move: MoveConfig, clear: str = "cells") -> MoveMap:
     starts = world.starts.copy() if move.start == "base" else slots.copy()
     w = dataclasses.replace(world, obstacles=obst, starts=starts)
     H, S = w.height, w.n_states
+    every = np.concatenate([starts, *stages])
+    one = bfs_fields(obst[None], every[None, :1])[0, 0]  # one flood from one cell: the usual case
+    if (one[every[:, 0] * H + every[:, 1]] < S).all():
+        return MoveMap(w, np.stack(stages), slots - slots[0])
     k = np.arange(len(slots))
     for cells in stages:
         far = bfs_fields(obst[None], cells[None])[0][k, starts[:, 0] * H + starts[:, 1]]
@@ -172,10 +178,17 @@ def move_maps(spec: str, n: int, move: MoveConfig) -> list[MoveMap]:
         raise _err("maps", f"{spec!r} is no map set of the moving task; sets: "
                            f"{', '.join([*MOVE_SETS, *families.FAMILIES])}")  # fmt: skip
     clear = families.FAMILIES[name].clear
+    return first_movable(lambda i: families.family_map(name, split, i), n, move, clear, spec)
+
+
+def first_movable(draw, n: int, move: MoveConfig, clear: str, spec: str) -> list[MoveMap]:
+    """The first ``n`` of the maps ``draw(0), draw(1), ...`` made moving-task maps (``clear`` as in
+    :func:`move_map`); a map whose slots cannot be reached from the starts is skipped and the next
+    one taken, up to ``10 n + 10`` draws (then refused, naming ``maps``)."""
     out, i = [], 0
     while len(out) < n and i < 10 * n + 10:
         try:
-            out.append(move_map(families.family_map(name, split, i), move, clear))
+            out.append(move_map(draw(i), move, clear))
         except ValueError as e:
             if not str(e).startswith("move:"):
                 raise
@@ -183,6 +196,11 @@ def move_maps(spec: str, n: int, move: MoveConfig) -> list[MoveMap]:
     if len(out) < n:
         raise _err("maps", f"{spec}: only {len(out)} of the first {i} maps let the formation move")
     return out
+
+
+def pool_worlds(pool: list) -> list[World]:
+    """The worlds of a pool of maps (``World`` or ``MoveMap``)."""
+    return [m.world if isinstance(m, MoveMap) else m for m in pool]
 
 
 def _drawn_move_map(name: str, split: str, i: int, move: MoveConfig) -> MoveMap:

@@ -12,8 +12,15 @@ default). :meth:`TaskConfig.resolved` fills them in, so the task a run writes do
 
 Kinds: ``form`` (phase 1 of formation control, the paper's task: every agent takes a target of the
 formation in the region of interest) and ``move`` (phase 2: the formed formation travels to a goal
-region and arrives formed, :mod:`swarmq_torch.sim.moving`; its baselines run through ``swarmq
-evaluate --task move``, and no learner takes it yet: a run of it is refused, naming ``task.kind``).
+region and arrives formed, :mod:`swarmq_torch.sim.moving`). A ``move`` task's maps are moving-task
+maps (:class:`~swarmq_torch.sim.moving.MoveMap`): with ``maps`` the distribution draws the worlds (the
+training pool, the held-out set) and each is made a moving-task map with its goal region cleared
+(a world whose slots cannot be reached is skipped and the next seed taken); the named sets of
+:data:`~swarmq_torch.sim.moving.MOVE_SETS` and the map families serve as evaluation sets. Its rewards
+are ``move``'s weights (``rewards`` is not read), its observation is the local view plus the slot
+and goal offsets, and its actions add stay. The deep methods learn it (``swarmq train --task
+move``); the tabular ones are refused, naming ``task.kind`` (its tabular learner is ``sql-move``,
+``swarmq evaluate --task move --policy sql-move``).
 """
 
 from __future__ import annotations
@@ -36,9 +43,10 @@ from swarmq_torch.config import (
 from swarmq_torch.config import err as _err
 from swarmq_torch.sim.dynamics import ROI_BORDERS, RewardScheme, sql_rewards
 from swarmq_torch.sim.maps import MapDistribution
-from swarmq_torch.sim.moving import MoveConfig
-from swarmq_torch.sim.observations import OBS_KINDS
-from swarmq_torch.sim.world import World, WorldConfig, make_world
+from swarmq_torch.sim.metrics import EVAL_METRICS
+from swarmq_torch.sim.moving import MOVE_FEATURES, MOVE_METRICS, N_MOVE_ACTIONS, MoveConfig
+from swarmq_torch.sim.observations import OBS_KINDS, observation_size
+from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
 TASK_KINDS = ("form", "move")
 #: Named map sets of ``swarmq evaluate --maps`` (besides a PATH of map files).
@@ -52,7 +60,7 @@ class TaskConfig(ConfigBase):
 
     kind: str = checked("form", Choice(choices=TASK_KINDS))
     """form: every agent takes a target of the formation in the ROI (the paper's task) | move: the
-    formed formation travels to the goal region of ``move`` (no learner yet; docs/moving.md)."""
+    formed formation travels to the goal region of ``move`` (deep methods; docs/moving.md)."""
     world: WorldConfig = checked(check=Nested(WorldConfig, "world fields"), factory=WorldConfig)
     """The map (grid, base, ROI, formation, obstacles); with ``maps``, the layout every map shares
     (its obstacles are drawn by the distribution)."""
@@ -85,6 +93,11 @@ class TaskConfig(ConfigBase):
         self.reward_scheme()  # validates the keys and values of rewards
         if self.move is not None and self.kind != "move":
             raise _err("move", f"a move table is for kind=move, not kind={self.kind}")
+        if self.kind == "move" and self.obs != "local":
+            raise _err("obs", f"kind=move observes the local view and the slot and goal offsets; "
+                              f"got obs={self.obs!r}")  # fmt: skip
+        if self.kind == "move" and self.roi_border == "wall":
+            raise _err("roi_border", "kind=move: the formation leaves the ROI; wall cannot hold")
         if self.maps is not None and self.world._map_rows() is not None:
             raise _err(
                 "maps",
@@ -119,21 +132,71 @@ class TaskConfig(ConfigBase):
         except ConfigError as e:
             raise e.within("world") from None
 
-    def train_pool(self) -> list[World]:
-        """The distribution's training pool (errors name the ``task.`` field)."""
+    @property
+    def n_actions(self) -> int:
+        """Actions per agent: the four moves, and stay for kind=move."""
+        return N_MOVE_ACTIONS if self.kind == "move" else N_ACTIONS
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """The per-map metrics of an episode of this task."""
+        return MOVE_METRICS if self.kind == "move" else EVAL_METRICS
+
+    def observation_size(self, world: World) -> int:
+        """F, the features of one agent's observation on maps of ``world``'s shape."""
+        F = observation_size(self.obs, world.n_states, world.n_agents, self.view_radius)
+        return F + MOVE_FEATURES if self.kind == "move" else F
+
+    def train_pool(self) -> list:
+        """The distribution's training pool, ``World``s (kind=form) or ``MoveMap``s (kind=move;
+        errors name the ``task.`` field)."""
         from swarmq_torch.sim import maps
 
         try:
+            if self.kind == "move":
+                return self._move_split("train", self.maps.n_train)
             return maps.train_maps(self.world, self.maps)
         except ConfigError as e:
             raise e.within("task") from None
+
+    def _move_split(self, split: str, n: int) -> list:
+        """The first ``n`` worlds of the distribution's ``split`` (train or heldout) that the
+        formation can move across, as moving-task maps (goal region cleared)."""
+        from swarmq_torch.sim import maps, moving
+
+        d = self.maps
+        if d is None:
+            raise _err("maps", f"{split!r} needs a distribution of maps (task.maps)")
+        if split == "train":
+            rng = (d.density_min, d.density_max)
+            seed = lambda i: maps.train_seed(d.seed, i)  # noqa: E731
+        else:
+            rng, seed = d.heldout_range(), maps.heldout_seed
+        draw = lambda i: maps.make_map(self.world, seed(i), rng, False)  # noqa: E731
+        return moving.first_movable(draw, n, self.move or MoveConfig(), "areas", f"{split} maps")
+
+    def _move_set(self, name: str, n: int | None) -> list:
+        from swarmq_torch.sim import families, maps, moving
+
+        move = self.move or MoveConfig()
+        if name in ("heldout", "train"):
+            default = 100 if name == "heldout" or self.maps is None else self.maps.n_train
+            return self._move_split(name, default if n is None else n)
+        if name.partition(":")[0] in (*moving.MOVE_SETS, *families.FAMILIES):
+            return moving.move_maps(name, 100 if n is None else n, move)
+        found = [maps.paper_map()] if name == "paper" else maps.load_maps(name)
+        return [moving.move_map(w, move, "areas") for w in found[:n]]
 
     def map_set(self, name: str, n: int | None = None) -> list[World]:
         """The maps of ``name``: ``heldout`` (the distribution's held-out set, 100 by default),
         ``train`` (its training pool), ``paper`` (the paper's map), a map family ``NAME[:SPLIT]``
         (:mod:`~swarmq_torch.sim.families`, 100 by default), or a PATH of map files
-        (:func:`~swarmq_torch.sim.maps.load_maps`); the first ``n``."""
+        (:func:`~swarmq_torch.sim.maps.load_maps`); the first ``n``. For kind=move, the same names
+        give moving-task maps, and the sets of :data:`~swarmq_torch.sim.moving.MOVE_SETS` too."""
         from swarmq_torch.sim import families, maps
+
+        if self.kind == "move":
+            return self._move_set(name, n)
 
         if families.parse_set(name) is not None:
             return families.family_maps(name, n)

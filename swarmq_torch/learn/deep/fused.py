@@ -23,7 +23,6 @@ import torch
 import torch.nn.functional as F
 
 from swarmq_torch.learn.deep.networks import mlp_forward
-from swarmq_torch.sim.world import N_ACTIONS
 
 
 def burn_collector_draws(run) -> None:
@@ -31,27 +30,27 @@ def burn_collector_draws(run) -> None:
     the first observation), so the fused run's generator is where the plain run's is."""
     B, K = run.cfg.num_envs, run.K
     torch.rand((B, K), device=run.device)
-    torch.randint(0, N_ACTIONS, (B, K), device=run.device)
+    torch.randint(0, run.env.n_actions, (B, K), device=run.device)
 
 
 @torch.no_grad()
 def collect(run) -> dict:
     """``steps_per_batch`` steps of every world: ``{field: [B, T, ...]}`` of the compact replay's
     fields and the episode ends (``done``, ``success``, ``on_targets``, ``next_step``)."""
-    env, cfg, B, K = run.env, run.cfg, run.cfg.num_envs, run.K
+    env, cfg, B, K, A = run.env, run.cfg, run.cfg.num_envs, run.K, run.env.n_actions
     out: dict[str, list] = {}
     for _ in range(cfg.steps_per_batch):
-        rec = {"map": env.map_idx.clone(), "pos": env.pos.clone(), "taken": env.taken.clone(),
-               "step": env.steps.clone(), "terminated": env.finished.clone()}  # fmt: skip
+        rec = {k: v.clone() for k, v in env.obs_state().items()}
+        rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
         greedy = mlp_forward(run.online, run.shared, run.obs).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
-        rand = torch.randint(0, N_ACTIONS, (B, K), device=run.device)
+        rand = torch.randint(0, A, (B, K), device=run.device)
         action = torch.where(explore, rand, greedy)
         _, reward, _ = env.advance(action)
         term_w, trunc_w, a_term, a_trunc = env.flags()
         done = (term_w | trunc_w)[:, 0]
-        rec.update(action=action, reward=reward, next_pos=env.pos.clone(),
-                   next_taken=env.taken.clone(), next_step=env.steps.clone(),
+        rec.update({f"next_{k}": v.clone() for k, v in env.obs_state().items()})
+        rec.update(action=action, reward=reward,
                    next_terminated=a_term[..., 0].clone(), next_done=(a_term | a_trunc)[..., 0],
                    done=done, success=term_w[:, 0], on_targets=env.taken.sum(-1))  # fmt: skip
         if bool(done.any()):

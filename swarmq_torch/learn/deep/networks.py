@@ -35,14 +35,15 @@ VALUE_KEY = ("agents", "action_value")
 ACTION_KEY = ("agents", "action")
 
 
-def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth: int, device=None):
+def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth: int, device=None,
+                  n_actions: int = N_ACTIONS):  # fmt: skip
     """``[*, K, F] -> [*, K, A]`` Q-values: ``K`` MLPs (or one, ``shared``) of ``depth`` hidden layers
     of ``hidden`` units with ReLU."""
     from torchrl.modules import MultiAgentMLP
 
     net = MultiAgentMLP(
         n_agent_inputs=n_inputs,
-        n_agent_outputs=N_ACTIONS,
+        n_agent_outputs=n_actions,
         n_agents=n_agents,
         centralised=False,
         share_params=shared,
@@ -112,13 +113,14 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
     ``epsilon`` epsilon-greedy. ``n_inputs`` is the observation size of the task it acts in."""
     from torchrl.data import Categorical, Composite
 
-    value = value_network(n_inputs, n_agents, cfg.spec.shared, cfg.hidden, cfg.depth, cfg.device)
+    A = cfg.task.n_actions
+    value = value_network(n_inputs, n_agents, cfg.spec.shared, cfg.hidden, cfg.depth, cfg.device, A)
     try:
         value.load_state_dict(weights)
     except RuntimeError as e:
         raise ValueError(f"checkpoint: the value network does not load ({e})") from None
     K = n_agents
-    spec = Composite(agents=Composite(action=Categorical(N_ACTIONS, shape=(K,)), shape=(K,)))
+    spec = Composite(agents=Composite(action=Categorical(A, shape=(K,)), shape=(K,)))
     policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1)
     return explorer if epsilon > 0 else policy
 

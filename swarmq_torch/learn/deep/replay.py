@@ -4,7 +4,8 @@
 ``Collector`` collected (both observations of every transition, float32): the plain loop.
 
 ``CompactReplay`` holds each world transition as the state it was made in: the map, the agents'
-cells, the taken targets and the step before and after, the actions, rewards and flags (about 300
+cells, the taken targets and the step (and the stage, in the moving task: the env's
+``obs_state``) before and after, the actions, rewards and flags (about 300
 bytes for 16 agents, against 52 kB for the two observations). The observations are rebuilt when a
 batch is sampled, by the env's own observer: an observation is a pure function of that state, so the
 rebuilt batch is the stored one, bit for bit (tested). It samples and writes as TorchRL's storage does
@@ -74,7 +75,7 @@ class TorchRLReplay:
     def load_state_dict(self, d: dict) -> None:
         self.buffer.load_state_dict(d)
 
-    def check(self, K: int, F: int, where: str) -> None:
+    def check(self, K: int, F: int, where: str, n_actions: int = N_ACTIONS) -> None:
         """A loaded buffer must hold world transitions of this run's shape, with actions in range
         and finite observations and rewards, before a loss reads them."""
         n = len(self.buffer)
@@ -92,39 +93,40 @@ class TorchRLReplay:
                     f"{where}: replay {'.'.join(key)}: holds a value that is not finite"
                 )
         a = items["agents", "action"]
-        if bool(((a < 0) | (a >= N_ACTIONS)).any()):
-            raise ValueError(f"{where}: replay agents.action: an action outside 0..{N_ACTIONS - 1}")
+        if bool(((a < 0) | (a >= n_actions)).any()):
+            raise ValueError(f"{where}: replay agents.action: an action outside 0..{n_actions - 1}")
 
 
-def compact_fields(K: int) -> dict[str, tuple[tuple, torch.dtype]]:
-    """``{field: (shape of one transition, dtype)}`` of :class:`CompactReplay`."""
-    i32, b8 = torch.int32, torch.bool
+def compact_fields(K: int, state: dict) -> dict[str, tuple[tuple, torch.dtype]]:
+    """``{field: (shape of one transition, dtype)}`` of :class:`CompactReplay`: the map, the env's
+    observation state (``state``, :meth:`~swarmq_torch.envs.formation.FormationEnv.obs_state_spec`)
+    before and after (``next_``), the actions, rewards and flags."""
+    b8 = torch.bool
+    before = {k: (shape, dt) for k, (shape, dt, _hi) in state.items()}
     return {
-        "map": ((), i32),
-        "pos": ((K,), i32),
-        "taken": ((K,), b8),
-        "step": ((), i32),
+        "map": ((), torch.int32),
+        **before,
         "terminated": ((K,), b8),
         "action": ((K,), torch.uint8),
         "reward": ((K,), torch.float32),
-        "next_pos": ((K,), i32),
-        "next_taken": ((K,), b8),
-        "next_step": ((), i32),
+        **{f"next_{k}": v for k, v in before.items()},
         "next_terminated": ((K,), b8),
         "next_done": ((K,), b8),
     }
 
 
 class CompactReplay:
-    """World transitions as states, observations rebuilt on sampling (see the module docstring)."""
+    """World transitions as states, observations rebuilt on sampling by ``env.observe_state`` (see
+    the module docstring)."""
 
-    def __init__(self, capacity: int, batch_size: int, observer, n_maps: int, max_steps: int,
-                 device):  # fmt: skip
-        self.capacity, self.batch_size, self.observer = capacity, batch_size, observer
-        self.n_maps, self.max_steps, self.device = n_maps, max_steps, device
+    def __init__(self, capacity: int, batch_size: int, env, n_maps: int, device):
+        self.capacity, self.batch_size, self.env = capacity, batch_size, env
+        self.n_maps, self.device = n_maps, device
+        self.state = env.obs_state_spec()
+        self.spec = compact_fields(env.n_agents, self.state)
         self.fields = {
             k: torch.zeros((capacity, *shape), dtype=dt, device=device)
-            for k, (shape, dt) in compact_fields(observer.K).items()
+            for k, (shape, dt) in self.spec.items()
         }
         self.size = 0
         self.write_count = 0
@@ -161,9 +163,9 @@ class CompactReplay:
         """The transitions at ``idx`` with ``observation`` and ``next_observation`` ``[N, K, F]``."""
         d = {k: t[idx] for k, t in self.fields.items()}
         m = d["map"].long()
-        obs = self.observer(m, d["pos"].long(), d["taken"], d["step"].long())["observation"]
-        nxt = self.observer(m, d["next_pos"].long(), d["next_taken"], d["next_step"].long())
-        d["observation"], d["next_observation"] = obs, nxt["observation"]
+        obs = self.env.observe_state(m, {k: d[k] for k in self.state})
+        nxt = self.env.observe_state(m, {k: d[f"next_{k}"] for k in self.state})
+        d["observation"], d["next_observation"] = obs["observation"], nxt["observation"]
         d["action"] = d["action"].long()
         return d
 
@@ -187,7 +189,7 @@ class CompactReplay:
         if isinstance(w, bool) or not isinstance(w, int) or w < n:
             raise ValueError(f"replay write_count: expected an integer >= {n}, got {w!r}")
         fields = d.get("fields")
-        spec = compact_fields(self.observer.K)
+        spec = self.spec
         if not isinstance(fields, dict) or set(fields) != set(spec):
             raise ValueError("replay fields: not those of a compact replay")
         for k, (shape, dt) in spec.items():
@@ -200,21 +202,19 @@ class CompactReplay:
         self.size, self.write_count = n, w
 
     def _check_ranges(self, f: dict) -> None:
-        S = self.observer.S
-
         def within(name, lo, hi):
             t = f[name]
             if t.numel() and (int(t.min()) < lo or int(t.max()) > hi):
                 raise ValueError(f"replay {name}: holds values outside [{lo}, {hi}]")
 
         within("map", 0, self.n_maps - 1)
-        for name in ("pos", "next_pos"):
-            within(name, 0, S - 1)
-        for name in ("step", "next_step"):
-            within(name, 0, self.max_steps)
-        within("action", 0, N_ACTIONS - 1)
+        for k, (_shape, _dt, hi) in self.state.items():
+            if hi is not None:
+                within(k, 0, hi)
+                within(f"next_{k}", 0, hi)
+        within("action", 0, self.env.n_actions - 1)
         if not bool(torch.isfinite(f["reward"]).all()):
             raise ValueError("replay reward: holds a value that is not finite")
 
-    def check(self, K: int, F: int, where: str) -> None:
+    def check(self, K: int, F: int, where: str, n_actions: int = N_ACTIONS) -> None:
         """(checked when loaded)"""

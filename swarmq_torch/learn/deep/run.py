@@ -87,7 +87,7 @@ class DeepRun:
         )  # fmt: skip
         self.K = self.env.n_agents
         self.shaper = (
-            Shaping(self.worlds, cfg.shaping, cfg.gamma, self.device) if cfg.shaping else None
+            Shaping(self.env.worlds, cfg.shaping, cfg.gamma, self.device) if cfg.shaping else None
         )
         self._build_learner()
         self.counters = Counters(next_share=cfg.distill_every)
@@ -100,8 +100,8 @@ class DeepRun:
     def _build_learner(self) -> None:
         cfg, env = self.cfg, self.env
         spec = env.full_action_spec_unbatched
-        self.value = value_network(env.observer.size, self.K, cfg.spec.shared, cfg.hidden,
-                                   cfg.depth, self.device)  # fmt: skip
+        self.value = value_network(env.obs_size, self.K, cfg.spec.shared, cfg.hidden,
+                                   cfg.depth, self.device, env.n_actions)  # fmt: skip
         self.policy, self.explorer, self.egreedy = policy_modules(
             self.value, spec, cfg.eps0, cfg.eps_min, cfg.eps_frames
         )
@@ -111,8 +111,8 @@ class DeepRun:
         self.opt = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
         self.share_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.distill_lr)
         if self.fused:
-            self.replay = CompactReplay(cfg.buffer_size, cfg.batch_size, env.observer,
-                                        len(self.worlds), cfg.task.max_steps, self.device)  # fmt: skip
+            self.replay = CompactReplay(cfg.buffer_size, cfg.batch_size, env, len(self.worlds),
+                                        self.device)  # fmt: skip
         else:
             self.replay = TorchRLReplay(
                 cfg.buffer_size, cfg.batch_size, self.device, cfg.prioritized

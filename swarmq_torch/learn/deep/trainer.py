@@ -16,8 +16,8 @@ from swarmq_torch.learn.deep.loop import iterations
 from swarmq_torch.learn.deep.networks import greedy_policy
 from swarmq_torch.learn.deep.run import DeepRun
 from swarmq_torch.sim.maps import group_by_shape, heldout_seed, train_seed
-from swarmq_torch.sim.metrics import EVAL_METRICS, summarise
-from swarmq_torch.sim.observations import observation_size
+from swarmq_torch.sim.metrics import summarise
+from swarmq_torch.sim.moving import MoveConfig, pool_worlds
 from swarmq_torch.sim.world import worlds_hash
 
 #: Training episodes the progress line and the summary average over.
@@ -42,7 +42,11 @@ class DeepResult:
         line = (f"{s['method']}: {s['frames']} frames, {s['updates']} updates, "
                 f"{s['train_episodes']} episodes")  # fmt: skip
         h = s.get("heldout") or {}
-        if h:
+        if h and "makespan" in h:  # the moving task
+            line += (f"; held-out ({h['n_maps']} maps): success {h['success_rate']['mean']:.3f}, "
+                     f"makespan {h['makespan']['mean']:.1f}, deviation per step "
+                     f"{h['formation_deviation']['mean']:.3f}")  # fmt: skip
+        elif h:
             line += (f"; held-out ({h['n_maps']} maps): success {h['success_rate']['mean']:.3f}, "
                      f"team steps {h['team_steps']['mean']:.1f} (lower bound "
                      f"{h['lower_bound']['mean']:.1f})")  # fmt: skip
@@ -116,12 +120,12 @@ class DeepTrainer:
                 f"{r['team_steps']:.1f} success {r['success']:.2f}")  # fmt: skip
 
     def state_dict(self) -> dict:
-        return {**self.run.state_dict(), "pool_hash": worlds_hash(self.run.worlds)}
+        return {**self.run.state_dict(), "pool_hash": worlds_hash(pool_worlds(self.run.worlds))}
 
     def load_state_dict(self, d: dict, saved: DQNConfig, where: str) -> None:
         """Restore a checkpoint's payload, checked first: the training pool its config builds, every
         float finite, the networks, replay and env state of this run's shapes."""
-        if d.get("pool_hash") != worlds_hash(self.run.worlds):
+        if d.get("pool_hash") != worlds_hash(pool_worlds(self.run.worlds)):
             raise ValueError(f"{where}: its training maps differ from the ones its config builds "
                              "(an edited config?)")  # fmt: skip
         _check_finite(d, where)
@@ -129,7 +133,8 @@ class DeepTrainer:
             self.run.load_state_dict(d)
         except ValueError as e:
             raise ValueError(f"{where}: {e}") from None
-        self.run.replay.check(self.run.K, self.run.env.observer.size, where)
+        env = self.run.env
+        self.run.replay.check(self.run.K, env.obs_size, where, env.n_actions)
 
     def log_rows(self, lo: int, hi: int):
         """``(tag, value, frame)`` of the training episodes that ended in frames ``(lo, hi]``, and
@@ -150,8 +155,9 @@ class DeepTrainer:
         if evaluate_now and cfg.eval_maps:
             t = time.perf_counter()
             maps = cfg.task.map_set("heldout", cfg.eval_maps)
-            rows = greedy_rows(run.policy, maps, eval_task(cfg), run.device)
-            ev = {"maps": "heldout", "n_maps": cfg.eval_maps, **summarise(rows),
+            task = eval_task(cfg)
+            rows = greedy_rows(run.policy, maps, task, run.device)
+            ev = {"maps": "heldout", "n_maps": cfg.eval_maps, **summarise(rows, task.metrics),
                   "seconds": time.perf_counter() - t}  # fmt: skip
         K = run.K
         summary = {
@@ -177,7 +183,8 @@ class DeepTrainer:
 
 def start_files(cfg: DQNConfig) -> dict[str, str]:
     """``maps.json``: the training pool's seeds and the held-out seeds of the run (written at its
-    start, and checked when it is read back)."""
+    start, and checked when it is read back). For kind=move, the seeds of the maps the formation can
+    cross (the others are skipped), with the move table."""
     task = cfg.task
     n_held = max(cfg.eval_maps, 100)
     d = {
@@ -188,6 +195,12 @@ def start_files(cfg: DQNConfig) -> dict[str, str]:
         "heldout_density": list(task.maps.heldout_range()),
         "rule": "train seeds lie in [0, 2**31), held-out seeds in [2**31, 2**32) (sim/maps.py)",
     }
+    if task.kind == "move":
+        seeds = lambda pool: [int(w.seed) for w in pool_worlds(pool)]  # noqa: E731
+        d["train_seeds"] = seeds(task.train_pool())
+        d["heldout_seeds"] = seeds(task.map_set("heldout", n_held))
+        d["move"] = (task.move or MoveConfig()).to_dict()
+        d["rule"] += "; kind=move skips a seed whose map the formation cannot cross"
     return {"maps.json": json.dumps(d, indent=1)}
 
 
@@ -212,10 +225,44 @@ def eval_task(cfg: DQNConfig, agent_blocking: bool | None = None):
     return dataclasses.replace(task, max_steps=cfg.eval_max_steps, agent_blocking=blocking)
 
 
-def greedy_rows(policy, worlds, task, device, explore: bool = False) -> list[dict]:
+def greedy_rows(policy, maps, task, device, explore: bool = False, on_step=None) -> list[dict]:
+    """One episode of the network policy ``policy`` on every map of ``maps`` (one shape) under
+    ``task``: the env's episode metrics of the task's kind (``task.metrics``). ``on_step(env)`` is
+    called after the reset and after every step."""
+    if task.kind == "move":
+        from swarmq_torch.envs.moving import run_episodes
+
+        return run_episodes(NetworkMover(policy, explore), maps, task.max_steps,
+                            task.agent_blocking, on_step=on_step, view_radius=task.view_radius,
+                            move=task.move, device=device)  # fmt: skip
     from swarmq_torch.envs.rollout import greedy_episodes
 
-    return greedy_episodes(policy, worlds, task, device, explore=explore)
+    return greedy_episodes(policy, maps, task, device, explore=explore, on_step=on_step)
+
+
+@dataclass
+class NetworkMover:
+    """A network policy (a TensorDict module writing ``("agents", "action")``) as a policy of the
+    moving task's episodes: ``bind(env)`` acts on the env's observation."""
+
+    policy: object
+    explore: bool = False
+
+    def bind(self, env):
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        mode = ExplorationType.RANDOM if self.explore else ExplorationType.DETERMINISTIC
+        B = env.batch_size[0]
+
+        def act(pos, t, stage):
+            td = TensorDict({"agents": TensorDict({"observation": env.observe()},
+                                                  batch_size=[B, env.n_agents])},
+                            batch_size=[B], device=env.device)  # fmt: skip
+            with set_exploration_type(mode):
+                return self.policy(td)["agents", "action"]
+
+        return act
 
 
 @dataclass
@@ -239,12 +286,12 @@ class LoadedPolicy:
         """The greedy (or ``epsilon``-greedy) policy for maps of ``world``'s shape under ``task``
         (default: the run's evaluation task)."""
         cfg, task = self.config, task or eval_task(self.config)
+        world = pool_worlds([world])[0]
         K = world.n_agents
         if K != self.n_agents and not cfg.spec.shared:
             raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per agent "
                                f"for {self.n_agents} agents (dqn-shared runs take any K)")  # fmt: skip
-        F = observation_size(task.obs, world.n_states, K, task.view_radius)
-        return greedy_policy(self.weights, cfg, F, K, epsilon)
+        return greedy_policy(self.weights, cfg, task.observation_size(world), K, epsilon)
 
 
 def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict], dict]:
@@ -252,17 +299,41 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
     (default ``heldout``), each shape in its own env; returns ``(worlds, rows, report fields)``."""
     loaded = LoadedPolicy.from_payload(cfg, d, None, request.where)
     task = eval_task(cfg, request.agent_blocking)
-    worlds = cfg.task.map_set(request.maps or "heldout", request.n_maps)
+    maps = cfg.task.map_set(request.maps or "heldout", request.n_maps)
+    worlds = pool_worlds(maps)
     rows: list[dict] = [{}] * len(worlds)
     for _shape, idx in group_by_shape(worlds).items():
-        part = [worlds[i] for i in idx]
+        part = [maps[i] for i in idx]
         pol = loaded.policy(part[0], request.epsilon, task)
         torch.manual_seed(request.seed)  # the exploration's draws (epsilon > 0)
         reps = [greedy_rows(pol, part, task, cfg.device, explore=request.epsilon > 0)
                 for _ in range(request.episodes)]  # fmt: skip
         for j, i in enumerate(idx):
-            rows[i] = {k: sum(r[j][k] for r in reps) / request.episodes for k in EVAL_METRICS}
+            rows[i] = {k: sum(r[j][k] for r in reps) / request.episodes for k in task.metrics}
     return worlds, rows, {"agent_blocking": task.agent_blocking, "epsilon": request.epsilon}
+
+
+def greedy_trajectory(ck, index: int, seed: int):
+    """``(world, cells [T + 1, K], title)`` of the greedy episode on held-out map ``index`` (of the
+    task's kind: for kind=move, the moving task's episode)."""
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < 100_000:
+        raise _err("trial", f"the held-out map to show, in [0, 100000), got {index!r}")
+    cfg = ck.config
+    loaded = LoadedPolicy.from_payload(cfg, ck.payload, ck.run_id, ck.where)
+    m = cfg.task.map_set("heldout", index + 1)[index]
+    task = eval_task(cfg)
+    policy = loaded.policy(m, 0.0, task)
+    traj: list = []
+    torch.manual_seed(seed)
+    greedy_rows(policy, [m], task, cfg.device, on_step=lambda env: traj.append(env.pos[0].clone()))
+    tr = torch.stack(traj).cpu().numpy()
+    if task.kind == "move":  # drawn with the goal slots as its targets
+        from swarmq_torch.envs.moving import task_world
+
+        world = task_world(m)
+    else:
+        world = m
+    return world, tr, f"{cfg.method} greedy episode, held-out map {index}: {len(tr) - 1} steps"
 
 
 def _check_finite(d, where: str, path: str = "") -> None:

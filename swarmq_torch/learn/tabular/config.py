@@ -170,6 +170,11 @@ class TrainConfig(RunConfig):
 
     def __post_init__(self) -> None:
         validate_fields(self)
+        if self.task.kind != "form":
+            raise _err("task.kind", f"the tabular methods learn kind=form; for kind={self.task.kind} "
+                                    "the tabular learner is sql-move (swarmq evaluate --task move "
+                                    "--policy sql-move) and the deep methods train on it (swarmq "
+                                    "train --task move --method dqn-shared; docs/moving.md)")  # fmt: skip
         seed = self.task.world.seed
         if self.map_per_trial and seed + self.trials - 1 > SEED_MAX:
             raise _err(
