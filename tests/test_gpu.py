@@ -30,19 +30,22 @@ def test_cuda_matches_cpu(method):
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("kind", ["form", "move"])
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
-def test_deep_methods_train_and_evaluate_on_cuda(tmp_path, method):
-    from swarmq_torch.learn.deep.dqn import DQNConfig, train_dqn
+def test_deep_methods_train_and_evaluate_on_cuda(tmp_path, method, kind):
+    from swarmq_torch import DQNConfig
     from swarmq_torch.runs.evaluation import evaluate_run
 
-    cfg = DQNConfig(method=method, device="cuda", frames=2048, num_envs=8, max_steps=40,
-                    eval_max_steps=40, learning_starts=256, batch_size=16, hidden=32,
-                    view_radius=2, eval_maps=4, share_period=1, log_seconds=1e9,
-                    maps=dict(width=8, height=8, agents=2, n_train=16))  # fmt: skip
-    res = train_dqn(cfg, out=tmp_path / "run", progress=False)
+    task = dict(kind=kind, max_steps=40, view_radius=2, world=dict(width=8, height=8, agents=2),
+                maps=dict(n_train=16))  # fmt: skip
+    cfg = DQNConfig.from_dict(dict(method=method, device="cuda", frames=2048, num_envs=8,
+                                   eval_max_steps=40, learning_starts=256, batch_size=16,
+                                   hidden=32, eval_maps=4, distill_every=8, log_seconds=1e9,
+                                   task=task))  # fmt: skip
+    res = train(cfg, out=tmp_path / "run")
     assert next(res.value.parameters()).device.type == "cuda"
     rep = evaluate_run(tmp_path / "run", "heldout", 4)
-    assert rep["team_steps"]["n"] == 4
+    assert rep["success_rate"]["n"] == 4 and rep["task"] == kind
 
 
 @pytest.mark.gpu

@@ -246,6 +246,8 @@ def test_the_move_env_under_pettingzoos_api_test():
 
     pz = FormationParallelEnv(env=move_env(max_steps=30, render_mode="ansi"))
     assert pz.action_space("agent_0").n == 5
+    obs, _ = pz.reset(seed=0)
+    assert all(pz.observation_space(a).contains(o) for a, o in obs.items())  # F + 4 features
     parallel_api_test(pz, num_cycles=100)
     with pytest.raises(ValueError, match="env: give one env of batch_size=1"):
         FormationParallelEnv(env=move_env(batch_size=2))

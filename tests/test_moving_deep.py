@@ -109,3 +109,24 @@ def test_the_tabular_methods_refuse_the_moving_task_naming_the_field():
 
     with pytest.raises(ConfigError, match="^task.kind: the tabular methods learn kind=form"):
         TrainConfig.from_dict({"method": "sql-sie", "task": {"kind": "move"}})
+
+
+def test_the_moving_shaping_is_the_distance_to_the_agents_own_slot_of_the_stage():
+    """On open ground the potential is minus coef times the Manhattan distance of agent k to its
+    own slot of the world's stage (not the nearest free one: slots are fixed)."""
+    from swarmq_torch.learn.deep.shaping import Shaping
+
+    cfg = tiny_move()
+    task = {**MOVE_TASK, "maps": dict(density_min=0.0, density_max=0.0, n_train=4)}
+    run = DeepRun(DQNConfig.from_dict({**cfg.to_dict(), "task": task}))
+    env = run.env
+    sh = Shaping(env, 0.5, 0.9, "cpu")
+    g = torch.Generator().manual_seed(1)
+    for _ in range(12):
+        env.advance(torch.randint(0, 5, env.pos.shape, generator=g))
+        state = {k: v.clone() for k, v in env.obs_state().items()}
+        slot = env.xy(env.goal())  # [B, K, 2] of each world's stage
+        manhattan = (env.xy(env.pos) - slot).abs().sum(-1).float()
+        assert torch.equal(sh.potential(env.map_idx, state), -0.5 * manhattan)
+        env.stage = 1 - env.stage  # both stages
+    run.close()

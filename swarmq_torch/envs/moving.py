@@ -14,7 +14,7 @@ drawn per reset with ``resample_maps=True``). What differs from phase 1:
   (the agent's slot in the formation as it stands now, ``v + o_k - p_k``, with ``v`` the best-fit
   translation of the deviation) and ``("agents", "goal_offset")`` (its goal slot, ``g_k - p_k``),
   each divided by ``(M1, M2)``; the root ``"deviation"`` ``[B, 1]`` is the formation deviation ``D``
-  after the step.
+  after the step, and ``"stage"`` ``[B, 1]`` the world's stage.
 * **Stages** (waypoints, or the ROI first with ``start="base"``; ``env.stage`` ``[B]``, in the env's
   state): a stage completes when every agent stands on its slot of it at once, and the world goes on
   to the next; ``goal_offset`` points at the current stage's slot.
@@ -41,6 +41,7 @@ from torchrl.data import Unbounded
 
 from swarmq_torch.envs.formation import TASK_ENVS, FormationEnv
 from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.moving import (
     MOVE_FEATURES,
     N_MOVE_ACTIONS,
@@ -156,8 +157,17 @@ class MoveEnv(FormationEnv):
         spec["agents", "slot_offset"] = unb(B, K, 2)
         spec["agents", "goal_offset"] = unb(B, K, 2)
         spec["deviation"] = unb(B, 1, dt=torch.int64)
+        spec["stage"] = unb(B, 1, dt=torch.int64)
 
     # ------------------------------------------------------------------ state
+    def slot_distances(self) -> torch.Tensor:
+        """``[M, n, K, S]`` int32 BFS distance from every cell to agent ``k``'s slot in stage ``i``
+        of each map (``S`` where unreachable): the moving task's shaping potential."""
+        obst = np.stack([w.obstacles for w in self.worlds])
+        fields = [bfs_fields(obst, np.stack([m.stages[i] for m in self.maps]))
+                  for i in range(self.n_stages)]  # fmt: skip
+        return torch.from_numpy(np.stack(fields, 1)).to(self.device)
+
     def goal(self) -> torch.Tensor:
         """``[B, K]`` every agent's slot (cell) in the world's current stage (the goal slot in the
         last)."""
@@ -243,6 +253,7 @@ class MoveEnv(FormationEnv):
     def _obs(self, took, entered, bonus, reward=None):
         td = super()._obs(took, entered, bonus, reward)
         td["deviation"] = self.fit()[0][:, None]
+        td["stage"] = self.stage[:, None].clone()
         return td
 
     def _paint_extra(self, img: torch.Tensor, col: dict) -> None:

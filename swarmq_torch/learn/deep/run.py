@@ -87,7 +87,7 @@ class DeepRun:
         )  # fmt: skip
         self.K = self.env.n_agents
         self.shaper = (
-            Shaping(self.env.worlds, cfg.shaping, cfg.gamma, self.device) if cfg.shaping else None
+            Shaping(self.env, cfg.shaping, cfg.gamma, self.device) if cfg.shaping else None
         )
         self._build_learner()
         self.counters = Counters(next_share=cfg.distill_every)
@@ -187,10 +187,12 @@ class DeepRun:
         if self.fused:
             flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in data.items()}
             if self.shaper is not None:
+                names = self.env.obs_state()
+                before = {k: flat[k] for k in names}
+                after = {k: flat[f"next_{k}"] for k in names}
                 flat["reward"] = flat["reward"] + self.shaper.bonus_of(
-                    flat["map"], flat["pos"], flat["taken"], flat["next_pos"], flat["next_taken"],
-                    flat["next_terminated"],
-                )  # fmt: skip
+                    flat["map"].long(), before, after, flat["next_terminated"]
+                )
             self.replay.extend(flat)
             return
         flat = data.reshape(-1)

@@ -1,4 +1,10 @@
-"""Potential-based shaping of the deep methods' training reward (``DQNConfig.shaping``)."""
+"""Potential-based shaping of the deep methods' training reward (``DQNConfig.shaping``).
+
+``phi`` is minus ``coef`` times a BFS distance: in the formation task (agents take any free target)
+the agent's distance to the nearest free target, 0 once none is free; in the moving task (slots are
+fixed) the agent's distance to its own slot of the world's current stage. Either is a function of the
+state, so the shaping keeps the optimal policies (Ng et al. 1999).
+"""
 
 from __future__ import annotations
 
@@ -8,32 +14,46 @@ from swarmq_torch.sim.maps import distance_fields
 
 
 class Shaping:
-    """Potential-based shaping of the per-agent rewards of collected transitions (see
-    ``DQNConfig.shaping``), from the BFS distance fields of the training maps ``[M, K, S]``."""
+    """Potential-based shaping of the per-agent rewards of collected transitions (see the module
+    docstring), from the BFS distance fields of the env's maps: ``[M, K, S]`` to every target, or
+    ``[M, n, K, S]`` to every agent's slot of every stage (``env.slot_distances``)."""
 
-    def __init__(self, worlds, coef: float, gamma: float, device):
-        self.d = torch.from_numpy(distance_fields(worlds)).to(device)
+    def __init__(self, env, coef: float, gamma: float, device):
+        self.own = hasattr(env, "slot_distances")
+        fields = env.slot_distances() if self.own else torch.from_numpy(distance_fields(env.worlds))
+        self.d = fields.to(device)
         self.coef, self.gamma = coef, gamma
 
-    def potential(self, m: torch.Tensor, cells: torch.Tensor, taken: torch.Tensor) -> torch.Tensor:
-        """``[N, K]`` phi: minus ``coef`` times the distance to the nearest free target (0 if none)."""
+    def potential(self, m: torch.Tensor, state: dict) -> torch.Tensor:
+        """``[N, K]`` phi of the states ``state`` (``pos``, ``taken``, and ``stage`` in the moving
+        task; ``[N, ...]``) on maps ``m`` ``[N]``."""
+        cells = state["pos"].long()
         N, K = cells.shape
+        k = torch.arange(K, device=cells.device)
+        if self.own:
+            d = self.d[m[:, None], state["stage"].long()[:, None], k[None, :], cells].float()
+            return -self.coef * d
         j = torch.arange(self.d.shape[1], device=cells.device)
         d = self.d[m[:, None, None], j[None, None, :], cells[:, :, None]].float()  # [N, K, Kt]
-        d = d.masked_fill(taken[:, None, :], float("inf")).amin(-1)
+        d = d.masked_fill(state["taken"][:, None, :], float("inf")).amin(-1)
         return -self.coef * torch.where(torch.isinf(d), torch.zeros_like(d), d)
 
-    def bonus_of(self, m, cells, taken, next_cells, next_taken, next_term) -> torch.Tensor:
-        """``[N, K]`` ``gamma * phi(s') * (1 - terminated') - phi(s)``: maps ``m [N]``, cells and taken
-        targets ``[N, K]`` before and after, agents on a target after ``[N, K]``."""
-        phi = self.potential(m, cells, taken)
-        phi2 = self.potential(m, next_cells, next_taken)
+    def bonus_of(self, m, before: dict, after: dict, next_term) -> torch.Tensor:
+        """``[N, K]`` ``gamma * phi(s') * (1 - terminated') - phi(s)``: maps ``m [N]``, the states
+        before and after, agents terminated after ``[N, K]``."""
+        phi, phi2 = self.potential(m, before), self.potential(m, after)
         return self.gamma * phi2 * (~next_term).float() - phi
 
     def bonus(self, td) -> torch.Tensor:
         """:meth:`bonus_of` the transitions ``td [N]`` (collected by TorchRL's Collector)."""
-        return self.bonus_of(td["map_index"][:, 0], td["agents", "cell"], td["taken"],
-                             td["next", "agents", "cell"], td["next", "taken"],
+
+        def state(t) -> dict:
+            d = {"pos": t["agents", "cell"], "taken": t["taken"]}
+            if self.own:
+                d["stage"] = t["stage"][:, 0]
+            return d
+
+        return self.bonus_of(td["map_index"][:, 0], state(td), state(td["next"]),
                              td["next", "agents", "terminated"][..., 0])  # fmt: skip
 
     def apply(self, td) -> None:
