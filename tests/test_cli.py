@@ -77,9 +77,9 @@ def test_train_render_and_resume(tmp_path):
     assert s2["team_steps_after"] == s["team_steps_after"]
 
 
-# sensitivity (the longest part, about 25 s) under -m slow
-@pytest.mark.parametrize("what", ["roi", "exp1", "exp2", "exp3",
-                                  pytest.param("sensitivity", marks=pytest.mark.slow)])  # fmt: skip
+# roi and exp1 by default; exp2, exp3 and sensitivity (the longest part, about 25 s) under -m slow
+@pytest.mark.parametrize("what", ["roi", "exp1", *(pytest.param(w, marks=pytest.mark.slow)
+                                                   for w in ("exp2", "exp3", "sensitivity"))])  # fmt: skip
 def test_reproduce_parts(tmp_path, what):
     args = [
         "reproduce",

@@ -52,8 +52,10 @@ def deep_whole(tmp_path_factory):
     return out
 
 
-# One of each signal by default; a second kill -9 moment under -m slow (the suite's time budget).
-@pytest.mark.parametrize("sig,seed", [(signal.SIGINT, 0), (signal.SIGTERM, 1), (signal.SIGKILL, 2),
+# SIGTERM and kill -9 by default; SIGINT (which test_cli's Ctrl-C test also sends) and a second
+# kill -9 moment under -m slow (the suite's time budget).
+@pytest.mark.parametrize("sig,seed", [pytest.param(signal.SIGINT, 0, marks=pytest.mark.slow),
+                                      (signal.SIGTERM, 1), (signal.SIGKILL, 2),
                                       pytest.param(signal.SIGKILL, 3, marks=pytest.mark.slow)])  # fmt: skip
 def test_a_deep_run_stopped_by_any_signal_resumes_exactly(deep_whole, tmp_path, sig, seed):
     """A signal at a random moment (seeded), then --resume: the same final weights and episodes as
