@@ -60,17 +60,29 @@ def main() -> None:
     if a.baselines_of:
         from swarmq_torch.learn.registry import config_from_dict
 
-        cfg = config_from_dict(json.loads((Path(a.baselines_of) / "config.json").read_text()))
+        found = Path(a.baselines_of) / "config.json"
+        if not found.is_file():
+            ap.error(f"--baselines-of: {found} is missing (not a run folder)")
+        cfg = config_from_dict(json.loads(found.read_text()))
+        if cfg.task.kind != "move":
+            ap.error(f"--baselines-of: {a.baselines_of} is a run of kind={cfg.task.kind}, not move")
         print(json.dumps(baselines(cfg.replace(eval_maps=a.n_maps)), indent=1))
         return
     if not a.out:
         ap.error("--out is required for a ladder")
+    try:
+        seeds = [int(s) for s in a.seeds.split(",")]
+        rungs = [tuple(int(v) for v in r.split(":")) for r in a.rungs.split(",")]
+    except ValueError:
+        ap.error("--seeds: integers 'S,S,...'; --rungs: 'SIDE:K:FRAMES,...' of integers")
+    if any(len(r) != 3 for r in rungs):
+        ap.error("--rungs: each rung is SIDE:K:FRAMES")
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=False)  # never mix two ladders in one folder
-    seeds = [int(s) for s in a.seeds.split(",")]
+    if out.exists():
+        ap.error(f"--out: {out} exists; a ladder writes a new folder (never mixed with another)")
+    out.mkdir(parents=True)
     result = []
-    for rung in a.rungs.split(","):
-        side, K, frames = (int(v) for v in rung.split(":"))
+    for side, K, frames in rungs:
         runs = []
         for seed in seeds:
             cfg = config(side, K, frames, seed)

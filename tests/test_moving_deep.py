@@ -102,6 +102,19 @@ def test_swarmq_trains_evaluates_and_renders_a_moving_run(tmp_path):
         assert all(k in row for row in rep["per_map"])
     assert main(["render", "--run", str(run), "--out", str(tmp_path / "a.png")]) == 0
     assert (tmp_path / "a.png").stat().st_size > 0
+    # The recipe that scores the baselines on a run's held-out maps, and its refusals.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = str(Path(__file__).parents[1] / "scripts" / "move_deep_ladder.py")
+    done = subprocess.run([sys.executable, script, "--baselines-of", str(run), "--n-maps", "2"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    base = json.loads(done.stdout[done.stdout.index("{") :])
+    assert set(base) == {"leader", "shortest"} and base["leader"]["success_rate"] >= 0
+    bad = subprocess.run([sys.executable, script, "--rungs", "12:4", "--out", str(tmp_path / "l")],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "--rungs: each rung is SIDE:K:FRAMES" in bad.stderr
 
 
 def test_the_tabular_methods_refuse_the_moving_task_naming_the_field():
