@@ -132,7 +132,8 @@ class DQNConfig(RunConfig):
     shaping: float = checked(0.1, Float(0.0, 1e3))
     """Potential-based shaping (Ng et al. 1999) of the training reward: ``shaping * (gamma * phi(s')
     - phi(s))`` with ``phi`` minus the BFS distance of the agent to the nearest free target, 0 once
-    on a target; it keeps the optimal policies. 0: none. Training only: evaluation never reads it."""
+    on a target (kind=move: to its own slot of the current stage); it keeps the optimal policies.
+    0: none. Training only: evaluation never reads it."""
     prioritized: bool = checked(False, Bool())
     """Prioritised replay (TorchRL's PrioritizedSampler; needs TorchRL's C++ segment trees)."""
     distill_every: int = checked(320, Int(1))
