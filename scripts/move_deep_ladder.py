@@ -4,6 +4,7 @@ run's held-out maps with the ``leader`` and ``shortest`` baselines on the same m
 
     python3 scripts/move_deep_ladder.py --rungs 12:4:60000,24:9:150000 --seeds 0,1,2 --out runs/move-ladder
     python3 scripts/move_deep_ladder.py --baselines-of runs/move-dqn-shared-near-s0 --n-maps 100
+    python3 scripts/move_deep_ladder.py --compare runs/A=a.json --compare runs/B=b.json
 
 A rung is ``SIDE:K:FRAMES``. Prints one row per rung (mean and std over seeds) and writes
 ``ladder.json`` with every run's numbers.
@@ -45,6 +46,34 @@ def baselines(cfg) -> dict:
     return out
 
 
+def compare(ap, pairs: list[str]) -> None:
+    """``--compare``: one row per run, then the mean and std over the runs."""
+    from swarmq_torch.envs.moving import run_episodes
+    from swarmq_torch.learn.registry import config_from_dict
+    from swarmq_torch.sim.move_policies import policy_maker
+
+    rows = []
+    for pair in pairs:
+        run, sep, ev = pair.partition("=")
+        if not sep or not (Path(run) / "config.json").is_file() or not Path(ev).is_file():
+            ap.error(f"--compare: {pair!r} is not RUN=EVAL.json of a run folder and its report")
+        cfg = config_from_dict(json.loads((Path(run) / "config.json").read_text()))
+        per_map = json.loads(Path(ev).read_text())["per_map"]
+        maps = cfg.task.map_set("heldout", len(per_map))
+        ok = [i for i, r in enumerate(per_map) if r["success_rate"] == 1]
+        row = {"run": run, "success": sum(r["success_rate"] for r in per_map) / len(per_map)}
+        for name, rs in (("dqn", per_map), *((n, run_episodes(policy_maker(n)[0], maps, 1000))
+                                             for n in ("leader", "shortest"))):  # fmt: skip
+            for k in ("makespan", "formation_deviation"):
+                row[f"{name} {k}"] = statistics.mean(rs[i][k] for i in ok) if ok else float("nan")
+        rows.append(row)
+        print(json.dumps(row))
+    for k in [k for k in rows[0] if k != "run"]:
+        xs = [r[k] for r in rows]
+        sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
+        print(f"{k}: {statistics.mean(xs):.3f} ± {sd:.3f}")
+
+
 def main() -> None:
     from swarmq_torch import train
 
@@ -56,7 +85,14 @@ def main() -> None:
                     help="instead: leader and shortest on the held-out maps of a moving-task run "
                     "folder (its config.json; --n-maps of them)")  # fmt: skip
     ap.add_argument("--n-maps", type=int, default=100)
+    ap.add_argument("--compare", action="append", default=[], metavar="RUN=EVAL.json",
+                    help="instead: each run's held-out success, and its makespan and deviation on "
+                    "the maps it solves against leader and shortest on those maps (EVAL.json: "
+                    "swarmq evaluate --run RUN --maps heldout); repeat per seed")  # fmt: skip
     a = ap.parse_args()
+    if a.compare:
+        compare(ap, a.compare)
+        return
     if a.baselines_of:
         from swarmq_torch.learn.registry import config_from_dict
 

@@ -42,7 +42,7 @@ class DeepResult:
         line = (f"{s['method']}: {s['frames']} frames, {s['updates']} updates, "
                 f"{s['train_episodes']} episodes")  # fmt: skip
         h = s.get("heldout") or {}
-        if h and "makespan" in h:  # the moving task
+        if h and self.config.task.kind == "move":
             line += (f"; held-out ({h['n_maps']} maps): success {h['success_rate']['mean']:.3f}, "
                      f"makespan {h['makespan']['mean']:.1f}, deviation per step "
                      f"{h['formation_deviation']['mean']:.3f}")  # fmt: skip
