@@ -41,7 +41,6 @@ from torchrl.data import Unbounded
 
 from swarmq_torch.envs.formation import TASK_ENVS, FormationEnv
 from swarmq_torch.sim import dynamics
-from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.moving import (
     MOVE_FEATURES,
     N_MOVE_ACTIONS,
@@ -52,6 +51,7 @@ from swarmq_torch.sim.moving import (
     formation_fit,
     move_map,
     move_rewards,
+    stage_distances,
 )
 
 SLOT_COLOUR = (250, 200, 60)
@@ -163,10 +163,7 @@ class MoveEnv(FormationEnv):
     def slot_distances(self) -> torch.Tensor:
         """``[M, n, K, S]`` int32 BFS distance from every cell to agent ``k``'s slot in stage ``i``
         of each map (``S`` where unreachable): the moving task's shaping potential."""
-        obst = np.stack([w.obstacles for w in self.worlds])
-        fields = [bfs_fields(obst, np.stack([m.stages[i] for m in self.maps]))
-                  for i in range(self.n_stages)]  # fmt: skip
-        return torch.from_numpy(np.stack(fields, 1)).to(self.device)
+        return torch.from_numpy(stage_distances(self.maps)).to(self.device)
 
     def goal(self) -> torch.Tensor:
         """``[B, K]`` every agent's slot (cell) in the world's current stage (the goal slot in the

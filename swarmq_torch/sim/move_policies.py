@@ -27,7 +27,7 @@ import torch
 from swarmq_torch.sim import paths
 from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.move_route import RouteConfig, as_field, learn_routes, route_costs
-from swarmq_torch.sim.moving import STAY
+from swarmq_torch.sim.moving import STAY, stage_distances
 
 SLACK = 2
 WAIT_MAX = 3
@@ -45,8 +45,7 @@ def _moves5(tables) -> torch.Tensor:
 
 def _stage_fields(maps) -> torch.Tensor:
     """``[B, n, K, S]`` the BFS distance of every cell to agent ``k``'s slot of stage ``i``."""
-    return torch.stack([torch.from_numpy(bfs_fields(m.world.obstacles[None].repeat(len(m.stages), 0),
-                                                    m.stages)) for m in maps]).long()  # fmt: skip
+    return torch.from_numpy(stage_distances(maps)).long()
 
 
 def _field_cost(field, nxt, pos, home) -> tuple[torch.Tensor, torch.Tensor]:

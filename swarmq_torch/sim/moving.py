@@ -198,6 +198,14 @@ def first_movable(draw, n: int, move: MoveConfig, clear: str, spec: str) -> list
     return out
 
 
+def stage_distances(maps: list[MoveMap]) -> np.ndarray:
+    """``[M, n, K, S]`` int32 BFS distance from every cell to agent ``k``'s slot of stage ``i`` of
+    each map (one shape; ``S`` where unreachable)."""
+    obst = np.stack([m.world.obstacles for m in maps])
+    n = maps[0].stages.shape[0]
+    return np.stack([bfs_fields(obst, np.stack([m.stages[i] for m in maps])) for i in range(n)], 1)
+
+
 def pool_worlds(pool: list) -> list[World]:
     """The worlds of a pool of maps (``World`` or ``MoveMap``)."""
     return [m.world if isinstance(m, MoveMap) else m for m in pool]
