@@ -47,23 +47,31 @@ def baselines(cfg) -> dict:
 
 
 def compare(ap, pairs: list[str]) -> None:
-    """``--compare``: one row per run, then the mean and std over the runs."""
+    """``--compare``: one row per run (on the maps its report names), then the mean and std over
+    the runs; the baselines run once per map set, ``guided`` under the run's move table with the
+    guide on."""
     from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.learn.registry import config_from_dict
-    from swarmq_torch.sim.move_policies import policy_maker
+    from swarmq_torch.sim.move_policies import policy_maker, policy_move
+    from swarmq_torch.sim.moving import MoveConfig
 
-    rows = []
+    rows, base = [], {}
     for pair in pairs:
         run, sep, ev = pair.partition("=")
         if not sep or not (Path(run) / "config.json").is_file() or not Path(ev).is_file():
             ap.error(f"--compare: {pair!r} is not RUN=EVAL.json of a run folder and its report")
         cfg = config_from_dict(json.loads((Path(run) / "config.json").read_text()))
-        per_map = json.loads(Path(ev).read_text())["per_map"]
-        maps = cfg.task.map_set("heldout", len(per_map))
+        rep = json.loads(Path(ev).read_text())
+        per_map, spec = rep["per_map"], rep.get("maps", "heldout")
+        move = cfg.task.move or MoveConfig()
+        key = (spec, len(per_map), json.dumps(move.to_dict(), sort_keys=True))
+        if key not in base:
+            maps = cfg.task.map_set(spec, len(per_map))
+            base[key] = {n: run_episodes(policy_maker(n)[0], maps, 1000, move=policy_move(n, move))
+                         for n in ("leader", "shortest", "guided")}  # fmt: skip
         ok = [i for i, r in enumerate(per_map) if r["success_rate"] == 1]
         row = {"run": run, "success": sum(r["success_rate"] for r in per_map) / len(per_map)}
-        for name, rs in (("dqn", per_map), *((n, run_episodes(policy_maker(n)[0], maps, 1000))
-                                             for n in ("leader", "shortest"))):  # fmt: skip
+        for name, rs in (("dqn", per_map), *base[key].items()):
             for k in ("makespan", "formation_deviation"):
                 row[f"{name} {k}"] = statistics.mean(rs[i][k] for i in ok) if ok else float("nan")
         rows.append(row)

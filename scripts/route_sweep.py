@@ -36,7 +36,7 @@ def main() -> None:
     tables = build_tables([m.world for m in maps])
     B, H, K = len(maps), tables.height, tables.starts.shape[1]
     b = torch.arange(B)
-    L, _, clash = mp._formation(maps, H)
+    L, _, clash = mp.leader_frame(maps, H)
     optimum = mp.planned_field(maps, tables, L, clash)[:, -1]
     start = tables.starts[b, L]
     goal = torch.as_tensor([int(m.goal[int(L[i]), 0]) * H + int(m.goal[int(L[i]), 1])

@@ -376,12 +376,13 @@ def make_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="greedy episodes of a trained run on maps: success, team "
                         "steps, sum of costs, gap")  # fmt: skip
     ev.add_argument("--run", help="run folder written by swarmq train")
-    ev.add_argument("--policy", choices=["planner", "shortest", "leader", "sql-move"],
+    ev.add_argument("--policy", choices=["planner", "shortest", "leader", "sql-move", "guided"],
                     help="a policy that needs no run: planner (--task form: bottleneck "
                     "assignment + BFS paths in the env under the world's rules); shortest, leader "
                     "(--task move: independent shortest paths; leader-follower); sql-move (--task "
                     "move: leader-follower on a route learned per map by K explorers with SIE "
-                    "sharing; docs/moving.md)")  # fmt: skip
+                    "sharing; docs/moving.md); guided (--task move: every agent follows its slot "
+                    "around the guide's reference, move.guide=route)")  # fmt: skip
     ev.add_argument("--task", choices=["form", "move"], default="form",
                     help="with --policy: form (phase 1, the paper's task) | move (the formed "
                     "formation travels to a goal region; maps default move-50-16)")  # fmt: skip
@@ -445,7 +446,7 @@ def make_parser() -> argparse.ArgumentParser:
                        "the moving task (.gif or .png)")  # fmt: skip
     r.add_argument("--run", help="run folder written by swarmq train")
     r.add_argument("--task", choices=["move"], help="with --policy: the moving task")
-    r.add_argument("--policy", choices=["shortest", "leader", "sql-move"],
+    r.add_argument("--policy", choices=["shortest", "leader", "sql-move", "guided"],
                    help="a moving-task policy to draw (no run needed)")  # fmt: skip
     r.add_argument("--maps", help="with --policy: a moving-task map set (default move-50-16)")
     r.add_argument("--move-start", choices=["formed", "base"], default="formed")

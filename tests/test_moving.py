@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from swarmq_torch.config import ConfigError
 from swarmq_torch.envs.moving import run_episodes
 from swarmq_torch.runs.evaluation import evaluate_policy
-from swarmq_torch.sim.move_policies import POLICY_MAKERS
+from swarmq_torch.sim.move_policies import POLICY_MAKERS, policy_move
 from swarmq_torch.sim.moving import (
     STAY,
     MoveConfig,
@@ -124,7 +124,8 @@ def test_map_sets_are_seeded_solvable_and_refuse_bad_names():
 
 def test_leader_keeps_the_formation_closer_than_independent_paths():
     maps = move_maps("move-50-9:validation", 4, MoveConfig())
-    rows = {p: run_episodes(POLICY_MAKERS[p], maps, 1000) for p in POLICY_MAKERS}
+    rows = {p: run_episodes(POLICY_MAKERS[p], maps, 1000, move=policy_move(p, MoveConfig()))
+            for p in POLICY_MAKERS}  # fmt: skip
     for p in rows:
         assert all(r["success_rate"] == 1.0 for r in rows[p])
     mean = {p: sum(r["formation_deviation"] for r in rows[p]) / 4 for p in rows}
@@ -262,7 +263,7 @@ def route_inputs(spec="move-50-9:validation", n=3):
     maps = move_maps(spec, n, MoveConfig())
     tables = build_tables([m.world for m in maps])
     B, H = len(maps), tables.height
-    L, _, clash = mp._formation(maps, H)
+    L, _, clash = mp.leader_frame(maps, H)
     goal = torch.as_tensor([int(m.goal[int(L[i]), 0]) * H + int(m.goal[int(L[i]), 1])
                             for i, m in enumerate(maps)])  # fmt: skip
     start = tables.starts[torch.arange(B), L]
@@ -343,13 +344,14 @@ def test_waypoints_and_a_start_in_the_base_are_stages_in_order():
         TaskConfig(kind="move", move={"waypoints": "3,4"})
 
 
-@pytest.mark.parametrize("policy", ["shortest", "leader", "sql-move"])
+@pytest.mark.parametrize("policy", ["shortest", "leader", "sql-move", "guided"])
 def test_every_policy_completes_every_stage_in_order(policy):
     w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
-    m = move_map(w, MoveConfig(start="base", waypoints=[[6, 2]]))
-    (row,) = run_episodes(POLICY_MAKERS[policy], [m], 400)
+    mv = policy_move(policy, MoveConfig(start="base", waypoints=[[6, 2]]))
+    m = move_map(w, mv)
+    (row,) = run_episodes(POLICY_MAKERS[policy], [m], 400, move=mv)
     assert row["success_rate"] == 1.0 and row["stages_done"] == 3.0
-    (short,) = run_episodes(POLICY_MAKERS[policy], [m], 10)
+    (short,) = run_episodes(POLICY_MAKERS[policy], [m], 10, move=mv)
     assert short["success_rate"] == 0.0 and short["stages_done"] < 3.0
 
 

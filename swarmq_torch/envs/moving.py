@@ -15,6 +15,12 @@ drawn per reset with ``resample_maps=True``). What differs from phase 1:
   translation of the deviation) and ``("agents", "goal_offset")`` (its goal slot, ``g_k - p_k``),
   each divided by ``(M1, M2)``; the root ``"deviation"`` ``[B, 1]`` is the formation deviation ``D``
   after the step, and ``"stage"`` ``[B, 1]`` the world's stage.
+* **Guide** (``move.guide="route"``, :mod:`swarmq_torch.sim.move_guide`): ``("agents",
+  "guide_offset")`` after those, the agent's guided slot minus its cell in view radii, clipped to
+  ``[-1, 1]``; with ``guide_path``, ``("agents", "guide_step")`` ``[B, K, 4]`` after it, 1 for
+  each move that shortens the way to that slot inside the local view
+  (:func:`~swarmq_torch.sim.move_guide.path_steps`); the root ``"guide"``
+  ``[B, 1]`` is the reference's index on its route.
 * **Stages** (waypoints, or the ROI first with ``start="base"``; ``env.stage`` ``[B]``, in the env's
   state): a stage completes when every agent stands on its slot of it at once, and the world goes on
   to the next; ``goal_offset`` points at the current stage's slot.
@@ -41,14 +47,15 @@ from torchrl.data import Unbounded
 
 from swarmq_torch.envs.formation import TASK_ENVS, FormationEnv
 from swarmq_torch.sim import dynamics
+from swarmq_torch.sim import move_guide as guide
 from swarmq_torch.sim.moving import (
-    MOVE_FEATURES,
     N_MOVE_ACTIONS,
     STAY,
     MoveConfig,
     MoveMap,
     close_move_step,
     formation_fit,
+    move_features,
     move_map,
     move_rewards,
     stage_distances,
@@ -96,7 +103,16 @@ class MoveEnv(FormationEnv):
         st = torch.as_tensor(np.stack([m.stages for m in maps]), dtype=torch.int64)
         self._stage_cells = (st[..., 0] * H + st[..., 1]).to(self.device)  # [M, n, K]
         self.n_stages = int(self._stage_cells.shape[1])
-        self.stage = torch.zeros(self.batch_size[0], dtype=torch.int64, device=self.device)
+        B = self.batch_size[0]
+        self.stage = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self.guided = self.move.guide != "none"
+        self._guide = guide.guide_routes(maps, self.tables).to(self.device) if self.guided else None
+        self.path_hint = self.guided and self.move.guide_path
+        if self.path_hint:
+            obst = torch.as_tensor(np.stack([m.world.obstacles for m in maps]))
+            self._walls = guide.padded_walls(obst, self.observer.r).to(self.device)
+        self.ref = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self.waited = torch.zeros(B, dtype=torch.int64, device=self.device)
 
     @classmethod
     def from_config(cls, task, batch_size=1, worlds=None, maps: list[MoveMap] | None = None,
@@ -126,38 +142,67 @@ class MoveEnv(FormationEnv):
         self._offsets = self._offsets.to(self.device)
         self._stage_cells = self._stage_cells.to(self.device)
         self.stage = self.stage.to(self.device)
+        self.ref, self.waited = self.ref.to(self.device), self.waited.to(self.device)
+        if self._guide is not None:
+            self._guide = self._guide.to(self.device)
+        if self.path_hint:
+            self._walls = self._walls.to(self.device)
         return self
 
+    def _own_state(self) -> dict[str, torch.Tensor]:
+        """The task's state besides the world's: the stage, and the guide's reference."""
+        return {
+            "stage": self.stage,
+            **({"ref": self.ref, "waited": self.waited} if self.guided else {}),
+        }
+
     def get_state(self) -> dict:
-        return {**super().get_state(), "stage": self.stage.detach().cpu()}
+        return {
+            **super().get_state(),
+            **{k: v.detach().cpu() for k, v in self._own_state().items()},
+        }
 
     def set_state(self, d: dict) -> None:
-        stage = d.get("stage") if isinstance(d, dict) else None
+        own = self._own_state()
+        if not isinstance(d, dict):
+            raise ValueError("env state: expected a dict")
         B = self.batch_size[0]
-        if not isinstance(stage, torch.Tensor) or stage.shape != (B,) or stage.dtype != torch.int64:
-            raise ValueError(f"env state stage: expected ({B},) int64")
-        if bool(((stage < 0) | (stage >= self.n_stages)).any()):
-            raise ValueError(f"env state stage: outside 0..{self.n_stages - 1}")
-        super().set_state({k: v for k, v in d.items() if k != "stage"})
-        self.stage = stage.to(self.device)
+        longest = int(self._guide.length.amax()) - 1 if self.guided else 0
+        top = {"stage": self.n_stages - 1, "ref": longest, "waited": self.move.guide_wait}
+        for k in own:
+            v = d.get(k)
+            if not isinstance(v, torch.Tensor) or v.shape != (B,) or v.dtype != torch.int64:
+                raise ValueError(f"env state {k}: expected ({B},) int64")
+            if bool(((v < 0) | (v > top[k])).any()):
+                raise ValueError(f"env state {k}: outside 0..{top[k]}")
+        super().set_state({k: v for k, v in d.items() if k not in own})
+        for k in own:
+            setattr(self, k, d[k].to(self.device))
 
     def reset_worlds(self, mask: torch.Tensor) -> None:
         super().reset_worlds(mask)
         if hasattr(self, "stage"):  # the parent's constructor resets before the stages exist
-            self.stage = torch.where(mask.to(self.device), 0, self.stage)
+            m = mask.to(self.device)
+            self.stage = torch.where(m, 0, self.stage)
+            self.ref, self.waited = torch.where(m, 0, self.ref), torch.where(m, 0, self.waited)
 
     # ------------------------------------------------------------------ specs
     def _make_spec(self) -> None:
         super()._make_spec()
         B, K = self.batch_size[0], self.n_agents
         spec = self.observation_spec
-        F = spec["agents", "observation"].shape[-1] + 4
+        F = spec["agents", "observation"].shape[-1] + move_features(self.move)
         unb = lambda *s, dt=torch.float32: Unbounded(shape=s, dtype=dt, device=self.device)  # noqa: E731
         spec["agents", "observation"] = unb(B, K, F)
         spec["agents", "slot_offset"] = unb(B, K, 2)
         spec["agents", "goal_offset"] = unb(B, K, 2)
         spec["deviation"] = unb(B, 1, dt=torch.int64)
         spec["stage"] = unb(B, 1, dt=torch.int64)
+        if self.move.guide != "none":
+            spec["agents", "guide_offset"] = unb(B, K, 2)
+            if self.move.guide_path:
+                spec["agents", "guide_step"] = unb(B, K, 4)
+            spec["guide"] = unb(B, 1, dt=torch.int64)
 
     # ------------------------------------------------------------------ state
     def slot_distances(self) -> torch.Tensor:
@@ -204,18 +249,46 @@ class MoveEnv(FormationEnv):
         goal = self.goal()
         home = out.pos == goal
         D, _ = formation_fit(self.xy(out.pos), self._offsets)
-        r = move_rewards(self.move, home, D, home.all(1) & running, running)
+        lag = None
+        if self.guided:  # from the slots the agents were shown, before the reference moves
+            lag = self.guide_lag(
+                self.map_idx, {"pos": out.pos, "stage": self.stage, "ref": self.ref}
+            )
+        r = move_rewards(self.move, home, D, home.all(1) & running, running, lag)
         last = self.stage == self.n_stages - 1
         done, success, end = close_move_step(st, out, r, goal, running, self.max_steps, last)
+        if self.guided:
+            self._step_guide(lag.amax(1), running)
         self.over = self.over | end
         self._next_stage(done & ~last & ~end)
         self.trajectory.append(self.pos.clone())
         return out, r, torch.zeros_like(r)
 
+    def _step_guide(self, behind: torch.Tensor, running: torch.Tensor) -> None:
+        """The guide's reference after a step (:func:`~swarmq_torch.sim.move_guide.advance_ref`;
+        ``behind`` ``[B]`` the largest lag)."""
+        last = self._guide.length[self.map_idx, self.stage] - 1
+        self.ref, self.waited = guide.advance_ref(self.ref, self.waited, behind, last,
+                                                  self.move.guide_slack, self.move.guide_wait,
+                                                  running)  # fmt: skip
+
+    def guided_slots(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
+        """``[N, K, 2]`` every agent's slot around the guide's reference in states ``state``
+        (``stage``, ``ref`` ``[N]``) on maps ``map_idx``."""
+        return guide.guided_slots(self._guide, map_idx, state["stage"].long(), state["ref"].long(),
+                                  self.tables.height, self.tables.width)  # fmt: skip
+
+    def guide_lag(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
+        """``[N, K]`` the L1 distance of every agent from its guided slot: the guide's shaping
+        potential (over ``coef``) and what the reference waits on."""
+        return guide.lag(self.xy(state["pos"].long()), self.guided_slots(map_idx, state))
+
     def _next_stage(self, worlds: torch.Tensor) -> None:
         """Worlds whose formation completed a stage go on to the next: the slots held and their
-        arrival steps are those of the new stage."""
+        arrival steps are those of the new stage (and the guide's reference starts its route)."""
         self.stage = torch.where(worlds, self.stage + 1, self.stage)
+        self.ref = torch.where(worlds, 0, self.ref)
+        self.waited = torch.where(worlds, 0, self.waited)
         st = self.st
         home = st.pos == self.goal()
         w = worlds[:, None]
@@ -225,13 +298,33 @@ class MoveEnv(FormationEnv):
 
     @property
     def obs_size(self) -> int:
-        return self.observer.size + MOVE_FEATURES
+        return self.observer.size + move_features(self.move)
 
     def obs_state(self) -> dict[str, torch.Tensor]:
-        return {**super().obs_state(), "stage": self.stage}
+        state = {
+            **super().obs_state(),
+            "stage": self.stage,
+            **({"ref": self.ref} if self.guided else {}),
+        }
+        if self.path_hint:  # a function of the rest, kept so that a replay need not redo its BFS
+            state["hint"] = self._path_bits(self.map_idx, state)
+        return state
+
+    def _path_bits(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
+        """``[N, K]`` uint8 :func:`~swarmq_torch.sim.move_guide.path_steps` of states ``state``."""
+        pos = state["pos"].long()
+        xy = self.xy(pos)
+        nxt = self.tables.next_state[map_idx[:, None], pos]  # [N, K, 4]
+        return guide.path_steps(self._walls, map_idx, xy, self.guided_slots(map_idx, state),
+                                self.xy(nxt) - xy[..., None, :], self.observer.r)  # fmt: skip
 
     def obs_state_spec(self) -> dict:
-        return {**super().obs_state_spec(), "stage": ((), torch.int32, self.n_stages - 1)}
+        spec = {**super().obs_state_spec(), "stage": ((), torch.int32, self.n_stages - 1)}
+        if self.guided:
+            spec["ref"] = ((), torch.int32, int(self._guide.length.amax()) - 1)
+        if self.path_hint:
+            spec["hint"] = ((self.n_agents,), torch.uint8, 15)
+        return spec
 
     def observe_state(self, map_idx: torch.Tensor, state: dict) -> dict:
         d = super().observe_state(map_idx, state)
@@ -243,7 +336,17 @@ class MoveEnv(FormationEnv):
         slot = (slots - p).float() / scale
         goal_cells = self._stage_cells[map_idx, state["stage"].long()]
         goal = (self.xy(goal_cells) - p).float() / scale
-        d["observation"] = torch.cat([d["observation"], slot, goal], -1)
+        extra = [slot, goal]
+        if self.guided:
+            # In view radii, clipped: the guided slot is a few cells away, and 1 / M1 per cell
+            # (the other offsets' scale) is too fine a signal to follow it by.
+            off = (self.guided_slots(map_idx, state) - p).float() / self.observer.r
+            d["guide_offset"] = off.clamp(-1.0, 1.0)
+            extra.append(d["guide_offset"])
+        if self.path_hint:
+            d["guide_step"] = guide.unpack_steps(state["hint"])
+            extra.append(d["guide_step"])
+        d["observation"] = torch.cat([d["observation"], *extra], -1)
         d["slot_offset"], d["goal_offset"] = slot, goal
         return d
 
@@ -251,6 +354,8 @@ class MoveEnv(FormationEnv):
         td = super()._obs(took, entered, bonus, reward)
         td["deviation"] = self.fit()[0][:, None]
         td["stage"] = self.stage[:, None].clone()
+        if self.guided:
+            td["guide"] = self.ref[:, None].clone()
         return td
 
     def _paint_extra(self, img: torch.Tensor, col: dict) -> None:

@@ -60,9 +60,15 @@ class Family:
     #: ``"module:attr"``: ``(config) -> {file name: text}``, files the run folder gets at the start
     #: (and that are checked when the run is read back), or None.
     start_files: str | None = None
+    #: ``"module:attr"``: ``(name, saved text, text) -> bool``, whether a start file read back is
+    #: the one the config gives (None: the same text).
+    start_check: str | None = None
 
     def files_at_start(self, cfg) -> dict[str, str]:
         return self.load("start_files")(cfg) if self.start_files else {}
+
+    def same_start_file(self, name: str, saved: str, text: str) -> bool:
+        return self.load("start_check")(name, saved, text) if self.start_check else saved == text
 
     def load(self, what: str):
         mod, attr = getattr(self, what).split(":")
@@ -125,6 +131,7 @@ DEEP = Family(
     options=(Option("--frames", "frames"),),
     default_maps="heldout",
     start_files="swarmq_torch.learn.deep.trainer:start_files",
+    start_check="swarmq_torch.learn.deep.trainer:same_start_file",
 )
 FAMILIES = {f.name: f for f in (TABULAR, DEEP)}
 

@@ -164,15 +164,15 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
 
 def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None, move=None):
     from swarmq_torch.envs.moving import run_episodes
-    from swarmq_torch.sim.move_policies import policy_maker
+    from swarmq_torch.sim.move_policies import policy_maker, policy_move
     from swarmq_torch.sim.moving import MOVE_METRICS, MoveConfig, move_maps
 
     maker, used = policy_maker(policy, route)
     info = {} if used is None else {"route": used}
     spec = maps or "move-50-16"
-    mc = MoveConfig.from_dict(move or {})
-    if move:
+    mc = policy_move(policy, MoveConfig.from_dict(move or {}))
+    if move or mc.guide != "none":
         info["move"] = dataclasses.asdict(mc)
     mms = move_maps(spec, 100 if n_maps is None else n_maps, mc)
-    rows = run_episodes(maker, mms, max_steps, blocking)
+    rows = run_episodes(maker, mms, max_steps, blocking, move=mc)
     return [m.world for m in mms], rows, spec, MOVE_METRICS, info

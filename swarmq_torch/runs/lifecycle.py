@@ -263,10 +263,11 @@ class _Session:
 
 def check_start_files(folder: RunFolder, cfg) -> None:
     """The files a run got at its start (``maps.json``) must still be what its config gives."""
-    for name, text in registry.family_of(cfg).files_at_start(cfg).items():
+    family = registry.family_of(cfg)
+    for name, text in family.files_at_start(cfg).items():
         p = folder.path / name
         try:
-            ok = p.read_text() == text
+            ok = family.same_start_file(name, p.read_text(), text)
         except (OSError, UnicodeDecodeError):
             ok = False
         if not ok:

@@ -46,16 +46,18 @@ def render_move_policy(policy: str, out, maps: str | None = None, index: int = 0
 
     from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.io import atomic_write_bytes
-    from swarmq_torch.sim.move_policies import policy_maker
+    from swarmq_torch.sim.move_policies import policy_maker, policy_move
     from swarmq_torch.sim.moving import MoveConfig, move_maps
 
     out = check_output_file(out)
     if out.suffix not in (".gif", ".png"):
         raise ValueError(f"out: expected a .gif or .png file, got {out.name!r}")
     maker, _ = policy_maker(policy, {"seed": seed})
-    m = move_maps(maps or "move-50-16", index + 1, MoveConfig.from_dict(move or {}))[index]
+    mc = policy_move(policy, MoveConfig.from_dict(move or {}))
+    m = move_maps(maps or "move-50-16", index + 1, mc)[index]
     frames: list = []
-    (row,) = run_episodes(maker, [m], 1000, on_step=lambda env: frames.append(env.pixels(6)[0]))
+    (row,) = run_episodes(maker, [m], 1000, move=mc,
+                          on_step=lambda env: frames.append(env.pixels(6)[0]))  # fmt: skip
     n, k = len(frames), min(max_frames, len(frames))
     idx = sorted({round(i * (n - 1) / max(1, k - 1)) for i in range(k)})  # the first and the last
     images = [Image.fromarray(frames[i].numpy()) for i in idx]

@@ -15,6 +15,9 @@
 
 Moves are chosen by :func:`swarmq_torch.sim.paths.choose` (lowest cost, lowest action on ties, the
 blocking rule's patience); standing still costs more than any move along the path except on the goal.
+The leader's own step is :func:`leader_move`, the cheapest step of its weighted path (entry cost plus
+cost-to-go; before 2026-12-16 it took the lowest cost-to-go alone, which is not the cheapest path
+where a neighbour's entry costs differ).
 """
 
 from __future__ import annotations
@@ -33,10 +36,10 @@ SLACK = 2
 WAIT_MAX = 3
 #: The weight of a slot that would be a wall, against one step, on the leader's path.
 CLEARANCE = 4
-MOVE_POLICIES = ("shortest", "leader", "sql-move")
+MOVE_POLICIES = ("shortest", "leader", "sql-move", "guided")
 
 
-def _moves5(tables) -> torch.Tensor:
+def moves5(tables) -> torch.Tensor:
     """``[M, S, 5]`` the cell after each action, stay (4) included."""
     M, S, _ = tables.next_state.shape
     stay = torch.arange(S).expand(M, S)[..., None]
@@ -65,7 +68,7 @@ class _Descent:
 
     def __init__(self, maps, tables):
         self.tables = tables
-        self.moves5 = _moves5(tables)
+        self.moves5 = moves5(tables)
         self.G = _stage_fields(maps)  # [B, n, K, S]
         B, K = tables.starts.shape
         self.b = torch.arange(B)
@@ -97,7 +100,7 @@ def shortest(maps, tables):
     return act
 
 
-def _formation(maps, H):
+def leader_frame(maps, H):
     """Per map: the leader, the slots relative to it ``[B, K, 2]``, and ``clash`` ``[B, S]``: the
     slots that would be walls (or off the grid) with the leader on each cell."""
     leaders, rels, clashes = [], [], []
@@ -163,8 +166,9 @@ def follow_leader(maps, tables, leader_field):
     baseline)."""
     d = _Descent(maps, tables)
     H, W = tables.height, tables.width
-    L, rel, clash = _formation(maps, H)
+    L, rel, clash = leader_frame(maps, H)
     FL = leader_field(maps, tables, L, clash)
+    tau = 1 + CLEARANCE * clash  # [B, S] what entering each cell costs the leader's path
     B, K = tables.starts.shape
     b = torch.arange(B)
     obst = np.stack([m.world.obstacles for m in maps])
@@ -181,8 +185,7 @@ def follow_leader(maps, tables, leader_field):
         pl, nl5 = pos[b, L], nxt[b, L]
         _, goal = d.now(stage)
         lhome = (pos == goal)[b, L]
-        lcost, _ = _field_cost(FL[b, stage][:, None], nl5[:, None], pl[:, None], lhome[:, None])
-        aL = lcost[:, 0].argmin(-1)
+        aL = leader_move(FL[b, stage], tau, nl5, pl, lhome)
         if aimed[0] is not None:
             lag = torch.gather(aimed[0], 2, pos[..., None])[..., 0]
             wait = (lag.amax(1) > SLACK) & (lwait >= 0) & ~lhome
@@ -190,7 +193,7 @@ def follow_leader(maps, tables, leader_field):
             lwait = torch.where(wait, lwait + 1, torch.clamp(lwait + 1, max=0))
             lwait = torch.where(lwait >= WAIT_MAX, -WAIT_MAX, lwait)
         # Followers descend the field of their slot around the leader's next cell.
-        slot = _slots(nl5[b, aL], rel, H, W)  # [B, K, 2]
+        slot = slots_around(nl5[b, aL], rel, H, W)  # [B, K, 2]
         field = torch.from_numpy(bfs_fields(obst, slot.numpy())).long()  # [B, K, S]
         aimed[0] = field
         cost, here = _field_cost(field, nxt, pos, pos == slot[..., 0] * H + slot[..., 1])
@@ -202,10 +205,45 @@ def follow_leader(maps, tables, leader_field):
     return act
 
 
-def _slots(cell: torch.Tensor, rel: torch.Tensor, H: int, W: int) -> torch.Tensor:
+def leader_move(field, tau, nxt5, pos, home) -> torch.Tensor:
+    """``[B]`` the leader's action: down ``field`` ``[B, S]`` (a cost-to-go under the entry costs
+    ``tau`` ``[B, S]``), the move whose entry cost plus cost-to-go after it is lowest, the lowest
+    action on ties (on a path that the field's costs make cheapest, every step is such a move);
+    ``nxt5`` ``[B, 5]`` the cells after each action from ``pos`` ``[B]``; stay at ``home``."""
+    after = torch.gather(field, 1, nxt5) + torch.gather(tau, 1, nxt5)
+    top = int(after.max()) + 1
+    after[:, :4] = torch.where(nxt5[:, :4] == pos[:, None], top, after[:, :4])
+    after[:, STAY] = torch.where(home, -1, top + 1)
+    return after.argmin(-1)
+
+
+def slots_around(cell: torch.Tensor, rel: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """``[B, K, 2]`` the slots around the leader at ``cell`` ``[B]``, clamped into the grid."""
     xy = torch.stack([cell // H, cell % H], -1)[:, None] + rel
     return torch.stack([xy[..., 0].clamp(0, W - 1), xy[..., 1].clamp(0, H - 1)], -1)
+
+
+class GuidedFollower:
+    """``guided``: every agent descends the BFS field of its guided slot (``move.guide="route"``,
+    :mod:`~swarmq_torch.sim.move_guide`), the leader too: the guide's reference with the planner's
+    follower rule, so what a learner that follows the guide can reach. ``bind(env)`` reads the
+    env's guide."""
+
+    def bind(self, env):
+        if not getattr(env, "guided", False):
+            raise ValueError("policy guided: the env needs move.guide='route'")
+        d = _Descent(env.maps, env.tables)
+        obst = np.stack([m.world.obstacles for m in env.maps])
+        H = env.tables.height
+
+        def act(pos, t, stage):
+            nxt = d.moves5[d.mi, pos]
+            slot = env.guided_slots(env.map_idx, env.obs_state()).cpu()  # [B, K, 2]
+            field = torch.from_numpy(bfs_fields(obst, slot.numpy())).long()
+            cost, here = _field_cost(field, nxt, pos, pos == slot[..., 0] * H + slot[..., 1])
+            return d.pick(cost, here, nxt, pos)
+
+        return act
 
 
 def learned_field(cfg):
@@ -236,7 +274,16 @@ def sql_move(cfg=None):
     return lambda maps, tables: follow_leader(maps, tables, learned_field(cfg))
 
 
-POLICY_MAKERS = {"shortest": shortest, "leader": leader, "sql-move": sql_move()}
+POLICY_MAKERS = {"shortest": shortest, "leader": leader, "sql-move": sql_move(),
+                 "guided": GuidedFollower()}  # fmt: skip
+
+
+def policy_move(name: str, move):
+    """The ``MoveConfig`` policy ``name`` runs under: ``move``, with the guide on for ``guided``
+    (it follows the guide's reference)."""
+    import dataclasses
+
+    return dataclasses.replace(move, guide="route") if name == "guided" else move
 
 
 def policy_maker(name: str, route: dict | None = None):

@@ -36,7 +36,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from swarmq_torch.config import Choice, Float, Int, Points, checked, from_dict, validate_fields
+from swarmq_torch.config import (
+    Bool,
+    Choice,
+    Float,
+    Int,
+    Points,
+    checked,
+    from_dict,
+    validate_fields,
+)
 from swarmq_torch.config import err as _err
 from swarmq_torch.sim.bounds import bfs_fields
 from swarmq_torch.sim.world import MAX_SIDE, World, WorldConfig, layout_on
@@ -44,7 +53,11 @@ from swarmq_torch.sim.world import MAX_SIDE, World, WorldConfig, layout_on
 STAY = 4
 N_MOVE_ACTIONS = 5
 MOVE_STARTS = ("formed", "base")
-#: Features the moving task's observation adds after the local view: slot_offset and goal_offset.
+MOVE_GUIDES = ("none", "route")
+#: MoveConfig's fields that decide the maps (the stages' regions and the starts).
+MOVE_MAP_FIELDS = ("goal_x", "goal_y", "start", "waypoints")
+#: Features the moving task's observation adds after the local view: slot_offset and goal_offset
+#: (and guide_offset, 2 more, with ``guide="route"``: :func:`move_features`).
 MOVE_FEATURES = 4
 MOVE_METRICS = ("success_rate", "makespan", "sum_of_costs", "formation_deviation", "max_deviation",
                 "exact_share", "moves", "stages_done")  # fmt: skip
@@ -71,12 +84,32 @@ class MoveConfig:
     success_reward: float = checked(10.0, Float())
     """Per agent, on the step the formation completes a stage (a waypoint, the ROI with
     ``start="base"``, the goal)."""
+    guide: str = checked("none", Choice(choices=MOVE_GUIDES))
+    """none | route: the env carries a virtual leader along the ``leader`` planner's path
+    (:mod:`swarmq_torch.sim.move_guide`), and every agent observes the offset to its slot around
+    it (``guide_offset``); the task and its rewards are unchanged."""
+    guide_slack: int = checked(2, Int(0, 10**4))
+    """guide=route: the virtual leader waits while an agent is more than this far (L1) from its
+    slot around it."""
+    guide_wait: int = checked(3, Int(0, 10**4))
+    """guide=route: ... but at most this many steps in a row (then it moves one cell)."""
+    guide_reward: float = checked(0.0, Float())
+    """guide=route: per agent and step, times its L1 distance from the guided slot it was shown
+    (the reward for keeping the formation on the way; 0: none)."""
+    guide_path: bool = checked(False, Bool())
+    """guide=route: also observe, per move, whether it shortens the way to the guided slot inside
+    the local view (``guide_step``, a planner feature as in POGEMA's Follower)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def map_fields(self) -> dict:
+        """The fields that make a world a moving-task map (:func:`move_map`): the rest (rewards,
+        the guide) change the episodes, not the maps."""
+        return {k: v for k, v in self.to_dict().items() if k in MOVE_MAP_FIELDS}
 
     @classmethod
     def from_dict(cls, d: dict, prefix: str = "move") -> MoveConfig:
@@ -95,6 +128,14 @@ class MoveConfig:
                 for i, (x, y) in enumerate(self.waypoints or [])]  # fmt: skip
         first = [tuple(world.roi)] if self.start == "base" else []
         return [*first, *ways, self.goal_rect(world)]
+
+
+def move_features(move: MoveConfig | None) -> int:
+    """Features the moving task's observation adds after the local view (``MOVE_FEATURES``, and 2
+    for ``guide_offset`` with ``guide="route"``, 4 more for ``guide_step`` with ``guide_path``)."""
+    if move is None or move.guide == "none":
+        return MOVE_FEATURES
+    return MOVE_FEATURES + 2 + (4 if move.guide_path else 0)
 
 
 def _region(world: World, x: int, y: int, field: str, what: str) -> tuple[int, int, int, int]:
@@ -242,13 +283,16 @@ def formation_deviation(xy: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor
     return formation_fit(xy, offsets)[0]
 
 
-def move_rewards(move: MoveConfig, home, deviation, success, running) -> torch.Tensor:
+def move_rewards(move: MoveConfig, home, deviation, success, running, lag=None) -> torch.Tensor:
     """``[B, K]`` float32 rewards of one step of the moving task (:class:`MoveConfig`'s
     ``*_reward`` fields): ``step_reward`` for an agent off its goal slot, ``deviation_reward`` times
     the deviation ``[B]`` per agent (``D / K``) for every agent, ``success_reward`` for every agent
-    on the step the formation completes a stage (``success``); 0 in worlds not running."""
+    on the step the formation completes a stage (``success``), ``guide_reward`` times each agent's
+    ``lag`` ``[B, K]`` from its guided slot (with the guide); 0 in worlds not running."""
     K = home.shape[1]
     r = torch.where(home, 0.0, move.step_reward)
+    if lag is not None and move.guide_reward:
+        r = r + move.guide_reward * lag.float()
     r = r + (move.deviation_reward * deviation.float() / K)[:, None]
     r = r + torch.where(success, move.success_reward, 0.0)[:, None]
     return torch.where(running[:, None], r, 0.0).to(torch.float32)

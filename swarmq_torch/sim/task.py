@@ -44,7 +44,7 @@ from swarmq_torch.config import err as _err
 from swarmq_torch.sim.dynamics import ROI_BORDERS, RewardScheme, sql_rewards
 from swarmq_torch.sim.maps import MapDistribution
 from swarmq_torch.sim.metrics import EVAL_METRICS
-from swarmq_torch.sim.moving import MOVE_FEATURES, MOVE_METRICS, N_MOVE_ACTIONS, MoveConfig
+from swarmq_torch.sim.moving import MOVE_METRICS, N_MOVE_ACTIONS, MoveConfig, move_features
 from swarmq_torch.sim.observations import OBS_KINDS, observation_size
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
@@ -145,7 +145,7 @@ class TaskConfig(ConfigBase):
     def observation_size(self, world: World) -> int:
         """F, the features of one agent's observation on maps of ``world``'s shape."""
         F = observation_size(self.obs, world.n_states, world.n_agents, self.view_radius)
-        return F + MOVE_FEATURES if self.kind == "move" else F
+        return F + move_features(self.move) if self.kind == "move" else F
 
     def train_pool(self) -> list:
         """The distribution's training pool, ``World``s (kind=form) or ``MoveMap``s (kind=move;

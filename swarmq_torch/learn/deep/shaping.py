@@ -2,8 +2,10 @@
 
 ``phi`` is minus ``coef`` times a BFS distance: in the formation task (agents take any free target)
 the agent's distance to the nearest free target, 0 once none is free; in the moving task (slots are
-fixed) the agent's distance to its own slot of the world's current stage. Either is a function of the
-state, so the shaping keeps the optimal policies (Ng et al. 1999).
+fixed) the agent's distance to its own slot of the world's current stage, or with the guide
+(``move.guide="route"``) the L1 distance to its guided slot (``MoveEnv.guide_lag``; the guide's
+reference is part of the state). Each is a function of the state, so the shaping keeps the optimal
+policies (Ng et al. 1999).
 """
 
 from __future__ import annotations
@@ -20,13 +22,19 @@ class Shaping:
 
     def __init__(self, env, coef: float, gamma: float, device):
         self.own = hasattr(env, "slot_distances")
-        fields = env.slot_distances() if self.own else torch.from_numpy(distance_fields(env.worlds))
-        self.d = fields.to(device)
+        self.guide = env.guide_lag if getattr(env, "guided", False) else None
+        if self.guide is None:
+            fields = (
+                env.slot_distances() if self.own else torch.from_numpy(distance_fields(env.worlds))
+            )
+            self.d = fields.to(device)
         self.coef, self.gamma = coef, gamma
 
     def potential(self, m: torch.Tensor, state: dict) -> torch.Tensor:
         """``[N, K]`` phi of the states ``state`` (``pos``, ``taken``, and ``stage`` in the moving
-        task; ``[N, ...]``) on maps ``m`` ``[N]``."""
+        task, ``ref`` with its guide; ``[N, ...]``) on maps ``m`` ``[N]``."""
+        if self.guide is not None:
+            return -self.coef * self.guide(m, state).float()
         cells = state["pos"].long()
         N, K = cells.shape
         k = torch.arange(K, device=cells.device)
@@ -51,6 +59,8 @@ class Shaping:
             d = {"pos": t["agents", "cell"], "taken": t["taken"]}
             if self.own:
                 d["stage"] = t["stage"][:, 0]
+            if self.guide is not None:
+                d["ref"] = t["guide"][:, 0]
             return d
 
         return self.bonus_of(td["map_index"][:, 0], state(td), state(td["next"]),

@@ -17,7 +17,7 @@ from swarmq_torch.learn.deep.networks import greedy_policy
 from swarmq_torch.learn.deep.run import DeepRun
 from swarmq_torch.sim.maps import group_by_shape, heldout_seed, train_seed
 from swarmq_torch.sim.metrics import summarise
-from swarmq_torch.sim.moving import MoveConfig, pool_worlds
+from swarmq_torch.sim.moving import MOVE_MAP_FIELDS, MoveConfig, pool_worlds
 from swarmq_torch.sim.world import worlds_hash
 
 #: Training episodes the progress line and the summary average over.
@@ -199,9 +199,25 @@ def start_files(cfg: DQNConfig) -> dict[str, str]:
         seeds = lambda pool: [int(w.seed) for w in pool_worlds(pool)]  # noqa: E731
         d["train_seeds"] = seeds(task.train_pool())
         d["heldout_seeds"] = seeds(task.map_set("heldout", n_held))
-        d["move"] = (task.move or MoveConfig()).to_dict()
+        d["move"] = (task.move or MoveConfig()).map_fields()
         d["rule"] += "; kind=move skips a seed whose map the formation cannot cross"
     return {"maps.json": json.dumps(d, indent=1)}
+
+
+def same_start_file(name: str, saved: str, text: str) -> bool:
+    """A start file read back is the one the config gives: the same text, or for ``maps.json``
+    the same JSON once the saved ``move`` table is cut to the fields that make maps (a run written
+    before 2026-12-16 lists the whole table, whose other fields may have grown since)."""
+    if saved == text:
+        return True
+    try:
+        a, b = json.loads(saved), json.loads(text)
+    except ValueError:
+        return False
+    if name != "maps.json" or not isinstance(a, dict) or not isinstance(a.get("move"), dict):
+        return False
+    a["move"] = {k: v for k, v in a["move"].items() if k in MOVE_MAP_FIELDS}
+    return a == b
 
 
 def recent(run: DeepRun, n: int = RECENT) -> dict:

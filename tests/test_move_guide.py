@@ -1,0 +1,311 @@
+"""The moving task's guide (``move.guide="route"``): the route, the reference's rule by hand, the
+observation and state it adds, and the deep methods trained with it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from swarmq_torch import train
+from swarmq_torch.config import ConfigError
+from swarmq_torch.envs.moving import MoveEnv
+from swarmq_torch.sim import move_guide
+from swarmq_torch.sim import move_policies as mp
+from swarmq_torch.sim.moving import STAY, MoveConfig, move_map, move_maps
+from swarmq_torch.sim.task import TaskConfig
+from swarmq_torch.sim.world import WorldConfig, make_world
+
+GUIDED = MoveConfig(guide="route")
+LEFT = 2
+
+
+def open_env(**kw) -> MoveEnv:
+    w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
+    return MoveEnv(move_map(w, GUIDED), move=GUIDED, **kw)
+
+
+def test_the_route_is_a_cheapest_leader_path_from_its_start_to_its_goal_slot():
+    maps = move_maps("move-50-9:validation", 4, GUIDED)
+    env = MoveEnv(maps, batch_size=4, move=GUIDED)
+    H = env.tables.height
+    L, rel, clash = mp.leader_frame(maps, H)
+    field = mp.planned_field(maps, env.tables, L, clash)[:, -1]  # [M, S]
+    routes = env._guide
+    assert torch.equal(routes.rel, rel[0])
+    for i, m in enumerate(maps):
+        n = int(routes.length[i, 0])
+        path = routes.cells[i, 0, :n]
+        assert int(path[0]) == int(env.tables.starts[i, L[i]])
+        gx, gy = m.goal[int(L[i])]
+        assert int(path[-1]) == gx * H + gy
+        assert (routes.cells[i, 0, n:] == path[-1]).all()  # padded with the last cell
+        xy = torch.stack([path // H, path % H], -1)
+        assert ((xy[1:] - xy[:-1]).abs().sum(-1) == 1).all()  # one move per step
+        assert not m.world.obstacles[xy[:, 0], xy[:, 1]].any()
+        assert (field[i, path[1:]] < field[i, path[:-1]]).all()  # down the leader's field
+        cost = (1 + mp.CLEARANCE * clash[i][path[1:]]).sum()
+        assert int(cost) == int(field[i, path[0]])  # a cheapest path of the leader's costs
+
+
+def test_the_reference_moves_on_waits_on_a_lagging_formation_at_most_guide_wait_steps():
+    env = open_env()
+    env.reset()
+    scale = float(env.observer.r)  # guide_offset is in view radii, clipped to [-1, 1]
+    assert (env.observation()["guide_offset"] == 0).all() and int(env.ref[0]) == 0
+    refs = []
+    for _ in range(10):  # nobody moves: the reference runs 2 ahead, then waits 3 steps per cell
+        env.advance(torch.full((1, 4), STAY))
+        refs.append(int(env.ref[0]))
+    assert refs == [1, 2, 3, 3, 3, 3, 4, 4, 4, 4]
+    off = env.observation()["guide_offset"][0] * scale
+    assert (off == torch.tensor([-4.0, 0.0])).all()  # every slot 4 cells left (radius 5)
+    refs = []
+    for _ in range(6):  # the formation walks left: 2 behind, the reference moves every step
+        env.advance(torch.full((1, 4), LEFT))
+        refs.append(int(env.ref[0]))
+    assert refs == [5, 5, 6, 7, 8, 9] and int(env.waited[0]) == 0
+
+
+def test_advance_ref_by_hand():
+    ref, waited = torch.tensor([0, 5, 5, 9, 2]), torch.tensor([0, 0, 3, 0, 1])
+    behind = torch.tensor([2, 3, 3, 0, 0])
+    last = torch.tensor([9, 9, 9, 9, 9])
+    running = torch.tensor([True, True, True, True, False])
+    r, w = move_guide.advance_ref(ref, waited, behind, last, 2, 3, running)
+    assert r.tolist() == [1, 5, 6, 9, 2] and w.tolist() == [0, 1, 0, 0, 1]
+
+
+def test_the_guide_is_in_the_state_the_spec_and_the_observation_size():
+    from torchrl.envs.utils import check_env_specs
+
+    env = open_env(batch_size=2)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["agents", "observation"].shape[-1] == env.obs_size == env.observer.size + 6
+    assert {"ref"} <= set(env.obs_state()) and "guide" in td.keys()
+    for _ in range(3):
+        env.advance(torch.full((2, 4), STAY))
+    saved = env.get_state()
+    fresh = open_env(batch_size=2)
+    fresh.set_state(saved)
+    assert torch.equal(fresh.ref, env.ref) and torch.equal(fresh.waited, env.waited)
+    assert torch.equal(fresh.observe(), env.observe())
+    bad = {**saved, "ref": torch.full((2,), 10**6)}
+    with pytest.raises(ValueError, match="env state ref: outside"):
+        fresh.set_state(bad)
+    task = TaskConfig(kind="move", move=GUIDED)
+    w = make_world(WorldConfig())
+    assert task.observation_size(w) == TaskConfig(kind="move").observation_size(w) + 2
+    with pytest.raises(ConfigError, match="move.guide"):
+        TaskConfig.from_dict({"kind": "move", "move": {"guide": "leader"}})
+
+
+def test_a_guided_env_keeps_the_task_and_its_rewards():
+    """The guide adds an observation; the baselines' episodes are those without it."""
+    maps = move_maps("move-50-9:validation", 5, MoveConfig())
+    plain = [move_map(m.world, GUIDED) for m in maps]
+    a = mp.POLICY_MAKERS["leader"]
+    from swarmq_torch.envs.moving import run_episodes
+
+    assert run_episodes(a, maps, 400) == run_episodes(a, plain, 400, move=GUIDED)
+
+
+def test_the_guide_reward_is_the_lag_from_the_slot_shown():
+    w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
+    mv = MoveConfig(guide="route", guide_reward=-0.5)
+    env = MoveEnv(move_map(w, mv), move=mv)
+    env.reset()
+    _, r, _ = env.advance(torch.full((1, 4), STAY))  # shown ref 0: on its slot, no lag
+    assert torch.allclose(r, torch.full((1, 4), -1.0))
+    _, r, _ = env.advance(torch.full((1, 4), STAY))  # shown ref 1: one cell behind
+    assert torch.allclose(r, torch.full((1, 4), -1.5))
+    _, r, _ = env.advance(torch.full((1, 4), LEFT))  # shown ref 2, one cell on: still one behind
+    assert torch.allclose(r, torch.full((1, 4), -1.5))
+
+
+def test_the_guides_shaping_is_its_lag_by_hand():
+    from swarmq_torch.learn.deep.shaping import Shaping
+
+    env = open_env()
+    env.reset()
+    sh = Shaping(env, 0.5, 0.9, "cpu")
+    before = {k: v.clone() for k, v in env.obs_state().items()}
+    env.advance(torch.full((1, 4), STAY))  # ref 0 -> 1: every agent one cell behind
+    after = {k: v.clone() for k, v in env.obs_state().items()}
+    bonus = sh.bonus_of(env.map_idx, before, after, torch.zeros(1, 4, dtype=torch.bool))
+    assert torch.allclose(bonus, torch.full((1, 4), 0.9 * -0.5 * 1 - 0.0))
+
+
+# --------------------------------------------------------------------------- deep methods
+GUIDED_TASK = dict(kind="move", max_steps=40, view_radius=2, world=dict(width=8, height=8, agents=2),
+                   maps=dict(density_min=0.0, density_max=0.1, n_train=16),
+                   move=dict(waypoints=[[2, 0]], guide="route", guide_slack=1))  # fmt: skip
+
+
+def tiny_guided(**kw):
+    from swarmq_torch import DQNConfig
+
+    base = dict(frames=1024, num_envs=8, steps_per_batch=8, eval_max_steps=40, learning_starts=64,
+                batch_size=16, buffer_size=2000, eps_frames=1000, hidden=32, eval_maps=3,
+                threads=1, log_seconds=1e9, checkpoint_frames=10**9, shaping=0.5)  # fmt: skip
+    return DQNConfig.from_dict({**base, **kw, "task": GUIDED_TASK})
+
+
+def _weights(res) -> dict:
+    return {k: v.detach().clone() for k, v in res.value.state_dict().items()}
+
+
+def test_guided_the_fused_loop_is_the_torchrl_loop_and_resumes_exactly(tmp_path):
+    a = train(tiny_guided(loop="torchrl", method="dqn-sie", distill_every=8, distill_steps=2))
+    b = train(tiny_guided(loop="fused", method="dqn-sie", distill_every=8, distill_steps=2))
+    wa, wb = _weights(a), _weights(b)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a.run.counters.episodes == b.run.counters.episodes
+    assert "ref" in b.run.replay.state
+    whole = train(tiny_guided(), out=tmp_path / "whole")
+    part = tmp_path / "part"
+    train(tiny_guided(), out=part, stop_after=3 * 64)
+    resumed = train(tiny_guided(), out=part, resume=True)
+    wa, wb = _weights(whole), _weights(resumed)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_guided_observations_are_rebuilt_from_the_stored_state():
+    from swarmq_torch.learn.deep.run import DeepRun
+
+    run = DeepRun(tiny_guided())
+    env, g = run.env, torch.Generator().manual_seed(0)
+    seen = set()
+    for _ in range(40):
+        state = {k: v.clone() for k, v in env.obs_state().items()}
+        seen |= set(np.unique(state["ref"].numpy()).tolist())
+        assert torch.equal(env.observe_state(env.map_idx.clone(), state)["observation"], env.observe())
+        env.advance(torch.randint(0, 5, env.pos.shape, generator=g))
+        env.reset_worlds(env.over)
+    assert len(seen) > 2
+    run.close()
+
+
+def test_the_leaders_step_is_the_cheapest_not_the_lowest_cost_to_go():
+    """A neighbour lower on the field behind an expensive cell loses to a dearer-field cheap one."""
+    field = torch.tensor([[7, 5, 6, 0]])  # cost-to-go of cells 0..3
+    tau = torch.tensor([[1, 9, 1, 1]])  # entering cell 1 costs 9: 14 that way, 7 by cell 2
+    nxt5 = torch.tensor([[1, 2, 0, 0, 0]])  # up, down, left and right (walls), stay
+    assert mp.leader_move(field, tau, nxt5, torch.tensor([0]), torch.tensor([False])).item() == 1
+    assert mp.leader_move(field, tau, nxt5, torch.tensor([0]), torch.tensor([True])).item() == STAY
+
+
+# --------------------------------------------------------------------------- the path feature
+PATHED = MoveConfig(guide="route", guide_path=True)
+
+
+def _scattered_env(n=6, steps=25):
+    maps = move_maps("move-50-16:validation", n, PATHED)
+    env = MoveEnv(maps, batch_size=n, move=PATHED, view_radius=3)
+    env.reset()
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        env.advance(torch.randint(0, 5, env.pos.shape, generator=g))
+    return env
+
+
+def test_the_path_bits_of_both_backends_agree_and_point_down_a_bfs_inside_the_view():
+    from swarmq_torch.sim.bounds import bfs_fields
+
+    env = _scattered_env()
+    st = env.obs_state()
+    pos = st["pos"].long()
+    xy = env.xy(pos)
+    nxt = env.tables.next_state[env.map_idx[:, None], pos]
+    slots = env.guided_slots(env.map_idx, st)
+    args = (env._walls, env.map_idx, xy, slots, env.xy(nxt) - xy[..., None, :], 3)
+    bits = move_guide.path_steps(*args, backend="torch")
+    if move_guide._NUMBA:
+        assert torch.equal(bits, move_guide.path_steps(*args, backend="numba"))
+    assert torch.equal(bits, st["hint"])
+    # Where the slot is near and free, a set bit is a move down the map's own BFS field.
+    obst = np.stack([m.world.obstacles for m in env.maps])
+    field = torch.from_numpy(bfs_fields(obst, slots.numpy())).long()  # [B, K, S]
+    steps = move_guide.unpack_steps(bits)
+    near = move_guide.lag(xy, slots) <= 2
+    here = torch.gather(field, 2, pos[..., None])[..., 0]
+    down = torch.gather(field, 2, nxt) < here[..., None]
+    checked = near[..., None] & (steps > 0)
+    assert checked.any() and down[checked].all()
+    with pytest.raises(ValueError, match="backend: got 'gpu'"):
+        move_guide.path_steps(*args, backend="gpu")
+
+
+def test_path_bits_by_hand_around_a_wall():
+    walls = move_guide.padded_walls(torch.zeros(1, 5, 5, dtype=torch.bool), 2)
+    walls[0, 2 + 3, 2 + 2] = True  # a wall at (3, 2), between the agent at (2, 2) and its slot
+    step = torch.tensor([[[[0, 1], [0, -1], [-1, 0], [0, 0]]]])  # up, down, left; right: the wall
+    for backend in ("torch", "numba") if move_guide._NUMBA else ("torch",):
+        bits = move_guide.path_steps(walls, torch.tensor([0]), torch.tensor([[[2, 2]]]),
+                                     torch.tensor([[[4, 2]]]), step, 2, backend=backend)  # fmt: skip
+        # The way round the wall goes up or down (4 steps), not left or into the wall.
+        assert move_guide.unpack_steps(bits)[0, 0].tolist() == [1.0, 1.0, 0.0, 0.0]
+        on = move_guide.path_steps(walls, torch.tensor([0]), torch.tensor([[[4, 2]]]),
+                                   torch.tensor([[[4, 2]]]), step, 2, backend=backend)  # fmt: skip
+        assert int(on) == 0  # on the slot: no move shortens the way
+
+
+def test_the_path_feature_is_in_the_observation_and_rebuilt_from_the_state():
+    env = _scattered_env(n=3, steps=10)
+    assert env.obs_size == env.observer.size + 10
+    assert env.obs_state_spec()["hint"][1] == torch.uint8
+    state = {k: v.clone() for k, v in env.obs_state().items()}
+    assert torch.equal(env.observe_state(env.map_idx.clone(), state)["observation"], env.observe())
+    assert env.observation()["guide_step"].shape == (3, 16, 4)
+
+
+def test_the_guided_planner_follows_the_guide_from_the_command_line(tmp_path):
+    import json
+
+    from swarmq_torch.cli import main
+
+    out = tmp_path / "g.json"
+    assert main(["evaluate", "--task", "move", "--policy", "guided", "--maps", "move-50-9",
+                 "--n-maps", "2", "--out", str(out)]) in (0, None)  # fmt: skip
+    rep = json.loads(out.read_text())
+    assert rep["success_rate"]["mean"] == 1.0 and rep["move"]["guide"] == "route"
+
+
+def test_a_run_whose_maps_file_lists_the_whole_move_table_is_still_read(tmp_path):
+    """Runs written before the move table grew list all its fields in maps.json: read back, only
+    the fields that make maps must match; an edited map field is refused."""
+    import json
+
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    out = tmp_path / "run"
+    train(tiny_guided(frames=128, eval_maps=0), out=out)
+    d = json.loads((out / "maps.json").read_text())
+    assert set(d["move"]) == {"goal_x", "goal_y", "start", "waypoints"}
+    d["move"] = {**d["move"], "step_reward": -1.0, "deviation_reward": -0.1}  # the old file
+    (out / "maps.json").write_text(json.dumps(d, indent=1))
+    assert evaluate_run(out, n_maps=2)["task"] == "move"
+    d["move"]["goal_x"] = 1
+    (out / "maps.json").write_text(json.dumps(d, indent=1))
+    with pytest.raises(ValueError, match="maps.json is missing or differs"):
+        evaluate_run(out, n_maps=2)
+
+
+def test_the_follow_rate_script_runs_on_a_guided_run_and_the_planners_follower(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "run"
+    train(tiny_guided(frames=128, eval_maps=0), out=out)
+    script = str(Path(__file__).parents[1] / "scripts" / "move_follow_rate.py")
+    for args in (["--run", str(out), "--maps", "heldout", "--n-maps", "2", "--steps", "5"],
+                 ["--policy", "guided", "--maps", "move-50-9", "--n-maps", "2", "--steps", "5"]):  # fmt: skip
+        done = subprocess.run([sys.executable, script, *args], capture_output=True, text=True,
+                              check=True)  # fmt: skip
+        rep = json.loads(done.stdout.strip().splitlines()[-1])
+        assert rep["maps"] == 2 and set(rep) == {"maps", "l1", "path"}
+    bad = subprocess.run([sys.executable, script], capture_output=True, text=True)
+    assert bad.returncode == 2 and "give --run or --policy" in bad.stderr
