@@ -180,7 +180,9 @@ def test_guided_observations_are_rebuilt_from_the_stored_state():
     for _ in range(40):
         state = {k: v.clone() for k, v in env.obs_state().items()}
         seen |= set(np.unique(state["ref"].numpy()).tolist())
-        assert torch.equal(env.observe_state(env.map_idx.clone(), state)["observation"], env.observe())
+        assert torch.equal(
+            env.observe_state(env.map_idx.clone(), state)["observation"], env.observe()
+        )
         env.advance(torch.randint(0, 5, env.pos.shape, generator=g))
         env.reset_worlds(env.over)
     assert len(seen) > 2
