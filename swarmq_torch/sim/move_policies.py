@@ -8,10 +8,11 @@
   leader is the agent whose slot is nearest the slots' centroid (L1; the lowest index on ties). Its
   path is the cheapest where a step costs 1 plus ``CLEARANCE`` per slot that would be a wall (or
   off the grid) with the leader there: the formation passes whole where it can, and squeezes
-  through where it must. Each step the followers aim at their slot around the leader's next cell (L1); a
-  follower whose slot there is a wall, or that cannot get closer to it, falls back to its shortest
-  path to its goal slot, as do all once the leader is home. The leader waits while a follower lags
-  more than ``SLACK`` cells behind its slot, at most ``WAIT_MAX`` steps in a row.
+  through where it must. Each step every follower descends the BFS field of its slot around the
+  leader's next cell (a slot in a wall is a field's source all the same, so the follower comes next
+  to it; once the leader is home those slots are the goal slots). The leader waits while a follower
+  is more than ``SLACK`` steps from the slot it aimed at, at most ``WAIT_MAX`` steps in a row and
+  then ``WAIT_MAX`` moves before it waits again.
 
 Moves are chosen by :func:`swarmq_torch.sim.paths.choose` (lowest cost, lowest action on ties, the
 blocking rule's patience); standing still costs more than any move along the path except on the goal.
