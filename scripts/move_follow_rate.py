@@ -27,12 +27,12 @@ def rates(env, act, start: int, steps: int) -> dict:
         a = act(env.pos.clone(), t, env.stage.clone())
         if t >= start:
             live = ~env.over[:, None]
-            state = env.obs_state()
-            lag = env.guide_lag(env.map_idx, state)
+            slots = env.guided_slots(env.map_idx, env.obs_state())
+            lag = (env.xy(env.pos) - slots).abs().sum(-1)  # L1, whatever the run's guide_lag
             nxt = torch.cat([env.tables.next_state[env.map_idx[:, None], env.pos],
                              env.pos[..., None]], -1)  # fmt: skip
             xy = torch.stack([nxt // H, nxt % H], -1)
-            lag5 = (xy - env.guided_slots(env.map_idx, state)[:, :, None]).abs().sum(-1)
+            lag5 = (xy - slots[:, :, None]).abs().sum(-1)
             can = (lag5.amin(-1) < lag) & live
             took = torch.gather(lag5, 2, a[..., None])[..., 0] == lag5.amin(-1)
             n["l1"][0] += int(can.sum())

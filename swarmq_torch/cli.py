@@ -214,8 +214,9 @@ def cmd_evaluate(args) -> int:
         raise ValueError("run: give either --run DIR (a trained run) or --policy NAME (a baseline)")
     out = check_output_file(args.out)
     if args.policy is not None:
-        if args.epsilon or args.episodes != 1:
-            raise ValueError("policy: --epsilon and --episodes apply to trained runs only")
+        if args.epsilon or args.episodes != 1 or args.action_mask:
+            raise ValueError("policy: --epsilon, --episodes and --action-mask apply to trained "
+                             "runs only")  # fmt: skip
         route = move = None
         if args.task == "move":
             route = {"seed": args.seed, "sharing": args.route_sharing}
@@ -228,7 +229,8 @@ def cmd_evaluate(args) -> int:
                               task=args.task, route=route, move=move)  # fmt: skip
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
-                           True if args.agent_blocking else None, args.epsilon, args.seed)  # fmt: skip
+                           True if args.agent_blocking else None, args.epsilon, args.seed,
+                           args.action_mask)  # fmt: skip
     atomic_write_text(out, json.dumps(rep, indent=2))
 
     def m(k):
@@ -400,6 +402,9 @@ def make_parser() -> argparse.ArgumentParser:
                     "breaks the deterministic loops of a greedy network (docs/dqn.md)")  # fmt: skip
     ev.add_argument("--seed", type=_int_ge(0), default=0,
                     help="seed of those random actions, and of sql-move's explorers")  # fmt: skip
+    ev.add_argument("--action-mask", action="store_true",
+                    help="deep runs: act only among the env's legal actions (no move into a wall), "
+                    "whatever the run was trained with (DQNConfig.action_mask)")  # fmt: skip
     ev.add_argument("--move-start", choices=["formed", "base"], default="formed",
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
     ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "

@@ -332,6 +332,30 @@ def test_the_fused_loop_is_the_torchrl_loop(method):
     assert ha == hb
 
 
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
+def test_with_the_action_mask_the_fused_loop_is_the_torchrl_loop_and_acts_legally(method):
+    """Masked acting (greedy and exploring) and the masked TD target: the same run both ways; no
+    action into a wall is ever taken, where without the mask some are."""
+    kw = dict(method=method, frames=1024, learning_starts=128, distill_every=8, distill_steps=2,
+              eval_maps=2, action_mask=True)  # fmt: skip
+    task = {"maps": dict(density_min=0.2, density_max=0.3, n_train=32)}
+    a = train(tiny(task, loop="torchrl", **kw))
+    b = train(tiny(task, loop="fused", **kw))
+    wa, wb = _weights(a), _weights(b)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a.run.counters.episodes == b.run.counters.episodes
+
+    def into_walls(run) -> int:  # by agents still moving (one on its target is frozen)
+        d = run.replay.items(torch.arange(len(run.replay)))
+        legal = run.env.legal_actions(d["map"].long(), d["pos"])
+        return int((~legal.gather(-1, d["action"][..., None])[..., 0] & ~d["terminated"]).sum())
+
+    assert into_walls(b.run) == 0
+    plain = DeepRun(tiny(task, loop="fused", method=method))
+    plain.store(next(iter(plain.batches())))
+    assert into_walls(plain) > 0  # unmasked, random moves hit the walls
+
+
 def test_the_compact_replay_rebuilds_the_stored_observations():
     """A compact replay holds states; the observations it rebuilds are the ones the env made."""
     from swarmq_torch.learn.deep.replay import CompactReplay

@@ -195,6 +195,7 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
     for i, (maps, extra) in enumerate((
         ("heldout", []),
         (str(tmp_path / "m"), ["--epsilon", "0.1", "--agent-blocking"]),
+        ("heldout", ["--action-mask"]),
     )):  # fmt: skip
         argv = ["evaluate", "--run", str(out), "--maps", maps, "--n-maps", "3", *extra,
                 "--out", str(rep)]  # fmt: skip
@@ -256,7 +257,9 @@ def test_evaluate_a_tabular_run_on_its_own_maps(tmp_path):
     assert e.value.field == "maps"
     for kw, field in (({"n_maps": 0}, "n_maps"), ({"episodes": 0}, "episodes"),
                       ({"epsilon": 2.0}, "epsilon"), ({"epsilon": 0.1}, "epsilon"),
-                      ({"agent_blocking": True}, "agent_blocking")):  # fmt: skip
+                      ({"agent_blocking": True}, "agent_blocking"),
+                      ({"action_mask": True}, "action_mask"),
+                      ({"action_mask": "yes"}, "action_mask")):  # fmt: skip
         with pytest.raises(ConfigError) as e:
             evaluate_run(tmp_path / "run", **kw)
         assert e.value.field == field

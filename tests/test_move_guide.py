@@ -149,7 +149,8 @@ def tiny_guided(**kw):
     base = dict(frames=1024, num_envs=8, steps_per_batch=8, eval_max_steps=40, learning_starts=64,
                 batch_size=16, buffer_size=2000, eps_frames=1000, hidden=32, eval_maps=3,
                 threads=1, log_seconds=1e9, checkpoint_frames=10**9, shaping=0.5)  # fmt: skip
-    return DQNConfig.from_dict({**base, **kw, "task": GUIDED_TASK})
+    task = kw.pop("task", GUIDED_TASK)
+    return DQNConfig.from_dict({**base, **kw, "task": task})
 
 
 def _weights(res) -> dict:
@@ -169,6 +170,40 @@ def test_guided_the_fused_loop_is_the_torchrl_loop_and_resumes_exactly(tmp_path)
     resumed = train(tiny_guided(), out=part, resume=True)
     wa, wb = _weights(whole), _weights(resumed)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_with_the_way_lag_and_the_action_mask_the_fused_loop_is_the_torchrl_loop():
+    move = {**GUIDED_TASK["move"], "guide_path": True, "guide_lag": "way"}
+    task = {**GUIDED_TASK, "move": move}
+    runs = [train(tiny_guided(loop=loop, task=task, action_mask=True))
+            for loop in ("torchrl", "fused")]  # fmt: skip
+    wa, wb = _weights(runs[0]), _weights(runs[1])
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert runs[0].run.counters.episodes == runs[1].run.counters.episodes
+    # A masked network's episodes never move an agent into a wall (stay is legal, so it may wait).
+    from swarmq_torch.envs.moving import run_episodes
+    from swarmq_torch.learn.deep.trainer import LoadedPolicy, NetworkMover, eval_task
+
+    cfg = runs[1].run.cfg
+    maps = cfg.task.map_set("heldout", 3)
+    weights = {k: v for k, v in runs[1].value.state_dict().items()}
+    pol = LoadedPolicy(cfg, weights, 2).policy(maps[0], 0.0, eval_task(cfg))
+    mover = NetworkMover(pol)
+    acts = []
+
+    class Recording:
+        def bind(self, env):
+            act = mover.bind(env)
+
+            def rec(pos, t, stage):
+                a = act(pos, t, stage)
+                acts.append(torch.gather(env.action_mask(), 2, a[..., None]).all())
+                return a
+
+            return rec
+
+    run_episodes(Recording(), maps, 40, move=cfg.task.move, view_radius=cfg.task.view_radius)
+    assert acts and all(bool(x) for x in acts)
 
 
 def test_guided_observations_are_rebuilt_from_the_stored_state():
@@ -212,16 +247,28 @@ def _scattered_env(n=6, steps=25):
     return env
 
 
-def test_the_path_bits_of_both_backends_agree_and_point_down_a_bfs_inside_the_view():
-    from swarmq_torch.sim.bounds import bfs_fields
-
+def _window_args():
+    """A scattered env, its state and the arguments of ``window_ways`` on it (view radius 3)."""
     env = _scattered_env()
     st = env.obs_state()
     pos = st["pos"].long()
     xy = env.xy(pos)
     nxt = env.tables.next_state[env.map_idx[:, None], pos]
     slots = env.guided_slots(env.map_idx, st)
-    args = (env._walls, env.map_idx, xy, slots, env.xy(nxt) - xy[..., None, :], 3)
+    return (
+        env,
+        st,
+        pos,
+        xy,
+        slots,
+        (env._walls, env.map_idx, xy, slots, env.xy(nxt) - xy[..., None, :], 3),
+    )
+
+
+def test_the_path_bits_of_both_backends_agree_and_point_down_a_bfs_inside_the_view():
+    from swarmq_torch.sim.bounds import bfs_fields
+
+    env, st, pos, xy, slots, args = _window_args()
     bits = move_guide.path_steps(*args, backend="torch")
     if move_guide._NUMBA:
         assert torch.equal(bits, move_guide.path_steps(*args, backend="numba"))
@@ -232,6 +279,7 @@ def test_the_path_bits_of_both_backends_agree_and_point_down_a_bfs_inside_the_vi
     steps = move_guide.unpack_steps(bits)
     near = move_guide.lag(xy, slots) <= 2
     here = torch.gather(field, 2, pos[..., None])[..., 0]
+    nxt = env.tables.next_state[env.map_idx[:, None], pos]
     down = torch.gather(field, 2, nxt) < here[..., None]
     checked = near[..., None] & (steps > 0)
     assert checked.any() and down[checked].all()
@@ -251,6 +299,53 @@ def test_path_bits_by_hand_around_a_wall():
         on = move_guide.path_steps(walls, torch.tensor([0]), torch.tensor([[[4, 2]]]),
                                    torch.tensor([[[4, 2]]]), step, 2, backend=backend)  # fmt: skip
         assert int(on) == 0  # on the slot: no move shortens the way
+
+
+def test_the_way_by_hand_around_a_wall_beyond_the_window_and_with_no_way():
+    walls = move_guide.padded_walls(torch.zeros(1, 9, 9, dtype=torch.bool), 2)
+    walls[0, 2 + 3, 2 + 2] = True  # a wall at (3, 2), between the agent at (2, 2) and the slot
+    boxed = walls.clone()  # the agent walled in on its cell: no way inside the window
+    boxed[0, 2 + 1, 2 + 2] = boxed[0, 2 + 2, 2 + 1] = boxed[0, 2 + 2, 2 + 3] = True
+    step = torch.zeros(1, 1, 4, 2, dtype=torch.long)
+
+    def way(at, slot, backend, w=walls):
+        return int(move_guide.window_ways(w, torch.tensor([0]), torch.tensor([[at]]),
+                                          torch.tensor([[slot]]), step, 2, backend=backend)[1])  # fmt: skip
+
+    for backend in ("torch", "numba") if move_guide._NUMBA else ("torch",):
+        assert way([2, 2], [4, 2], backend) == 4  # round the wall: L1 is 2
+        assert way([2, 2], [2, 2], backend) == 0
+        assert way([2, 2], [2, 3], backend) == 1
+        assert way([0, 0], [8, 0], backend) == 8  # slot 6 cells beyond the window: 2 inside + 6
+        assert way([2, 2], [4, 2], backend, boxed) == 2 * 5 + 1  # the cut (2 (2r + 1)) plus 1
+        assert way([2, 2], [2, 8], backend, boxed) == 2 * 5 + 1 + 4  # and the rest beyond it
+
+
+def test_the_way_lag_of_both_backends_agrees_is_never_below_l1_and_drives_the_guide():
+    env, st, pos, xy, slots, args = _window_args()
+    bits, way = move_guide.window_ways(*args, backend="torch")
+    if move_guide._NUMBA:
+        nb_bits, nb_way = move_guide.window_ways(*args, backend="numba")
+        assert torch.equal(bits, nb_bits) and torch.equal(way, nb_way)
+    l1 = move_guide.lag(xy, slots)
+    assert (way >= l1).all() and (way > l1).any()  # the scattered agents have walls in the way
+    mv = MoveConfig(guide="route", guide_path=True, guide_lag="way")
+    w_env = MoveEnv(env.maps, batch_size=len(env.maps), move=mv, view_radius=3)
+    w_env.set_state(env.get_state())
+    assert torch.equal(w_env.guide_lag(w_env.map_idx, st), way)
+    assert torch.equal(env.guide_lag(env.map_idx, st), l1)
+    with pytest.raises(ConfigError, match="guide_lag"):
+        MoveConfig(guide_lag="bfs")
+
+
+def test_the_guide_reward_pays_the_way_lag():
+    w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
+    mv = MoveConfig(guide="route", guide_reward=-0.5, guide_lag="way")
+    env = MoveEnv(move_map(w, mv), move=mv)
+    env.reset()
+    env.advance(torch.full((1, 4), STAY))
+    _, r, _ = env.advance(torch.full((1, 4), STAY))  # shown ref 1: one cell behind, no wall
+    assert torch.allclose(r, torch.full((1, 4), -1.5))
 
 
 def test_the_path_feature_is_in_the_observation_and_rebuilt_from_the_state():
@@ -311,3 +406,21 @@ def test_the_follow_rate_script_runs_on_a_guided_run_and_the_planners_follower(t
         assert rep["maps"] == 2 and set(rep) == {"maps", "l1", "path"}
     bad = subprocess.run([sys.executable, script], capture_output=True, text=True)
     assert bad.returncode == 2 and "give --run or --policy" in bad.stderr
+    masked = str(Path(__file__).parents[1] / "scripts" / "move_masked_eval.py")
+    done = subprocess.run([sys.executable, masked, "--run", str(out), "--maps", "heldout",
+                           "--n-maps", "2"], capture_output=True, text=True, check=True)  # fmt: skip
+    rep = json.loads(done.stdout.strip().splitlines()[-1])
+    assert rep["maps"] == 2 and rep["trained_masked"] is False
+    assert 0 <= rep["masked"] <= 1 and 0 <= rep["unmasked"] <= 1
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    report = tmp_path / "ev.json"
+    report.write_text(json.dumps(evaluate_run(out, "heldout", 2)))
+    done = subprocess.run([sys.executable, masked, "--run", str(out), "--maps", "heldout",
+                           "--n-maps", "2", "--walls", str(report)], capture_output=True,
+                          text=True, check=True)  # fmt: skip
+    rep = json.loads(done.stdout.strip().splitlines()[-1])
+    failed = sum(r["success_rate"] == 0 for r in json.loads(report.read_text())["per_map"])
+    assert (
+        rep["failed_maps"] == failed and rep["agents_into_a_wall"] >= rep["of_them_with_a_path_bit"]
+    )

@@ -359,9 +359,14 @@ class FormationEnv(EnvBase):
         tensordict.set(("agents", "action"), a)
         return tensordict
 
+    def legal_actions(self, map_idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """``[N, K, A]`` the actions of agents at cells ``pos`` ``[N, K]`` of maps ``map_idx``
+        ``[N]`` that do not move into a wall or off the grid."""
+        return ~self.tables.collide[map_idx[:, None], pos.long()]
+
     def action_mask(self) -> torch.Tensor:
         """``[B, K, A]`` the legal moves of every agent (see the module docstring)."""
-        legal = ~self.tables.collide[self.map_idx[:, None], self.pos]  # [B, K, A]
+        legal = self.legal_actions(self.map_idx, self.pos)  # [B, K, A]
         only_first = torch.zeros_like(legal)
         only_first[..., 0] = True
         return torch.where(self.finished[..., None], only_first, legal)

@@ -108,7 +108,8 @@ class MoveEnv(FormationEnv):
         self.guided = self.move.guide != "none"
         self._guide = guide.guide_routes(maps, self.tables).to(self.device) if self.guided else None
         self.path_hint = self.guided and self.move.guide_path
-        if self.path_hint:
+        self._way_lag = self.guided and self.move.guide_lag == "way"
+        if self.path_hint or self._way_lag:
             obst = torch.as_tensor(np.stack([m.world.obstacles for m in maps]))
             self._walls = guide.padded_walls(obst, self.observer.r).to(self.device)
         self.ref = torch.zeros(B, dtype=torch.int64, device=self.device)
@@ -145,7 +146,7 @@ class MoveEnv(FormationEnv):
         self.ref, self.waited = self.ref.to(self.device), self.waited.to(self.device)
         if self._guide is not None:
             self._guide = self._guide.to(self.device)
-        if self.path_hint:
+        if self.path_hint or self._way_lag:
             self._walls = self._walls.to(self.device)
         return self
 
@@ -227,9 +228,12 @@ class MoveEnv(FormationEnv):
         D, v = formation_fit(self.xy(pos), self._offsets)
         return D, v + self._offsets
 
+    def legal_actions(self, map_idx: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        legal = super().legal_actions(map_idx, pos)  # [N, K, 4]: the moves
+        return torch.cat([legal, torch.ones_like(legal[..., :1])], -1)  # stay is always legal
+
     def action_mask(self) -> torch.Tensor:
-        legal = ~self.tables.collide[self.map_idx[:, None], self.pos]  # [B, K, 4]
-        return torch.cat([legal, torch.ones_like(legal[..., :1])], -1)
+        return self.legal_actions(self.map_idx, self.pos)
 
     def flags(self):
         B, K = self.pos.shape
@@ -279,8 +283,11 @@ class MoveEnv(FormationEnv):
                                   self.tables.height, self.tables.width)  # fmt: skip
 
     def guide_lag(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
-        """``[N, K]`` the L1 distance of every agent from its guided slot: the guide's shaping
-        potential (over ``coef``) and what the reference waits on."""
+        """``[N, K]`` every agent's lag from its guided slot (``move.guide_lag``: L1, or the way
+        inside the local view): what the reference waits on, ``guide_reward`` pays and the
+        guide's shaping potential is (over ``coef``)."""
+        if self._way_lag:
+            return self._window_ways(map_idx, state)[1]
         return guide.lag(self.xy(state["pos"].long()), self.guided_slots(map_idx, state))
 
     def _next_stage(self, worlds: torch.Tensor) -> None:
@@ -311,12 +318,17 @@ class MoveEnv(FormationEnv):
         return state
 
     def _path_bits(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
-        """``[N, K]`` uint8 :func:`~swarmq_torch.sim.move_guide.path_steps` of states ``state``."""
+        """``[N, K]`` uint8 the path bits of states ``state`` (:meth:`_window_ways`)."""
+        return self._window_ways(map_idx, state)[0]
+
+    def _window_ways(self, map_idx: torch.Tensor, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`~swarmq_torch.sim.move_guide.window_ways` of states ``state`` on maps
+        ``map_idx``: the path bits and the way to the guided slot."""
         pos = state["pos"].long()
         xy = self.xy(pos)
         nxt = self.tables.next_state[map_idx[:, None], pos]  # [N, K, 4]
-        return guide.path_steps(self._walls, map_idx, xy, self.guided_slots(map_idx, state),
-                                self.xy(nxt) - xy[..., None, :], self.observer.r)  # fmt: skip
+        return guide.window_ways(self._walls, map_idx, xy, self.guided_slots(map_idx, state),
+                                 self.xy(nxt) - xy[..., None, :], self.observer.r)  # fmt: skip
 
     def obs_state_spec(self) -> dict:
         spec = {**super().obs_state_spec(), "stage": ((), torch.int32, self.n_stages - 1)}

@@ -36,6 +36,8 @@ class EvalRequest:
     epsilon: float = 0.0
     seed: int = 0
     where: str = "checkpoint"
+    action_mask: bool = False
+    """Deep runs: act among the env's legal actions, whatever the run trained with."""
 
 
 def _check(n_maps, episodes, epsilon, seed) -> None:
@@ -54,17 +56,19 @@ def _check(n_maps, episodes, epsilon, seed) -> None:
 
 def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = None,
                  episodes: int = 1, agent_blocking: bool | None = None,
-                 epsilon: float = 0.0, seed: int = 0) -> dict:  # fmt: skip
+                 epsilon: float = 0.0, seed: int = 0, action_mask: bool = False) -> dict:  # fmt: skip
     """Evaluate the run folder ``run`` (see the module docstring); returns the JSON-ready report.
     A run still training is evaluated at its last checkpoint, and the report says so."""
     _check(n_maps, episodes, epsilon, seed)
+    if not isinstance(action_mask, bool):
+        raise _err("action_mask", f"must be true or false, got {action_mask!r}")
     folder = RunFolder(run)
     if not (folder.path / "config.json").is_file():
         raise _err("run", f"{folder.path} holds no config.json (not a run folder)")
     ck = folder.checkpoint()
     check_start_files(folder, ck.config)
     info = folder.run_info() or {}
-    req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where)
+    req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where, action_mask)
     worlds, rows, extra = ck.family.load("evaluator")(ck.config, ck.payload, req)
     task = ck.config.task
     per_map = [{"map": i, "seed": None if w is None else int(w.seed), **r}

@@ -116,26 +116,43 @@ def padded_walls(obstacles: torch.Tensor, r: int) -> torch.Tensor:
 def path_steps(walls: torch.Tensor, map_idx, xy, slots, step_xy, r: int,
                backend: str = "auto") -> torch.Tensor:  # fmt: skip
     """``[N, K]`` uint8, bit ``a`` set where move ``a`` shortens the way to the guided slot
-    inside the agent's local view: a BFS over the ``(2r + 1)^2`` window around ``xy`` ``[N, K, 2]``
-    (``walls`` from :func:`padded_walls`) from the slot ``slots`` ``[N, K, 2]`` clamped into it
-    (expanded even on a wall, as :func:`~swarmq_torch.sim.bounds.bfs_fields`), cut at ``2 (2r +
-    1)`` steps; ``step_xy`` ``[N, K, 4, 2]`` each move's displacement (0 into a wall). No bit is
-    set on the slot, nor where the window holds no way to it within the cut. ``backend``: ``torch``
-    (relaxation, any device), ``numba`` (a queue per window, CPU) or ``auto`` (numba on CPU when
-    installed); the same bits (tested)."""
+    inside the agent's local view (the bits of :func:`window_ways`). No bit is set on the slot,
+    nor where the window holds no way to it within the cut."""
+    return window_ways(walls, map_idx, xy, slots, step_xy, r, backend)[0]
+
+
+def window_ways(walls: torch.Tensor, map_idx, xy, slots, step_xy, r: int,
+                backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """``(bits [N, K] uint8, way [N, K] int64)`` from one BFS over the ``(2r + 1)^2`` window around
+    each agent's cell ``xy`` ``[N, K, 2]`` (``walls`` from :func:`padded_walls`), from the slot
+    ``slots`` ``[N, K, 2]`` clamped into the window (expanded even on a wall, as
+    :func:`~swarmq_torch.sim.bounds.bfs_fields`), cut at ``2 (2r + 1)`` steps.
+
+    * ``bits``: bit ``a`` set where move ``a`` (displacement ``step_xy`` ``[N, K, 4, 2]``, 0 into a
+      wall) leads to a cell nearer the slot than the agent's.
+    * ``way``: the agent's distance to the clamped slot, plus the L1 distance from it to the slot
+      (0 when the slot is in the window); where the window holds no way within the cut, the cut
+      plus 1 plus that rest (farther than any way found). It is never below the L1 distance.
+
+    ``backend``: ``torch`` (relaxation, any device), ``numba`` (a queue per window, CPU) or
+    ``auto`` (numba on CPU when installed); the same results (tested)."""
     D = 2 * r + 1
     ar = torch.arange(D, device=xy.device)
     xs, ys = xy[..., 0, None] + ar, xy[..., 1, None] + ar  # padded coordinates of the window
     free = ~walls[map_idx[:, None, None, None], xs[..., :, None], ys[..., None, :]]  # [N, K, D, D]
-    t = (slots - xy + r).clamp(0, D - 1)
+    aim = slots - xy + r
+    t = aim.clamp(0, D - 1)
     if backend == "auto":
         backend = "numba" if _NUMBA and xy.device.type == "cpu" else "torch"
     if backend == "numba":
-        out = _window_bfs_nb()(free.numpy(), t.numpy(), step_xy.numpy(), r, 2 * D)
-        return torch.from_numpy(out)
-    if backend != "torch":
+        bits, here = _window_bfs_nb()(free.numpy(), t.numpy(), step_xy.numpy(), r, 2 * D)
+        bits, here = torch.from_numpy(bits), torch.from_numpy(here)
+    elif backend == "torch":
+        bits, here = _window_bfs_torch(free, t, step_xy, r, 2 * D)
+    else:
         raise ValueError(f"backend: got {backend!r}, expected auto, torch or numba")
-    return _window_bfs_torch(free, t, step_xy, r, 2 * D)
+    rest = (aim - t).abs().sum(-1)
+    return bits, torch.clamp(here.long(), max=2 * D + 1) + rest
 
 
 def _window_bfs_torch(free, t, step_xy, r: int, cut: int) -> torch.Tensor:
@@ -158,12 +175,14 @@ def _window_bfs_torch(free, t, step_xy, r: int, cut: int) -> torch.Tensor:
     here = dist[..., r, r]
     after = dist[n[..., None], k[..., None], r + step_xy[..., 0], r + step_xy[..., 1]]  # [N, K, 4]
     bits = (after < here[..., None]).to(torch.uint8)
-    return (bits << torch.arange(4, dtype=torch.uint8, device=dev)).sum(-1).to(torch.uint8)
+    packed = (bits << torch.arange(4, dtype=torch.uint8, device=dev)).sum(-1).to(torch.uint8)
+    return packed, here
 
 
 def _window_bfs_py(free, t, step_xy, r, cut):
     N, K, D, _ = free.shape
     out = np.zeros((N, K), np.uint8)
+    way = np.zeros((N, K), np.int64)
     dist = np.empty((D, D), np.int64)
     qx = np.empty(D * D, np.int64)
     qy = np.empty(D * D, np.int64)
@@ -192,7 +211,8 @@ def _window_bfs_py(free, t, step_xy, r, cut):
                 if dist[r + step_xy[n, k, a, 0], r + step_xy[n, k, a, 1]] < here:
                     b |= 1 << a
             out[n, k] = b
-    return out
+            way[n, k] = here
+    return out, way
 
 
 try:

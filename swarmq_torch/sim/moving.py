@@ -54,6 +54,8 @@ STAY = 4
 N_MOVE_ACTIONS = 5
 MOVE_STARTS = ("formed", "base")
 MOVE_GUIDES = ("none", "route")
+#: How the guide measures an agent's lag from its guided slot (``MoveConfig.guide_lag``).
+GUIDE_LAGS = ("l1", "way")
 #: MoveConfig's fields that decide the maps (the stages' regions and the starts).
 MOVE_MAP_FIELDS = ("goal_x", "goal_y", "start", "waypoints")
 #: Features the moving task's observation adds after the local view: slot_offset and goal_offset
@@ -89,13 +91,18 @@ class MoveConfig:
     (:mod:`swarmq_torch.sim.move_guide`), and every agent observes the offset to its slot around
     it (``guide_offset``); the task and its rewards are unchanged."""
     guide_slack: int = checked(2, Int(0, 10**4))
-    """guide=route: the virtual leader waits while an agent is more than this far (L1) from its
-    slot around it."""
+    """guide=route: the virtual leader waits while an agent lags more than this (``guide_lag``)
+    behind its slot around it."""
     guide_wait: int = checked(3, Int(0, 10**4))
     """guide=route: ... but at most this many steps in a row (then it moves one cell)."""
     guide_reward: float = checked(0.0, Float())
-    """guide=route: per agent and step, times its L1 distance from the guided slot it was shown
-    (the reward for keeping the formation on the way; 0: none)."""
+    """guide=route: per agent and step, times its lag (``guide_lag``) from the guided slot it was
+    shown (the reward for keeping the formation on the way; 0: none)."""
+    guide_lag: str = checked("l1", Choice(choices=GUIDE_LAGS))
+    """guide=route: an agent's lag from its guided slot, which the reference waits on, the
+    ``guide_reward`` pays and the deep methods' shaping uses as potential: ``l1`` the L1 distance;
+    ``way`` the BFS way inside the local view (:func:`~swarmq_torch.sim.move_guide.window_ways`),
+    which does not punish a step back round an obstacle."""
     guide_path: bool = checked(False, Bool())
     """guide=route: also observe, per move, whether it shortens the way to the guided slot inside
     the local view (``guide_step``, a planner feature as in POGEMA's Follower)."""

@@ -109,6 +109,11 @@ class DQNConfig(RunConfig):
     """DQNLoss's distance between prediction and target."""
     double_dqn: bool = checked(True, Bool())
     """Double DQN: the online network picks the next action, the target network values it."""
+    action_mask: bool = checked(False, Bool())
+    """Act, greedily and when exploring, only among the env's legal actions (``("agents",
+    "action_mask")``: no move into a wall or off the grid; stay is always legal in the moving task),
+    and take the TD target's max over the next state's legal actions (TorchRL's ``action_mask_key``
+    of ``QValueModule`` and ``EGreedyModule``). Evaluation acts masked too. False: every action."""
     target_update: str = checked("soft", Choice(choices=("soft", "hard")))
     """SoftUpdate (every gradient step, rate tau) | HardUpdate (a copy every hard_update_every)."""
     tau: float = checked(0.005, Float(0.0, 1.0, lo_open=True))

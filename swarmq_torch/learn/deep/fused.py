@@ -30,35 +30,61 @@ def burn_collector_draws(run) -> None:
     the first observation), so the fused run's generator is where the plain run's is."""
     B, K = run.cfg.num_envs, run.K
     torch.rand((B, K), device=run.device)
-    torch.randint(0, run.env.n_actions, (B, K), device=run.device)
+    _random_actions(run, B, K)
+
+
+def _random_actions(run, B: int, K: int) -> torch.Tensor:
+    """``[B, K]`` EGreedyModule's random actions: uniform over every action, or with
+    ``action_mask`` over the legal ones (its spec's draw, ``torch.multinomial`` on the mask)."""
+    A = run.env.n_actions
+    if not run.cfg.action_mask:
+        return torch.randint(0, A, (B, K), device=run.device)
+    mask = run.env.action_mask().reshape(B * K, A)
+    return torch.multinomial(mask.float(), 1).reshape(B, K)
 
 
 @torch.no_grad()
 def collect(run) -> dict:
     """``steps_per_batch`` steps of every world: ``{field: [B, T, ...]}`` of the compact replay's
     fields and the episode ends (``done``, ``success``, ``on_targets``, ``next_step``)."""
-    env, cfg, B, K, A = run.env, run.cfg, run.cfg.num_envs, run.K, run.env.n_actions
+    env, cfg, B, K = run.env, run.cfg, run.cfg.num_envs, run.K
     out: dict[str, list] = {}
+    cur = _state(env)
     for _ in range(cfg.steps_per_batch):
-        rec = {k: v.clone() for k, v in env.obs_state().items()}
+        rec = dict(cur)
         rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
-        greedy = mlp_forward(run.online, run.shared, run.obs).argmax(-1)
+        q = mlp_forward(run.online, run.shared, run.obs)
+        greedy = (_masked(q, env.action_mask()) if cfg.action_mask else q).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
-        rand = torch.randint(0, A, (B, K), device=run.device)
+        rand = _random_actions(run, B, K)
         action = torch.where(explore, rand, greedy)
         _, reward, _ = env.advance(action)
         term_w, trunc_w, a_term, a_trunc = env.flags()
         done = (term_w | trunc_w)[:, 0]
-        rec.update({f"next_{k}": v.clone() for k, v in env.obs_state().items()})
+        cur = _state(env)
+        rec.update({f"next_{k}": v for k, v in cur.items()})
         rec.update(action=action, reward=reward,
                    next_terminated=a_term[..., 0].clone(), next_done=(a_term | a_trunc)[..., 0],
                    done=done, success=term_w[:, 0], on_targets=env.taken.sum(-1))  # fmt: skip
         if bool(done.any()):
             env.reset_worlds(done)
-        run.obs = env.observe()
+            cur = _state(env)
+        # The observation is a function of the recorded state (env.observation's own path), so
+        # the state (with the moving task's path bits, a BFS per agent) is computed once a step.
+        run.obs = env.observe_state(env.map_idx, cur)["observation"]
         for k, v in rec.items():
             out.setdefault(k, []).append(v)
     return {k: torch.stack(v, 1) for k, v in out.items()}
+
+
+def _masked(q: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:
+    """``q`` with its illegal actions at the dtype's lowest value (QValueModule's masking)."""
+    return torch.where(legal, q, torch.finfo(q.dtype).min)
+
+
+def _state(env) -> dict:
+    """A copy of the env's :meth:`obs_state` (its tensors change in place as the env steps)."""
+    return {k: v.clone() for k, v in env.obs_state().items()}
 
 
 def anneal(egreedy, frames: int) -> None:
@@ -84,10 +110,10 @@ def td_loss(run, batch: dict) -> torch.Tensor:
     with torch.no_grad():
         nxt = batch["next_observation"]
         next_q = mlp_forward(run.target_layers, run.shared, nxt)
-        if cfg.double_dqn:
-            next_action = mlp_forward(run.online, run.shared, nxt).argmax(-1, keepdim=True)
-        else:
-            next_action = next_q.argmax(-1, keepdim=True)
+        pick = mlp_forward(run.online, run.shared, nxt) if cfg.double_dqn else next_q
+        if cfg.action_mask:
+            pick = _masked(pick, run.env.legal_actions(batch["map"].long(), batch["next_pos"]))
+        next_action = pick.argmax(-1, keepdim=True)
         next_value = next_q.gather(-1, next_action)  # [N, K, 1]
         reward = batch["reward"][..., None]
         not_terminated = (~batch["next_terminated"][..., None]).int()

@@ -33,6 +33,7 @@ from swarmq_torch.sim.world import N_ACTIONS
 OBS_KEY = ("agents", "observation")
 VALUE_KEY = ("agents", "action_value")
 ACTION_KEY = ("agents", "action")
+MASK_KEY = ("agents", "action_mask")
 
 
 def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth: int, device=None,
@@ -56,15 +57,18 @@ def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth
 
 
 def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_end: float,
-                   eps_frames: int):  # fmt: skip
+                   eps_frames: int, masked: bool = False):  # fmt: skip
     """``(policy, explorer, egreedy)``: the greedy Q-value policy, the same with epsilon-greedy
-    exploration, and the exploration module (call ``egreedy.step(frames)`` to anneal it)."""
+    exploration, and the exploration module (call ``egreedy.step(frames)`` to anneal it);
+    ``masked``: both choose among ``("agents", "action_mask")``'s legal actions only."""
     from torchrl.modules import EGreedyModule, QValueModule
 
+    mask = MASK_KEY if masked else None
     qvalue = QValueModule(
         spec=action_spec,
         action_value_key=VALUE_KEY,
         out_keys=[ACTION_KEY, VALUE_KEY, ("agents", "chosen_action_value")],
+        action_mask_key=mask,
     )
     policy = TensorDictSequential(value, qvalue)
     egreedy = EGreedyModule(
@@ -73,6 +77,7 @@ def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_e
         eps_end=eps_end,
         annealing_num_steps=eps_frames,
         action_key=ACTION_KEY,
+        action_mask_key=mask,
     )
     return policy, TensorDictSequential(policy, egreedy), egreedy
 
@@ -121,7 +126,8 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
         raise ValueError(f"checkpoint: the value network does not load ({e})") from None
     K = n_agents
     spec = Composite(agents=Composite(action=Categorical(A, shape=(K,)), shape=(K,)))
-    policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1)
+    policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1,
+                                         cfg.action_mask)  # fmt: skip
     return explorer if epsilon > 0 else policy
 
 

@@ -29,14 +29,18 @@ REPLAY_KEYS = (
     ("next", "agents", "terminated"),
     ("next", "agents", "done"),
 )
+#: ... and with ``DQNConfig.action_mask``, the legal actions that the loss's max is taken over.
+MASK_KEYS = (("agents", "action_mask"), ("next", "agents", "action_mask"))
 
 
 class TorchRLReplay:
     """TorchRL's replay buffer of collected TensorDicts (see the module docstring)."""
 
-    def __init__(self, capacity: int, batch_size: int, device, prioritized: bool = False):
+    def __init__(self, capacity: int, batch_size: int, device, prioritized: bool = False,
+                 masked: bool = False):  # fmt: skip
         from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+        self.keys = REPLAY_KEYS + (MASK_KEYS if masked else ())
         sampler = None
         if prioritized:
             from torchrl.data import PrioritizedSampler
@@ -56,7 +60,7 @@ class TorchRLReplay:
         return self.buffer.write_count
 
     def extend(self, flat) -> None:
-        self.buffer.extend(flat.select(*REPLAY_KEYS))
+        self.buffer.extend(flat.select(*self.keys))
 
     def sample(self):
         return self.buffer.sample()

@@ -103,7 +103,7 @@ class DeepRun:
         self.value = value_network(env.obs_size, self.K, cfg.spec.shared, cfg.hidden,
                                    cfg.depth, self.device, env.n_actions)  # fmt: skip
         self.policy, self.explorer, self.egreedy = policy_modules(
-            self.value, spec, cfg.eps0, cfg.eps_min, cfg.eps_frames
+            self.value, spec, cfg.eps0, cfg.eps_min, cfg.eps_frames, cfg.action_mask
         )
         self.policy.to(self.device)
         self.explorer.to(self.device)
@@ -115,7 +115,7 @@ class DeepRun:
                                         self.device)  # fmt: skip
         else:
             self.replay = TorchRLReplay(
-                cfg.buffer_size, cfg.batch_size, self.device, cfg.prioritized
+                cfg.buffer_size, cfg.batch_size, self.device, cfg.prioritized, cfg.action_mask
             )
 
     def _build_collection(self) -> None:
@@ -187,7 +187,7 @@ class DeepRun:
         if self.fused:
             flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in data.items()}
             if self.shaper is not None:
-                names = self.env.obs_state()
+                names = self.env.obs_state_spec()  # the state's keys, without computing it
                 before = {k: flat[k] for k in names}
                 after = {k: flat[f"next_{k}"] for k in names}
                 flat["reward"] = flat["reward"] + self.shaper.bonus_of(

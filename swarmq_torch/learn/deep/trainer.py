@@ -4,6 +4,7 @@ the evaluation of a run folder on other maps (``swarmq evaluate``)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -234,8 +235,6 @@ def recent(run: DeepRun, n: int = RECENT) -> dict:
 def eval_task(cfg: DQNConfig, agent_blocking: bool | None = None):
     """The task a greedy evaluation runs: the run's, with the evaluation step limit (and, if given,
     the blocking rule)."""
-    import dataclasses
-
     task = cfg.env_task()
     blocking = task.agent_blocking if agent_blocking is None else agent_blocking
     return dataclasses.replace(task, max_steps=cfg.eval_max_steps, agent_blocking=blocking)
@@ -272,8 +271,8 @@ class NetworkMover:
         B = env.batch_size[0]
 
         def act(pos, t, stage):
-            td = TensorDict({"agents": TensorDict({"observation": env.observe()},
-                                                  batch_size=[B, env.n_agents])},
+            agents = {"observation": env.observe(), "action_mask": env.action_mask()}
+            td = TensorDict({"agents": TensorDict(agents, batch_size=[B, env.n_agents])},
                             batch_size=[B], device=env.device)  # fmt: skip
             with set_exploration_type(mode):
                 return self.policy(td)["agents", "action"]
@@ -313,6 +312,8 @@ class LoadedPolicy:
 def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict], dict]:
     """``swarmq evaluate`` of a deep run folder: its network on the maps of ``request.maps``
     (default ``heldout``), each shape in its own env; returns ``(worlds, rows, report fields)``."""
+    if request.action_mask:
+        cfg = dataclasses.replace(cfg, action_mask=True)
     loaded = LoadedPolicy.from_payload(cfg, d, None, request.where)
     task = eval_task(cfg, request.agent_blocking)
     maps = cfg.task.map_set(request.maps or "heldout", request.n_maps)

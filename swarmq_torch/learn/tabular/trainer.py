@@ -296,6 +296,8 @@ def evaluate_payload(cfg: TrainConfig, d: dict, request) -> tuple[list, list[dic
         raise _err("epsilon", "a tabular run is evaluated greedily (its ties are split at random)")
     if request.agent_blocking is not None:
         raise _err("agent_blocking", "a tabular run is evaluated under the rules it was trained on")
+    if request.action_mask:
+        raise _err("action_mask", "a tabular run's greedy moves are its table's (deep runs only)")
     res = result_from_payload(cfg, d, None, request.where)
     ev = evaluate(res, episodes=request.episodes)
     worlds, idx = res.worlds, cfg.map_indices()
