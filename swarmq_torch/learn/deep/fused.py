@@ -3,8 +3,9 @@ TensorDicts on the hot path.
 
 * **Collection** steps the env on tensors (``FormationEnv.advance``), acts with the value network and
   the epsilon-greedy rule of TorchRL's ``EGreedyModule`` (the same draws from torch's generator: a
-  ``rand`` of ``[B, K]`` against epsilon, then a ``randint`` of ``[B, K]`` actions), and resets the worlds
-  that are done, as the ``Collector``'s ``step_and_maybe_reset`` does.
+  ``rand`` of ``[B, K]`` against epsilon, then a ``randint`` of ``[B, K]`` actions, or with
+  ``action_mask`` a ``multinomial`` over the legal ones), and resets the worlds that are done, as the
+  ``Collector``'s ``step_and_maybe_reset`` does.
 * **Replay** is :class:`~swarmq_torch.learn.deep.replay.CompactReplay` (states, observations rebuilt
   when sampled).
 * **Learning** computes ``DQNLoss``'s double-DQN target and smooth-L1 (or L2) loss on plain tensors:
@@ -112,6 +113,9 @@ def td_loss(run, batch: dict) -> torch.Tensor:
         next_q = mlp_forward(run.target_layers, run.shared, nxt)
         pick = mlp_forward(run.online, run.shared, nxt) if cfg.double_dqn else next_q
         if cfg.action_mask:
+            # The env's action_mask also pins an agent on its target to action 0; such an agent is
+            # terminated, so its target never reads the next value, and the moves' legality is all
+            # the target needs (the same target as TorchRL's loss on the stored masks, tested).
             pick = _masked(pick, run.env.legal_actions(batch["map"].long(), batch["next_pos"]))
         next_action = pick.argmax(-1, keepdim=True)
         next_value = next_q.gather(-1, next_action)  # [N, K, 1]
