@@ -11,7 +11,8 @@ before) to its slot of the stage, each step the leader's own
 **The reference** ``ref`` ``[B]`` is an index into the route of the world's current stage; agent
 ``k``'s *guided slot* is its slot around the route's cell ``ref`` (offset ``o_k - o_L`` from the
 leader's slot, clamped into the grid). After every step of a running world, the reference moves one
-cell on (never past the route's end) unless an agent is more than ``guide_slack`` (L1) from its
+cell on (never past the route's end) unless an agent lags more than ``guide_slack`` (``guide_lag``: L1, or the way of
+:func:`window_ways`) behind its
 guided slot, and it waits at most ``guide_wait`` steps in a row (a slot in a wall, or an agent that
 is stuck, cannot hold the formation back for ever). When the world completes a stage, the reference
 starts the next stage's route (index 0, the leader's slot of the stage just done).

@@ -31,17 +31,21 @@ def burn_collector_draws(run) -> None:
     the first observation), so the fused run's generator is where the plain run's is."""
     B, K = run.cfg.num_envs, run.K
     torch.rand((B, K), device=run.device)
-    _random_actions(run, B, K)
+    _random_actions(run, B, K, _legal(run))
 
 
-def _random_actions(run, B: int, K: int) -> torch.Tensor:
-    """``[B, K]`` EGreedyModule's random actions: uniform over every action, or with
-    ``action_mask`` over the legal ones (its spec's draw, ``torch.multinomial`` on the mask)."""
+def _legal(run) -> torch.Tensor | None:
+    """``[B, K, A]`` the env's action mask where the run acts masked (``action_mask``), else None."""
+    return run.env.action_mask() if run.cfg.action_mask else None
+
+
+def _random_actions(run, B: int, K: int, legal: torch.Tensor | None) -> torch.Tensor:
+    """``[B, K]`` EGreedyModule's random actions: uniform over every action, or over the ``legal``
+    ones (its spec's draw, ``torch.multinomial`` on the mask)."""
     A = run.env.n_actions
-    if not run.cfg.action_mask:
+    if legal is None:
         return torch.randint(0, A, (B, K), device=run.device)
-    mask = run.env.action_mask().reshape(B * K, A)
-    return torch.multinomial(mask.float(), 1).reshape(B, K)
+    return torch.multinomial(legal.reshape(B * K, A).float(), 1).reshape(B, K)
 
 
 @torch.no_grad()
@@ -54,10 +58,10 @@ def collect(run) -> dict:
     for _ in range(cfg.steps_per_batch):
         rec = dict(cur)
         rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
-        q = mlp_forward(run.online, run.shared, run.obs)
-        greedy = (_masked(q, env.action_mask()) if cfg.action_mask else q).argmax(-1)
+        q, legal = mlp_forward(run.online, run.shared, run.obs), _legal(run)
+        greedy = (q if legal is None else _masked(q, legal)).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
-        rand = _random_actions(run, B, K)
+        rand = _random_actions(run, B, K, legal)
         action = torch.where(explore, rand, greedy)
         _, reward, _ = env.advance(action)
         term_w, trunc_w, a_term, a_trunc = env.flags()
