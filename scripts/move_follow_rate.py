@@ -46,7 +46,7 @@ def rates(env, act, start: int, steps: int) -> dict:
     return {k: {"agents": c, "share": h / c if c else None} for k, (c, h) in n.items()}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     from swarmq_torch.envs.moving import MoveEnv
     from swarmq_torch.learn.deep.trainer import LoadedPolicy, NetworkMover, eval_task
     from swarmq_torch.runs.folder import RunFolder
@@ -61,7 +61,7 @@ def main() -> None:
     ap.add_argument("--failed", help="a report of swarmq evaluate --run: keep its failed maps")
     ap.add_argument("--from", dest="start", type=int, default=0)
     ap.add_argument("--steps", type=int, default=60)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if (args.run is None) == (args.policy is None):
         ap.error("give --run or --policy")
     if args.run:

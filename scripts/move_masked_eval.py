@@ -46,7 +46,7 @@ def walls(cfg, ck, maps) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.learn.deep.trainer import LoadedPolicy, NetworkMover, eval_task
     from swarmq_torch.runs.folder import RunFolder
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument(
         "--walls", metavar="EVAL.json", help="count the moves into walls on its failures"
     )
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     ck = RunFolder(args.run).checkpoint()
     cfg = ck.config
     if cfg.task.kind != "move":

@@ -1,3 +1,12 @@
+import os
+import tempfile
+
+# Parallel workers (pytest -n) must not share numba's cache folder: each gets its own.
+if "PYTEST_XDIST_WORKER" in os.environ and "NUMBA_CACHE_DIR" not in os.environ:
+    os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(
+        prefix=f"numba-{os.environ['PYTEST_XDIST_WORKER']}-"
+    )
+
 import pytest
 import torch
 

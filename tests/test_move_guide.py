@@ -172,8 +172,9 @@ def test_guided_the_fused_loop_is_the_torchrl_loop_and_resumes_exactly(tmp_path)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test_with_the_way_lag_and_the_action_mask_the_fused_loop_is_the_torchrl_loop():
-    move = {**GUIDED_TASK["move"], "guide_path": True, "guide_lag": "way"}
+@pytest.mark.parametrize("lag", ["way", "map"])
+def test_with_a_way_lag_the_maps_reach_and_the_action_mask_the_fused_loop_is_the_torchrl_loop(lag):
+    move = {**GUIDED_TASK["move"], "guide_path": True, "guide_lag": lag, "guide_reach": "map"}
     task = {**GUIDED_TASK, "move": move}
     runs = [train(tiny_guided(loop=loop, task=task, action_mask=True))
             for loop in ("torchrl", "fused")]  # fmt: skip
@@ -301,6 +302,52 @@ def test_path_bits_by_hand_around_a_wall():
         assert int(on) == 0  # on the slot: no move shortens the way
 
 
+def test_the_maps_reach_by_hand_a_way_out_of_a_window_that_holds_none():
+    walls = move_guide.padded_walls(torch.zeros(1, 9, 9, dtype=torch.bool), 2)
+    walls[0, 2 + 3, 2 + 2 : 2 + 9] = True  # a wall along x = 3 from y = 2 up: the gap is below
+    step = torch.tensor([[[[0, 1], [0, -1], [-1, 0], [0, 0]]]])  # up, down, left; right: the wall
+    at, slot = torch.tensor([[[2, 4]]]), torch.tensor([[[8, 4]]])  # the slot beyond the window
+    for backend in ("torch", "numba") if move_guide._NUMBA else ("torch",):
+        args = (walls, torch.tensor([0]), at, slot, step, 2)
+        assert int(move_guide.path_steps(*args, backend=backend)) == 0  # the window: no way
+        bits = move_guide.path_steps(*args, backend=backend, reach="map")
+        assert move_guide.unpack_steps(bits)[0, 0].tolist() == [0.0, 1.0, 0.0, 0.0]  # down, round
+        win = move_guide.window_ways(*args, backend=backend)[1]
+        assert torch.equal(move_guide.window_ways(*args, backend=backend, reach="map")[1], win)
+        home = move_guide.path_steps(walls, torch.tensor([0]), slot, slot, step, 2, backend=backend,
+                                     reach="map")  # fmt: skip
+        assert int(home) == 0
+    with pytest.raises(ValueError, match="reach: got 'far'"):
+        move_guide.path_steps(*args, reach="far")
+
+
+def test_the_maps_reach_of_both_backends_agrees_and_points_down_the_maps_bfs_where_used():
+    from swarmq_torch.sim.bounds import bfs_fields
+
+    env, st, pos, xy, slots, args = _window_args()
+    bits, way = move_guide.window_ways(*args, backend="torch", reach="map")
+    if move_guide._NUMBA:
+        nb_bits, nb_way = move_guide.window_ways(*args, backend="numba", reach="map")
+        assert torch.equal(bits, nb_bits) and torch.equal(way, nb_way)
+    win_bits, win_way = move_guide.window_ways(*args, backend="torch")
+    assert torch.equal(way, win_way)
+    aim = slots - xy + 3
+    blind = ((aim < 0) | (aim > 6)).any(-1) | ((win_bits == 0) & (win_way > 0))
+    assert blind.any() and (~blind).any() and torch.equal(bits[~blind], win_bits[~blind])
+    obst = np.stack([m.world.obstacles for m in env.maps])
+    field = torch.from_numpy(bfs_fields(obst, slots.numpy())).long()  # [B, K, S]
+    here = torch.gather(field, 2, pos[..., None])[..., 0]
+    nxt = env.tables.next_state[env.map_idx[:, None], pos]
+    down = (torch.gather(field, 2, nxt) < here[..., None]).float()  # a wall's move stays: never
+    assert torch.equal(move_guide.unpack_steps(bits)[blind], down[blind])
+    assert (bits[blind] != win_bits[blind]).any()  # the whole map's way is not the window's
+    mv = MoveConfig(guide="route", guide_path=True, guide_reach="map")
+    m_env = MoveEnv(env.maps, batch_size=len(env.maps), move=mv, view_radius=3)
+    assert torch.equal(m_env._path_bits(env.map_idx, st), bits)
+    with pytest.raises(ConfigError, match="guide_reach"):
+        MoveConfig(guide_reach="far")
+
+
 def test_the_way_by_hand_around_a_wall_beyond_the_window_and_with_no_way():
     walls = move_guide.padded_walls(torch.zeros(1, 9, 9, dtype=torch.bool), 2)
     walls[0, 2 + 3, 2 + 2] = True  # a wall at (3, 2), between the agent at (2, 2) and the slot
@@ -338,14 +385,42 @@ def test_the_way_lag_of_both_backends_agrees_is_never_below_l1_and_drives_the_gu
         MoveConfig(guide_lag="bfs")
 
 
-def test_the_guide_reward_pays_the_way_lag():
+def test_the_map_lag_is_the_maps_bfs_way_in_both_backends():
+    from swarmq_torch.sim.bounds import bfs_fields
+
+    env, st, pos, xy, slots, args = _window_args()
+    mv = MoveConfig(guide="route", guide_path=True, guide_lag="map")
+    m_env = MoveEnv(env.maps, batch_size=len(env.maps), move=mv, view_radius=3)
+    m_env.set_state(env.get_state())
+    lag = m_env.guide_lag(m_env.map_idx, st)
+    obst = np.stack([m.world.obstacles for m in env.maps])
+    field = torch.from_numpy(bfs_fields(obst, slots.numpy())).long()  # [B, K, S]
+    assert torch.equal(lag, torch.gather(field, 2, pos[..., None])[..., 0])
+    l1 = move_guide.lag(xy, slots)
+    assert (lag >= l1).all() and (lag > l1).any()  # the scattered agents have walls in the way
+    K, (walls, m, _, _, step, r) = xy.shape[1], args
+    flat = (walls, m.repeat_interleave(K), (xy + r).flatten(0, 1), (slots + r).flatten(0, 1),
+            step.flatten(0, 1))  # fmt: skip
+    ways = [
+        move_guide.map_ways(*flat, backend=b) for b in ("torch", "numba")[: 1 + move_guide._NUMBA]
+    ]
+    assert all(torch.equal(w[0], ways[0][0]) and torch.equal(w[1], ways[0][1]) for w in ways)
+    boxed = move_guide.padded_walls(torch.zeros(1, 5, 5, dtype=torch.bool), 1)
+    boxed[0, 1 + 2, 1:6] = True  # a wall across x = 2: no way from x = 0 to x = 4
+    bits, far = move_guide.map_ways(boxed, torch.tensor([0]), torch.tensor([[1, 1]]),
+                                    torch.tensor([[5, 1]]), torch.zeros(1, 4, 2, dtype=torch.long))  # fmt: skip
+    assert int(bits) == 0 and int(far) == 7 * 7  # no way: the padded map's cell count
+
+
+@pytest.mark.parametrize("lag, expected", [("way", -1.5), ("map", -1.5)])
+def test_the_guide_reward_pays_the_way_lag(lag, expected):
     w = make_world(WorldConfig(width=20, height=20, agents=4, obstacle_density=0.0))
-    mv = MoveConfig(guide="route", guide_reward=-0.5, guide_lag="way")
+    mv = MoveConfig(guide="route", guide_reward=-0.5, guide_lag=lag)
     env = MoveEnv(move_map(w, mv), move=mv)
     env.reset()
     env.advance(torch.full((1, 4), STAY))
     _, r, _ = env.advance(torch.full((1, 4), STAY))  # shown ref 1: one cell behind, no wall
-    assert torch.allclose(r, torch.full((1, 4), -1.5))
+    assert torch.allclose(r, torch.full((1, 4), expected))
 
 
 def test_the_path_feature_is_in_the_observation_and_rebuilt_from_the_state():
@@ -389,37 +464,58 @@ def test_a_run_whose_maps_file_lists_the_whole_move_table_is_still_read(tmp_path
         evaluate_run(out, n_maps=2)
 
 
-def test_the_follow_rate_script_runs_on_a_guided_run_and_the_planners_follower(tmp_path):
+def _script(name: str):
+    """The script ``scripts/NAME.py`` as a module, to call its ``main(argv)`` in this process."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"script_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return path, mod
+
+
+def test_the_follow_rate_and_masked_eval_scripts_run_on_a_guided_run(tmp_path, capsys):
+    """One subprocess run per script (its command line as a user types it); the other cases call
+    its ``main`` in this process."""
     import json
     import subprocess
     import sys
-    from pathlib import Path
+
+    def last_json(text):
+        return json.loads(text.strip().splitlines()[-1])
 
     out = tmp_path / "run"
     train(tiny_guided(frames=128, eval_maps=0), out=out)
-    script = str(Path(__file__).parents[1] / "scripts" / "move_follow_rate.py")
-    for args in (["--run", str(out), "--maps", "heldout", "--n-maps", "2", "--steps", "5"],
-                 ["--policy", "guided", "--maps", "move-50-9", "--n-maps", "2", "--steps", "5"]):  # fmt: skip
-        done = subprocess.run([sys.executable, script, *args], capture_output=True, text=True,
-                              check=True)  # fmt: skip
-        rep = json.loads(done.stdout.strip().splitlines()[-1])
-        assert rep["maps"] == 2 and set(rep) == {"maps", "l1", "path"}
-    bad = subprocess.run([sys.executable, script], capture_output=True, text=True)
-    assert bad.returncode == 2 and "give --run or --policy" in bad.stderr
-    masked = str(Path(__file__).parents[1] / "scripts" / "move_masked_eval.py")
-    done = subprocess.run([sys.executable, masked, "--run", str(out), "--maps", "heldout",
+    follow, follow_mod = _script("move_follow_rate")
+    done = subprocess.run([sys.executable, str(follow), "--run", str(out), "--maps", "heldout",
+                           "--n-maps", "2", "--steps", "5"], capture_output=True, text=True,
+                          check=True)  # fmt: skip
+    rep = last_json(done.stdout)
+    assert rep["maps"] == 2 and set(rep) == {"maps", "l1", "path"}
+    capsys.readouterr()
+    follow_mod.main(["--policy", "guided", "--maps", "move-50-9", "--n-maps", "2", "--steps", "5"])
+    rep = last_json(capsys.readouterr().out)
+    assert rep["maps"] == 2 and set(rep) == {"maps", "l1", "path"}
+    with pytest.raises(SystemExit) as bad:
+        follow_mod.main([])
+    assert bad.value.code == 2 and "give --run or --policy" in capsys.readouterr().err
+    masked, masked_mod = _script("move_masked_eval")
+    done = subprocess.run([sys.executable, str(masked), "--run", str(out), "--maps", "heldout",
                            "--n-maps", "2"], capture_output=True, text=True, check=True)  # fmt: skip
-    rep = json.loads(done.stdout.strip().splitlines()[-1])
+    rep = last_json(done.stdout)
     assert rep["maps"] == 2 and rep["trained_masked"] is False
     assert 0 <= rep["masked"] <= 1 and 0 <= rep["unmasked"] <= 1
     from swarmq_torch.runs.evaluation import evaluate_run
 
     report = tmp_path / "ev.json"
     report.write_text(json.dumps(evaluate_run(out, "heldout", 2)))
-    done = subprocess.run([sys.executable, masked, "--run", str(out), "--maps", "heldout",
-                           "--n-maps", "2", "--walls", str(report)], capture_output=True,
-                          text=True, check=True)  # fmt: skip
-    rep = json.loads(done.stdout.strip().splitlines()[-1])
+    capsys.readouterr()
+    masked_mod.main(
+        ["--run", str(out), "--maps", "heldout", "--n-maps", "2", "--walls", str(report)]
+    )
+    rep = last_json(capsys.readouterr().out)
     failed = sum(r["success_rate"] == 0 for r in json.loads(report.read_text())["per_map"])
     assert (
         rep["failed_maps"] == failed and rep["agents_into_a_wall"] >= rep["of_them_with_a_path_bit"]

@@ -108,8 +108,8 @@ class MoveEnv(FormationEnv):
         self.guided = self.move.guide != "none"
         self._guide = guide.guide_routes(maps, self.tables).to(self.device) if self.guided else None
         self.path_hint = self.guided and self.move.guide_path
-        self._way_lag = self.guided and self.move.guide_lag == "way"
-        if self.path_hint or self._way_lag:
+        self._lag = self.move.guide_lag if self.guided else "l1"
+        if self.path_hint or self._lag != "l1":
             obst = torch.as_tensor(np.stack([m.world.obstacles for m in maps]))
             self._walls = guide.padded_walls(obst, self.observer.r).to(self.device)
         self.ref = torch.zeros(B, dtype=torch.int64, device=self.device)
@@ -146,7 +146,7 @@ class MoveEnv(FormationEnv):
         self.ref, self.waited = self.ref.to(self.device), self.waited.to(self.device)
         if self._guide is not None:
             self._guide = self._guide.to(self.device)
-        if self.path_hint or self._way_lag:
+        if self.path_hint or self._lag != "l1":
             self._walls = self._walls.to(self.device)
         return self
 
@@ -283,11 +283,18 @@ class MoveEnv(FormationEnv):
                                   self.tables.height, self.tables.width)  # fmt: skip
 
     def guide_lag(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
-        """``[N, K]`` every agent's lag from its guided slot (``move.guide_lag``: L1, or the way
-        inside the local view): what the reference waits on, ``guide_reward`` pays and the
-        guide's shaping potential is (over ``coef``)."""
-        if self._way_lag:
-            return self._window_ways(map_idx, state)[1]
+        """``[N, K]`` every agent's lag from its guided slot (``move.guide_lag``: L1, the way
+        inside the local view, or the way over the map): what the reference waits on,
+        ``guide_reward`` pays and the guide's shaping potential is (over ``coef``)."""
+        if self._lag == "way":
+            return self._window_ways(map_idx, state, "window")[1]
+        if self._lag == "map":
+            xy, slots, step = self._guide_args(map_idx, state)
+            N, K = xy.shape[:2]
+            r = self.observer.r
+            way = guide.map_ways(self._walls, map_idx.repeat_interleave(K), (xy + r).flatten(0, 1),
+                                 (slots + r).flatten(0, 1), step.flatten(0, 1))[1]  # fmt: skip
+            return way.view(N, K)
         return guide.lag(self.xy(state["pos"].long()), self.guided_slots(map_idx, state))
 
     def _next_stage(self, worlds: torch.Tensor) -> None:
@@ -319,16 +326,25 @@ class MoveEnv(FormationEnv):
 
     def _path_bits(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
         """``[N, K]`` uint8 the path bits of states ``state`` (:meth:`_window_ways`)."""
-        return self._window_ways(map_idx, state)[0]
+        return self._window_ways(map_idx, state, self.move.guide_reach)[0]
 
-    def _window_ways(self, map_idx: torch.Tensor, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def _window_ways(self, map_idx: torch.Tensor, state: dict,
+                     reach: str) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
         """:func:`~swarmq_torch.sim.move_guide.window_ways` of states ``state`` on maps
-        ``map_idx``: the path bits and the way to the guided slot."""
+        ``map_idx``: the path bits (looked for as far as ``reach``) and the way to the guided
+        slot (inside the window whatever ``reach``)."""
+        xy, slots, step = self._guide_args(map_idx, state)
+        return guide.window_ways(
+            self._walls, map_idx, xy, slots, step, self.observer.r, reach=reach
+        )
+
+    def _guide_args(self, map_idx: torch.Tensor, state: dict) -> tuple[torch.Tensor, ...]:
+        """``(xy [N, K, 2], slots [N, K, 2], step_xy [N, K, 4, 2])``: the agents' cells, their
+        guided slots and their moves' displacements (0 into a wall) in states ``state``."""
         pos = state["pos"].long()
         xy = self.xy(pos)
         nxt = self.tables.next_state[map_idx[:, None], pos]  # [N, K, 4]
-        return guide.window_ways(self._walls, map_idx, xy, self.guided_slots(map_idx, state),
-                                 self.xy(nxt) - xy[..., None, :], self.observer.r)  # fmt: skip
+        return xy, self.guided_slots(map_idx, state), self.xy(nxt) - xy[..., None, :]
 
     def obs_state_spec(self) -> dict:
         spec = {**super().obs_state_spec(), "stage": ((), torch.int32, self.n_stages - 1)}

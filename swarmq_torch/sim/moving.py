@@ -55,7 +55,8 @@ N_MOVE_ACTIONS = 5
 MOVE_STARTS = ("formed", "base")
 MOVE_GUIDES = ("none", "route")
 #: How the guide measures an agent's lag from its guided slot (``MoveConfig.guide_lag``).
-GUIDE_LAGS = ("l1", "way")
+GUIDE_LAGS = ("l1", "way", "map")
+GUIDE_REACHES = ("window", "map")
 #: MoveConfig's fields that decide the maps (the stages' regions and the starts).
 MOVE_MAP_FIELDS = ("goal_x", "goal_y", "start", "waypoints")
 #: Features the moving task's observation adds after the local view: slot_offset and goal_offset
@@ -102,10 +103,17 @@ class MoveConfig:
     """guide=route: an agent's lag from its guided slot, which the reference waits on, the
     ``guide_reward`` pays and the deep methods' shaping uses as potential: ``l1`` the L1 distance;
     ``way`` the BFS way inside the local view (:func:`~swarmq_torch.sim.move_guide.window_ways`),
-    which does not punish a step back round an obstacle."""
+    which does not punish a step back round an obstacle near the slot; ``map`` the BFS way over
+    the whole map (:func:`~swarmq_torch.sim.move_guide.map_ways`), which does not punish one
+    anywhere."""
     guide_path: bool = checked(False, Bool())
     """guide=route: also observe, per move, whether it shortens the way to the guided slot inside
     the local view (``guide_step``, a planner feature as in POGEMA's Follower)."""
+    guide_reach: str = checked("window", Choice(choices=GUIDE_REACHES))
+    """guide_path: where the path feature looks for the way: ``window`` inside the local view only
+    (an agent whose window holds no way sees no bit); ``map`` also over the whole map for an agent
+    whose guided slot lies outside its window or whose window holds no way to it
+    (:func:`~swarmq_torch.sim.move_guide.window_ways`)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
