@@ -48,8 +48,9 @@ def baselines(cfg) -> dict:
 
 def compare(ap, pairs: list[str]) -> None:
     """``--compare``: one row per run (on the maps its report names), then the mean and std over
-    the runs; the baselines run once per map set, ``guided`` under the run's move table with the
-    guide on."""
+    the runs; the baselines run once per map set and rule (the report's ``agent_blocking``),
+    ``guided`` under the run's move table with the guide on. Makespan and deviation are over the
+    maps the run solves; ``success`` over all of them, the baselines' too."""
     from swarmq_torch.envs.moving import run_episodes
     from swarmq_torch.learn.registry import config_from_dict
     from swarmq_torch.sim.move_policies import policy_maker, policy_move
@@ -64,13 +65,17 @@ def compare(ap, pairs: list[str]) -> None:
         rep = json.loads(Path(ev).read_text())
         per_map, spec = rep["per_map"], rep.get("maps", "heldout")
         move = cfg.task.move or MoveConfig()
-        key = (spec, len(per_map), json.dumps(move.to_dict(), sort_keys=True))
+        blocking = bool(rep.get("agent_blocking", False))
+        key = (spec, len(per_map), blocking, json.dumps(move.to_dict(), sort_keys=True))
         if key not in base:
             maps = cfg.task.map_set(spec, len(per_map))
-            base[key] = {n: run_episodes(policy_maker(n)[0], maps, 1000, move=policy_move(n, move))
+            base[key] = {n: run_episodes(policy_maker(n)[0], maps, 1000, agent_blocking=blocking,
+                                         move=policy_move(n, move))
                          for n in ("leader", "shortest", "guided")}  # fmt: skip
         ok = [i for i, r in enumerate(per_map) if r["success_rate"] == 1]
         row = {"run": run, "success": sum(r["success_rate"] for r in per_map) / len(per_map)}
+        for name, rs in base[key].items():
+            row[f"{name} success"] = sum(r["success_rate"] for r in rs) / len(rs)
         for name, rs in (("dqn", per_map), *base[key].items()):
             for k in ("makespan", "formation_deviation"):
                 row[f"{name} {k}"] = statistics.mean(rs[i][k] for i in ok) if ok else float("nan")

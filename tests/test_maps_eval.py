@@ -209,6 +209,7 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
                   "lower_bound", "optimality_gap"):  # fmt: skip
             assert set(d[k]) == {"mean", "std", "n"}
         assert len(d["per_map"]) == d["team_steps"]["n"]
+        assert d["action_mask"] is ("--action-mask" in extra)  # how the network acted
     # The report never replaces a file of a run folder.
     before = (out / "summary.json").read_text()
     capsys.readouterr()

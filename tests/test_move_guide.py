@@ -520,3 +520,18 @@ def test_the_follow_rate_and_masked_eval_scripts_run_on_a_guided_run(tmp_path, c
     assert (
         rep["failed_maps"] == failed and rep["agents_into_a_wall"] >= rep["of_them_with_a_path_bit"]
     )
+    masked_mod.main(
+        ["--run", str(out), "--maps", "heldout", "--n-maps", "2", "--stuck", str(report)]
+    )
+    maps = last_json(capsys.readouterr().out)
+    assert len(maps) == failed and all(m["agents"] for m in maps)  # a failed map has an agent off
+    for a in (a for m in maps for a in m["agents"]):
+        assert 1 <= a["cells_in_last_40_steps"] <= 40 and 0 <= a["guide_step_bits"] <= 15
+    old = json.loads(report.read_text())
+    del old["action_mask"]
+    report.write_text(json.dumps(old))
+    with pytest.raises(SystemExit):
+        masked_mod.main(
+            ["--run", str(out), "--maps", "heldout", "--n-maps", "2", "--stuck", str(report)]
+        )
+    assert "does not say how the network acted" in capsys.readouterr().err

@@ -116,7 +116,7 @@ def test_swarmq_trains_evaluates_and_renders_a_moving_run(tmp_path):
                           capture_output=True, text=True, check=True)  # fmt: skip
     row = json.loads(done.stdout.splitlines()[0])
     assert row["success"] == rep["success_rate"]["mean"] and "leader makespan" in row
-    assert "guided formation_deviation" in row
+    assert "guided formation_deviation" in row and 0 <= row["leader success"] <= 1
     bad = subprocess.run([sys.executable, script, "--rungs", "12:4", "--out", str(tmp_path / "l")],
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "--rungs: each rung is SIDE:K:FRAMES" in bad.stderr

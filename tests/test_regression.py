@@ -64,15 +64,27 @@ def test_pinned_small_runs(method, backend):
 
 
 #: Final weights, updates, training episodes and held-out evaluation of small deep runs, pinned on
-#: the code before the one run lifecycle (``dqn.py``) and unchanged by it.
+#: the code before the one run lifecycle (``dqn.py``) and unchanged by it. The weights are bit-exact
+#: on one CPU, not across CPUs: torch's float matrix kernels differ between processors, so each
+#: kind of machine this project runs on has its own pin, and a run must equal one of them (a code
+#: change moves both). The tabular pins above are integer arithmetic and the same everywhere.
 DEEP_PINNED = {
-    "dqn": ("00c37e876d46c233", 180, 72),
-    "dqn-shared": ("4f0f4928f6f3d1c9", 180, 73),
-    "dqn-sie": ("984ac3a57dedab8e", 180, 72),
+    # the machines of 2026-12-16 to 2026-12-20 (the first pins)
+    "earlier machines": {
+        "dqn": ("00c37e876d46c233", 180, 72),
+        "dqn-shared": ("4f0f4928f6f3d1c9", 180, 73),
+        "dqn-sie": ("984ac3a57dedab8e", 180, 72),
+    },
+    # AMD EPYC, torch's CPU capability AVX512 (2026-12-21; the code of 8f07a3b gave the same)
+    "AMD EPYC, AVX512": {
+        "dqn": ("92a901f1442c85d7", 180, 72),
+        "dqn-shared": ("75ef7eded9201608", 180, 73),
+        "dqn-sie": ("5089241612efd6d2", 180, 72),
+    },
 }
 
 
-@pytest.mark.parametrize("method", list(DEEP_PINNED))
+@pytest.mark.parametrize("method", list(DEEP_PINNED["earlier machines"]))
 def test_pinned_small_deep_runs(method):
     from swarmq_torch import DQNConfig
 
@@ -91,7 +103,9 @@ def test_pinned_small_deep_runs(method):
         h.update(k.encode())
         h.update(v.detach().contiguous().numpy().tobytes())
     s = res.summary()
-    assert (h.hexdigest()[:16], s["updates"], s["train_episodes"]) == DEEP_PINNED[method]
+    got = (h.hexdigest()[:16], s["updates"], s["train_episodes"])
+    pins = {kind: p[method] for kind, p in DEEP_PINNED.items()}
+    assert got in pins.values(), f"{got} is none of the pins {pins}"
     ev = s["heldout"]
     assert (ev["success_rate"]["mean"], ev["team_steps"]["mean"], ev["sum_of_costs"]["mean"]) == (
         0.0, 40.0, 80.0,

@@ -327,7 +327,8 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
                 for _ in range(request.episodes)]  # fmt: skip
         for j, i in enumerate(idx):
             rows[i] = {k: sum(r[j][k] for r in reps) / request.episodes for k in task.metrics}
-    return worlds, rows, {"agent_blocking": task.agent_blocking, "epsilon": request.epsilon}
+    return worlds, rows, {"agent_blocking": task.agent_blocking, "epsilon": request.epsilon,
+                          "action_mask": cfg.action_mask}  # fmt: skip
 
 
 def greedy_trajectory(ck, index: int, seed: int):
