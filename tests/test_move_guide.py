@@ -535,3 +535,28 @@ def test_the_follow_rate_and_masked_eval_scripts_run_on_a_guided_run(tmp_path, c
             ["--run", str(out), "--maps", "heldout", "--n-maps", "2", "--stuck", str(report)]
         )
     assert "does not say how the network acted" in capsys.readouterr().err
+
+
+def test_the_follower_recipe_file_is_the_documented_command():
+    """``scripts/move_follower.toml`` and the training command of docs/moving.md build one config."""
+    import shlex
+    from pathlib import Path
+
+    from swarmq_torch.cli import build_config, make_parser
+
+    root = Path(__file__).parents[1]
+    doc = (root / "docs" / "moving.md").read_text()
+    start = doc.index("python3 -m swarmq_torch train --task move --method dqn-shared --seed $s")
+    cmd = doc[start : doc.index("--out runs/move-lagmap-s$s", start)].replace("\\\n", " ")
+    argv = [
+        *shlex.split(cmd.replace("$s", "0"))[3:],
+        "--out",
+        "x",
+    ]  # after "python3 -m swarmq_torch"
+    parser = make_parser()
+    documented = build_config(parser.parse_args(argv)).to_dict()
+    recipe = root / "scripts" / "move_follower.toml"
+    args = parser.parse_args(["train", "--config", str(recipe), "--seed", "0", "--out", "x"])
+    from_file = build_config(args)
+    assert from_file.to_dict() == documented
+    assert documented["task"]["move"]["guide_lag"] == "map"  # the block this test reads
