@@ -228,7 +228,7 @@ def _relax(dist: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
     return torch.where(free, near, dist)
 
 
-def _map_bfs_torch(walls, map_idx, src, dst, step_xy) -> torch.Tensor:
+def _map_bfs_torch(walls, map_idx, src, dst, step_xy) -> tuple[torch.Tensor, torch.Tensor]:
     free = ~walls[map_idx]  # [N, X, Y]
     N, X, Y = free.shape
     big = X * Y + 1
