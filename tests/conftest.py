@@ -1,11 +1,15 @@
+import atexit
 import os
+import shutil
 import tempfile
 
-# Parallel workers (pytest -n) must not share numba's cache folder: each gets its own.
+# Parallel workers (pytest -n) must not share numba's cache folder: each gets its own, removed when
+# the worker exits.
 if "PYTEST_XDIST_WORKER" in os.environ and "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(
         prefix=f"numba-{os.environ['PYTEST_XDIST_WORKER']}-"
     )
+    atexit.register(shutil.rmtree, os.environ["NUMBA_CACHE_DIR"], ignore_errors=True)
 
 import pytest
 import torch
