@@ -17,7 +17,9 @@ from pathlib import Path
 
 import torch
 
+from swarmq_torch.config import load_file
 from swarmq_torch.learn.deep.config import DQN_METHODS, DQNConfig
+from swarmq_torch.learn.registry import saved_config_from_dict
 from swarmq_torch.runs.evaluation import evaluate_run
 from swarmq_torch.runs.lifecycle import train
 from swarmq_torch.sim.maps import heldout_maps
@@ -29,6 +31,9 @@ SMALL = {"task.world.width": 20, "task.world.height": 20, "task.world.agents": 8
          "task.maps.heldout_density_min": None, "task.maps.heldout_density_max": None,
          "task.max_steps": 150, "frames": 250_000, "eps_frames": 125_000}  # fmt: skip
 SEEDS = (0, 1, 2)
+#: The methods of the sharing study (``--methods``), and how many runs train at a time (``--jobs``).
+METHODS = DQN_METHODS
+JOBS = 1
 #: Fields every run of this script sets (``--threads``): two parts can then run side by side.
 COMMON: dict = {}
 
@@ -38,7 +43,9 @@ def _train(cfg: DQNConfig, out: Path) -> dict:
     collection and learning seconds, when it is reused)."""
     cfg = cfg.replace(COMMON)
     done = out / "summary.json"
-    if done.is_file() and json.loads((out / "config.json").read_text()) == cfg.to_dict():
+    saved = out / "config.json"
+    # Read as a run folder is read: a folder written before a field existed has its default.
+    if done.is_file() and saved_config_from_dict(load_file(saved)).to_dict() == cfg.to_dict():
         s = json.loads(done.read_text())
         return {**s, "wall_seconds": s["collect_seconds"] + s["learn_seconds"]}
     t = time.perf_counter()
@@ -70,7 +77,7 @@ def paper(out: Path) -> dict:
     files = {
         k: _maps_file(out / f"heldout_{i}.json", d, 50) for i, (k, d) in enumerate(scale.items())
     }
-    for m in DQN_METHODS:
+    for m in METHODS:
         run = out / "paper" / m
         s = _train(base.replace(method=m), run)
         r = {"train": {k: s[k] for k in ("frames", "updates", "train_episodes", "collect_seconds",
@@ -110,29 +117,51 @@ def run_name(method: str, seed: int) -> str:
     return f"{method}-seed{seed}"
 
 
+def _small_run(m: str, seed: int, out: Path) -> dict:
+    """One run of the 20 x 20 study (trained, or its finished folder reused) and its measures."""
+    run = out / "small" / run_name(m, seed)
+    s = _train(DQNConfig().replace(SMALL, method=m, seed=seed), run)
+    ev = evaluate_run(run, "heldout", 100)
+    ep = _episodes(run)
+    return {"seed": seed, "heldout": _short(ev), "frames_to_success_0.9": _frames_to(ep, 0.9),
+            "train_success_auc": sum(e[3] for e in ep) / max(len(ep), 1),
+            "wall_seconds": s["wall_seconds"]}  # fmt: skip
+
+
+def _small_job(args) -> dict:
+    m, seed, out, common = args
+    COMMON.update(common)  # a spawned worker starts with the module's defaults
+    return _small_run(m, seed, out)
+
+
+#: What every sharing rule is compared against (Welch's test).
+REFERENCES = ("dqn", "dqn-shared")
+
+
 def small(out: Path) -> dict:
-    res: dict = {m: {"runs": []} for m in DQN_METHODS}
-    for m in DQN_METHODS:
-        for seed in SEEDS:
-            run = out / "small" / run_name(m, seed)
-            s = _train(DQNConfig().replace(SMALL, method=m, seed=seed), run)
-            ev = evaluate_run(run, "heldout", 100)
-            ep = _episodes(run)
-            res[m]["runs"].append({
-                "seed": seed, "heldout": _short(ev),
-                "frames_to_success_0.9": _frames_to(ep, 0.9),
-                "train_success_auc": sum(e[3] for e in ep) / max(len(ep), 1),
-                "wall_seconds": s["wall_seconds"],
-            })  # fmt: skip
-            print(m, seed, json.dumps(res[m]["runs"][-1]["heldout"]["success_rate"]), flush=True)
-    for m in DQN_METHODS:
+    """The sharing study: METHODS x SEEDS runs (JOBS at a time), then every rule against the
+    references by Welch's test."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(m, seed, out, dict(COMMON)) for m in METHODS for seed in SEEDS]
+    with ProcessPoolExecutor(JOBS, mp_context=multiprocessing.get_context("spawn")) as pool:
+        done = list(pool.map(_small_job, jobs))
+    res: dict = {m: {"runs": []} for m in METHODS}
+    for (m, seed, _, _), r in zip(jobs, done):
+        res[m]["runs"].append(r)
+        print(m, seed, json.dumps(r["heldout"]["success_rate"]), flush=True)
+    for m in METHODS:
         rs = res[m]["runs"]
         res[m]["success_rate"] = mean_std([r["heldout"]["success_rate"]["mean"] for r in rs])
         res[m]["team_steps"] = mean_std([r["heldout"]["team_steps"]["mean"] for r in rs])
         res[m]["frames_to_success_0.9"] = [r["frames_to_success_0.9"] for r in rs]
         res[m]["train_success_auc"] = mean_std([r["train_success_auc"] for r in rs])
+    pairs = [(a, b) for a in METHODS for b in REFERENCES if a not in REFERENCES and b in METHODS]
+    if all(r in METHODS for r in REFERENCES):
+        pairs.append(("dqn-shared", "dqn"))
     tests = {}
-    for a, b in (("dqn-sie", "dqn"), ("dqn-sie", "dqn-shared"), ("dqn-shared", "dqn")):
+    for a, b in pairs:
         ra, rb = res[a]["runs"], res[b]["runs"]
         tests[f"{a} vs {b}"] = {
             k: welch_t([f(r) for r in ra], [f(r) for r in rb])
@@ -249,11 +278,12 @@ def _report_paper(p: dict, out: Path) -> list[str]:
 
 
 def _report_small(sm: dict, out: Path) -> list[str]:
-    n = len(sm[DQN_METHODS[0]]["runs"])
+    methods = [m for m in DQN_METHODS if m in sm]
+    n = len(sm[methods[0]]["runs"])
     lines = [f"### 20 x 20, 10-20 % obstacles, K = 8: 100 held-out maps, {n} seeds", "",
              "| method | seed | success rate | agent success | team steps | gap | frames to training success 0.5 | training success | wall (s) |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for m in DQN_METHODS:
+    for m in methods:
         for r in sm[m]["runs"]:
             h = r["heldout"]
             to = _frames_to(_episodes(out / "small" / run_name(m, r["seed"])), 0.5)
@@ -262,7 +292,7 @@ def _report_small(sm: dict, out: Path) -> list[str]:
                          f"{r['train_success_auc']:.3f} | {r['wall_seconds']:.0f} |")  # fmt: skip
     lines += ["", "| method | held-out success (mean ± std over seeds) | team steps | training success |",
               "|---|---|---|---|"]  # fmt: skip
-    for m in DQN_METHODS:
+    for m in methods:
         lines.append(f"| {m} | {_ms(sm[m]['success_rate'])} | {_ms(sm[m]['team_steps'], 1)} | "
                      f"{_ms(sm[m]['train_success_auc'], 3)} |")  # fmt: skip
     return lines + ["", *_report_welch(sm)]
@@ -346,9 +376,20 @@ def main() -> None:
     p.add_argument("--out", default="runs/dqn")
     p.add_argument("--threads", type=int, help="torch threads of every run (default: the config's)")
     p.add_argument("--seeds", default="0,1,2", help="small: the seeds, comma-separated")
+    p.add_argument(
+        "--methods",
+        default=",".join(DQN_METHODS),
+        help="small: the methods, comma-separated (default: every deep method)",
+    )
+    p.add_argument("--jobs", type=int, default=1, help="small: runs trained at a time")
     a = p.parse_args()
-    global SEEDS
+    global SEEDS, METHODS, JOBS
     SEEDS = tuple(int(x) for x in a.seeds.split(","))
+    METHODS = tuple(a.methods.split(","))
+    unknown = [m for m in METHODS if m not in DQN_METHODS]
+    if unknown:
+        p.error(f"--methods: {', '.join(unknown)} not among {', '.join(DQN_METHODS)}")
+    JOBS = a.jobs
     if a.threads:
         COMMON["threads"] = a.threads
     out = Path(a.out)

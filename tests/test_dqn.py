@@ -86,6 +86,74 @@ def test_loss_is_the_hand_computed_double_dqn_td_error(shared):
     torch.testing.assert_close(got, (q - target) ** 2, rtol=1e-5, atol=1e-6)
 
 
+def _hand_loss(run, batch, every: bool, pooled: bool) -> torch.Tensor:
+    """``[N, K]`` the loss of the sharing rules, one network and one agent at a time, from the
+    TorchRL module (the online one, and a copy holding the target weights)."""
+    import copy
+
+    from swarmq_torch.learn.deep.networks import mlp_layers
+
+    online = run.value.module
+    target = copy.deepcopy(online)
+    with torch.no_grad():
+        for (w, b), (tw, tb) in zip(mlp_layers(target.params), run.target_layers):
+            w.copy_(tw)
+            b.copy_(tb)
+    obs, nxt = batch["observation"], batch["next_observation"]
+    N, K, _ = obs.shape
+
+    def net(module, x, m):  # network m on x [N, F]
+        return module(x[:, None, :].expand(N, K, x.shape[-1]))[:, m]
+
+    out = torch.zeros(N, K)
+    with torch.no_grad():
+        for j in range(K):
+            if pooled:
+                q_star = torch.stack([net(target, nxt[:, j], i) for i in range(K)]).amax(0)
+                pick = torch.stack([net(online, nxt[:, j], i) for i in range(K)]).amax(0)
+            losses = []
+            for m in range(K) if every else [j]:
+                if not pooled:
+                    q_star, pick = net(target, nxt[:, j], m), net(online, nxt[:, j], m)
+                v = q_star.gather(-1, pick.argmax(-1, keepdim=True))[:, 0]
+                y = batch["reward"][:, j] + run.gamma * (~batch["next_terminated"][:, j]) * v
+                pred = net(online, obs[:, j], m).gather(-1, batch["action"][:, j, None])[:, 0]
+                losses.append(torch.nn.functional.smooth_l1_loss(pred, y, reduction="none"))
+            out[:, j] = torch.stack(losses).mean(0)
+    return out
+
+
+@pytest.mark.parametrize("method", ["dqn", "dqn-sie-target", "dqn-se", "dqn-se-max"])
+def test_the_loss_side_sharing_rules_are_their_hand_computed_targets(method):
+    """dqn-sie-target: the next value is the max over every agent's target network (the action
+    picked by the max over the online ones); dqn-se: every network learns every agent's transition,
+    an agent's loss the mean over the networks."""
+    from swarmq_torch.learn.deep import fused
+
+    run = DeepRun(tiny(method=method, task={"world": {"width": 8, "height": 8, "agents": 3}}))
+    with torch.no_grad():  # online and target networks that differ, so double DQN shows
+        for w, _ in run.online:
+            w.add_(torch.randn_like(w) * 0.3)
+    N, K, F = 5, run.K, run.env.obs_size
+    g = torch.Generator().manual_seed(1)
+    batch = {"observation": torch.rand(N, K, F, generator=g),
+             "next_observation": torch.rand(N, K, F, generator=g),
+             "action": torch.randint(0, 4, (N, K), generator=g),
+             "reward": torch.rand(N, K, generator=g) * 10 - 1,
+             "next_terminated": torch.rand(N, K, generator=g) < 0.3}  # fmt: skip
+    spec = run.cfg.spec
+    want = _hand_loss(run, batch, spec.experience == "all", spec.target == "max")
+    got = fused.td_loss(run, batch)
+    assert got.shape == (N, K)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    if method != "dqn":  # and the rule is not the plain loss
+        plain = _hand_loss(run, batch, False, False)
+        assert not torch.allclose(got, plain)
+    loss = got.sum()
+    loss.backward()  # the gradient reaches every network
+    assert all(float(w.grad[k].abs().sum()) > 0 for w, _ in run.online for k in range(K))
+
+
 def test_soft_and_hard_target_updates():
     K, F = 2, 4
     value = value_network(F, K, True, 8, 1)
@@ -169,7 +237,7 @@ def _weights(res):
     return {k: v.clone() for k, v in res.value.state_dict().items()}
 
 
-@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie"])
+@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie-distill", "dqn-se-max"])
 def test_same_seed_same_weights(method):
     cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=0)
     a, b = _weights(train(cfg)), _weights(train(cfg))
@@ -179,13 +247,13 @@ def test_same_seed_same_weights(method):
 
 
 def test_sie_shares_and_dqn_does_not():
-    sie = train(tiny(method="dqn-sie", distill_every=8, distill_steps=2, eval_maps=0))
+    sie = train(tiny(method="dqn-sie-distill", distill_every=8, distill_steps=2, eval_maps=0))
     plain = train(tiny(method="dqn", eval_maps=0))
     assert sie.summary()["shares"] > 0 and plain.summary()["shares"] == 0
     assert sie.summary()["last_share"]["observations"] > 0
 
 
-@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max"])
 def test_resume_is_exact(tmp_path, method):
     cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64)
     whole = train(cfg, out=tmp_path / "whole")
@@ -288,6 +356,8 @@ def test_every_new_option_refuses_bad_values_naming_it(prefix, name, bad):
         ({"task": {"maps": {"nope": 1}}}, "task.maps.nope"),
         ({"task": {"maps": None}}, "task.maps"),
         ({"nope": 1}, "nope"),
+        ({"method": "dqn-se", "loop": "torchrl"}, "loop"),
+        ({"method": "dqn-sie-target", "loop": "torchrl"}, "loop"),
     ],
 )
 def test_inconsistent_options_name_the_field(d, field):
@@ -317,7 +387,7 @@ def test_prioritized_replay_is_refused_where_torchrl_lacks_it():
 
 
 # --------------------------------------------------------------------------- the fused fast path
-@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie"])
+@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie-distill"])
 def test_the_fused_loop_is_the_torchrl_loop(method):
     """The fast path (tensors, compact replay, the network as plain operations) trains the same
     weights as the plain TorchRL loop, bit for bit, and books the same episodes."""
@@ -332,7 +402,17 @@ def test_the_fused_loop_is_the_torchrl_loop(method):
     assert ha == hb
 
 
-@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie"])
+def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop():
+    """The compact replay rebuilds the target path from the stored state, as the env built it."""
+    kw = dict(frames=1024, learning_starts=128, eval_maps=2, action_mask=True,
+              task={"target_path": True})  # fmt: skip
+    a, b = train(tiny(loop="torchrl", **kw)), train(tiny(loop="fused", **kw))
+    wa, wb = _weights(a), _weights(b)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a.run.counters.episodes == b.run.counters.episodes
+
+
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill"])
 def test_with_the_action_mask_the_fused_loop_is_the_torchrl_loop_and_acts_legally(method):
     """Masked acting (greedy and exploring) and the masked TD target: the same run both ways; no
     action into a wall is ever taken, where without the mask some are."""
@@ -464,3 +544,33 @@ def test_swarmq_renders_a_deep_run(tmp_path):
     assert png.stat().st_size > 0 and gif.stat().st_size > 0
     with pytest.raises(ConfigError, match="^trial: "):
         render_run(tmp_path / "run", tmp_path / "x.png", trial=-1)
+
+
+def test_a_dqn_sie_run_written_before_the_rename_reads_as_dqn_sie_distill(tmp_path):
+    """Before 2026-12-21 dqn-sie was the distillation rule, and configs had no method_names: such
+    a run folder reads back (evaluates, resumes) as dqn-sie-distill, never as today's dqn-sie."""
+    from swarmq_torch.runs.checkpoint import read_checkpoint
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    cfg = tiny(method="dqn-sie-distill", distill_every=8, distill_steps=2, eval_maps=2,
+               frames=512, learning_starts=128)  # fmt: skip
+    whole = train(cfg.replace(frames=1024), out=tmp_path / "whole")
+    run = tmp_path / "old"
+    train(cfg, out=run)
+
+    def old(d: dict) -> dict:
+        d = {k: v for k, v in d.items() if k != "method_names"}
+        return {**d, "method": "dqn-sie"}
+
+    def edit(ck):
+        ck["config"], ck["method"] = old(ck["config"]), "dqn-sie"
+
+    _forge(run / "checkpoint.pt", edit)
+    (run / "config.json").write_text(json.dumps(old(json.loads((run / "config.json").read_text()))))
+    assert read_checkpoint(run / "checkpoint.pt").config.method == "dqn-sie-distill"
+    assert evaluate_run(run, "heldout", 2)["method"] == "dqn-sie-distill"
+    with pytest.raises(ConfigError, match="method"):
+        train(cfg.replace(method="dqn-sie", frames=1024), out=run, resume=True)
+    resumed = train(cfg.replace(frames=1024), out=run, resume=True)
+    a, b = _weights(whole), _weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -248,3 +248,65 @@ def test_the_fused_local_view_is_the_torch_reference():
             ref = ob(*args)
             for key in ("observation", "view", "vector"):
                 assert torch.equal(fast[key], ref[key]), (W, K, r, key)
+
+
+# --------------------------------------------------------------------------- the target path
+def _bfs(world, goal) -> dict:
+    """Steps from every free cell to ``goal`` in plain Python (4-neighbour moves)."""
+    from collections import deque
+
+    W, H = world.width, world.height
+    dist, todo = {goal: 0}, deque([goal])
+    while todo:
+        x, y = todo.popleft()
+        for nx, ny in ((x, y + 1), (x, y - 1), (x - 1, y), (x + 1, y)):
+            if 0 <= nx < W and 0 <= ny < H and not world.obstacles[nx, ny] and (nx, ny) not in dist:
+                dist[(nx, ny)] = dist[(x, y)] + 1
+                todo.append((nx, ny))
+    return dist
+
+
+def _nearest(fields: list, cell) -> float:
+    return min((f[cell] for f in fields if cell in f), default=float("inf"))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_target_path_points_along_shortest_paths_to_the_nearest_free_target(seed):
+    """``("agents", "target_step")``: 1 for a move whose cell is nearer (by BFS, in plain Python
+    here) to the nearest free target than the agent's; the observation ends with it."""
+    world = make_world(small(seed=seed, obstacle_density=0.25))
+    env = FormationEnv(world, batch_size=1, target_path=True, max_steps=30, seed=seed)
+    td = env.reset()
+    g = torch.Generator().manual_seed(seed)
+    fields = [_bfs(world, tuple(map(int, t))) for t in world.targets]
+    free_cells = (~torch.as_tensor(world.obstacles)).flatten().nonzero()[:, 0]
+    for _ in range(5):
+        pos = free_cells[torch.randint(len(free_cells), (1, env.n_agents), generator=g)]
+        taken = torch.rand(1, env.n_agents, generator=g) < 0.5
+        state = {"pos": pos, "taken": taken, "step": torch.zeros(1, dtype=torch.int64)}
+        got = env.observe_state(torch.zeros(1, dtype=torch.int64), state)
+        H = world.height
+        free = [f for j, f in enumerate(fields) if not taken[0, j]]
+        for k, s in enumerate(pos[0].tolist()):
+            here = _nearest(free, (s // H, s % H))
+            want = []
+            for a in range(4):
+                nxt = int(env.tables.next_state[0, s, a])
+                want.append(float(_nearest(free, (nxt // H, nxt % H)) < here))
+            assert got["target_step"][0, k].tolist() == want, (k, s)
+        assert torch.equal(got["observation"][..., -4:], got["target_step"])
+    assert td["agents", "observation"].shape[-1] == env.observer.size + 4
+    check_env_specs(env)
+
+
+def test_the_target_path_is_a_task_option_and_not_for_the_moving_task():
+    from swarmq_torch.config import ConfigError
+
+    t = TaskConfig.from_dict({"world": dict(SMALL), "target_path": True})
+    env = FormationEnv.from_config(t)
+    assert env.target_path and env.obs_size == t.observation_size(env.worlds[0])
+    with pytest.raises(ConfigError) as e:
+        TaskConfig.from_dict({"kind": "move", "target_path": True})
+    assert e.value.field == "task.target_path"
+    with pytest.raises(ValueError, match="target_path"):
+        FormationEnv(make_world(small()), target_path=1)

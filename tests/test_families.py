@@ -261,3 +261,71 @@ def test_the_planner_fails_under_blocking_only_where_no_policy_can_succeed():
     assert failed and failed <= set(rep["unsolvable_under_blocking"])
     n = 8 - len(rep["unsolvable_under_blocking"])
     assert rep["success_rate_solvable"] == {"mean": 1.0, "std": 0.0 if n > 1 else None, "n": n}
+
+
+# --------------------------------------------------------------------------- training on families
+def test_a_mixture_of_families_is_a_training_pool_of_their_training_maps():
+    """Map i is map i // n of family i mod n's training split; starts=mixed spreads the agents of
+    half of each family's maps anywhere (so no family is always started in the base)."""
+    from swarmq_torch.sim.maps import MapDistribution, pool_seed, train_maps
+    from swarmq_torch.sim.world import WorldConfig
+
+    d = MapDistribution(families="maze, random-20", n_train=8)
+    assert d.families == "maze,random-20"
+    pool = train_maps(WorldConfig(), d)
+    for i, w in enumerate(pool):
+        name, j = ("maze", "random-20")[i % 2], i // 2
+        ref = family_map(name, "train", j)
+        assert w.seed == ref.seed == pool_seed(d, i)
+        assert np.array_equal(w.obstacles, ref.obstacles)
+        assert np.array_equal(w.targets, ref.targets)
+        anywhere = w.meta.get("starts") == "anywhere"
+        assert anywhere == (j % 2 == 1)  # the generator's rule for map j at anywhere_fraction 0.5
+        if not anywhere:
+            assert np.array_equal(w.starts, ref.starts)
+    held = {family_seed(n, "heldout", i) for n in ("maze", "random-20") for i in range(100)}
+    assert not held & {w.seed for w in pool}
+
+
+@pytest.mark.parametrize(
+    "d,match",
+    [
+        ({"maps": {"families": "large-16"}}, "100 x 100"),
+        ({"kind": "move", "maps": {"families": "maze"}}, "kind=move"),
+        ({"maps": {"families": "maze,nope"}}, "'nope' is no map family"),
+    ],
+)
+def test_a_mixture_of_the_wrong_shape_or_task_is_refused_naming_the_field(d, match):
+    with pytest.raises(ConfigError, match=match) as e:
+        TaskConfig.from_dict(d)
+    assert e.value.field == "task.maps.families"
+
+
+def test_a_run_written_before_families_existed_reads_back():
+    from swarmq_torch.learn.deep.config import DQNConfig
+    from swarmq_torch.learn.deep.trainer import same_start_file, start_files
+
+    cfg = DQNConfig.from_dict({"task": {"maps": {"n_train": 4}}, "eval_maps": 1})
+    text = start_files(cfg)["maps.json"]
+    old = json.loads(text)
+    del old["distribution"]["families"]
+    assert same_start_file("maps.json", json.dumps(old), text)
+    old["distribution"]["families"] = "maze"
+    assert not same_start_file("maps.json", json.dumps(old), text)
+    mixed = DQNConfig.from_dict({"task": {"maps": {"n_train": 4, "families": "maze,rooms"}}})
+    seeds = json.loads(start_files(mixed)["maps.json"])["train_seeds"]
+    assert seeds == [w.seed for w in mixed.task.train_pool()]
+
+
+def test_the_target_path_follower_solves_mazes_within_the_bound_bracket():
+    """``--policy target-path`` (each agent along its target path) is a feasible policy: it solves
+    these maps, never below the lower bound, and refuses an env without the feature."""
+    rep = evaluate_policy("target-path", "maze:validation", 2)
+    assert rep["success_rate"]["mean"] == 1.0
+    for r in rep["per_map"]:
+        assert r["team_steps"] >= r["lower_bound"]
+    from swarmq_torch.envs.formation import FormationEnv
+    from swarmq_torch.envs.planner import PathFollower
+
+    with pytest.raises(ValueError, match="target_path"):
+        PathFollower().bind(FormationEnv(family_map("maze", "validation", 0)))

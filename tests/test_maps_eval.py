@@ -183,7 +183,7 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
     from swarmq_torch.cli import main
 
     out = tmp_path / "run"
-    p = _cli("train", "--method", "dqn-sie", "--agents", "2", "--frames", "512", *TINY_SETS,
+    p = _cli("train", "--method", "dqn-sie-distill", "--agents", "2", "--frames", "512", *TINY_SETS,
              "--set", "distill_every=4", "--out", str(out), "--quiet")  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "held-out (2 maps)" in p.stdout
@@ -217,7 +217,7 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
     assert "out:" in capsys.readouterr().err and (out / "summary.json").read_text() == before
     # The resumed run's method is read from its folder: no --method needed.
     assert main(["train", "--resume", "--frames", "1024", "--out", str(out), "--quiet"]) == 0
-    assert "dqn-sie: 1024 frames" in capsys.readouterr().out
+    assert "dqn-sie-distill: 1024 frames" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

@@ -158,8 +158,10 @@ def _weights(res) -> dict:
 
 
 def test_guided_the_fused_loop_is_the_torchrl_loop_and_resumes_exactly(tmp_path):
-    a = train(tiny_guided(loop="torchrl", method="dqn-sie", distill_every=8, distill_steps=2))
-    b = train(tiny_guided(loop="fused", method="dqn-sie", distill_every=8, distill_steps=2))
+    a = train(
+        tiny_guided(loop="torchrl", method="dqn-sie-distill", distill_every=8, distill_steps=2)
+    )
+    b = train(tiny_guided(loop="fused", method="dqn-sie-distill", distill_every=8, distill_steps=2))
     wa, wb = _weights(a), _weights(b)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert a.run.counters.episodes == b.run.counters.episodes

@@ -40,7 +40,7 @@ def test_a_moving_task_pool_holds_moving_maps_and_the_env_stay_action():
     run.close()
 
 
-@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie"])
+@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-sie-distill"])
 def test_the_fused_loop_is_the_torchrl_loop_on_the_moving_task(method):
     """The compact replay stores the stage with the cells: the fused run is the plain TorchRL run,
     bit for bit, on the moving task too."""

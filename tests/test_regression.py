@@ -73,13 +73,13 @@ DEEP_PINNED = {
     "earlier machines": {
         "dqn": ("00c37e876d46c233", 180, 72),
         "dqn-shared": ("4f0f4928f6f3d1c9", 180, 73),
-        "dqn-sie": ("984ac3a57dedab8e", 180, 72),
+        "dqn-sie-distill": ("984ac3a57dedab8e", 180, 72),
     },
     # AMD EPYC, torch's CPU capability AVX512 (2026-12-21; the code of 8f07a3b gave the same)
     "AMD EPYC, AVX512": {
         "dqn": ("92a901f1442c85d7", 180, 72),
         "dqn-shared": ("75ef7eded9201608", 180, 73),
-        "dqn-sie": ("5089241612efd6d2", 180, 72),
+        "dqn-sie-distill": ("5089241612efd6d2", 180, 72),
     },
 }
 

@@ -46,7 +46,7 @@ def _final_weights(run) -> str:
 @pytest.fixture(scope="module")
 def deep_whole(tmp_path_factory):
     out = tmp_path_factory.mktemp("deep") / "whole"
-    p = _swarmq("train", "--method", "dqn-sie", "--frames", "2048", *DEEP_SETS, "--quiet",
+    p = _swarmq("train", "--method", "dqn-sie-distill", "--frames", "2048", *DEEP_SETS, "--quiet",
                 "--out", out)  # fmt: skip
     assert p.returncode == 0, p.stderr
     return out
@@ -62,7 +62,7 @@ def test_a_deep_run_stopped_by_any_signal_resumes_exactly(deep_whole, tmp_path, 
     the run that never stopped (SIGINT and SIGTERM checkpoint at the next consistent point; after
     kill -9 the last checkpoint, the one at the start included, is a consistent point too)."""
     out = tmp_path / "run"
-    args = [sys.executable, "-m", "swarmq_torch", "train", "--method", "dqn-sie", "--frames", "2048",
+    args = [sys.executable, "-m", "swarmq_torch", "train", "--method", "dqn-sie-distill", "--frames", "2048",
             *DEEP_SETS, "--quiet", "--out", str(out)]  # fmt: skip
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -176,11 +176,13 @@ def test_a_forged_deep_checkpoint_is_refused(tmp_path, edit, maps_too, match):
 def test_another_methods_checkpoint_with_the_run_id_pasted_in_is_refused(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     train(_deep_cfg(method="dqn"), out=a)
-    train(_deep_cfg(method="dqn-sie"), out=b)
+    train(_deep_cfg(method="dqn-sie-distill"), out=b)
     run_id = json.loads((a / "run.json").read_text())["run_id"]
     _forge(b / "checkpoint.pt", lambda ck: ck.__setitem__("run_id", run_id))
     (a / "checkpoint.pt").write_bytes((b / "checkpoint.pt").read_bytes())
-    with pytest.raises(ValueError, match="a dqn-sie checkpoint, but the folder's run is 'dqn'"):
+    with pytest.raises(
+        ValueError, match="a dqn-sie-distill checkpoint, but the folder's run is 'dqn'"
+    ):
         train(_deep_cfg(method="dqn", frames=512), out=a, resume=True)
 
 

@@ -66,6 +66,7 @@ from torchrl.envs import EnvBase
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
+from swarmq_torch.sim.maps import distance_fields
 from swarmq_torch.sim.observations import Observer
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
@@ -133,6 +134,7 @@ class FormationEnv(EnvBase):
         resample_maps: bool = False,
         categorical_actions: bool = True,
         agent_flags: bool = True,
+        target_path: bool = False,
     ):
         if world is None:
             world = WorldConfig()
@@ -141,7 +143,7 @@ class FormationEnv(EnvBase):
         worlds = [world] if isinstance(world, World) else list(world)
         B = _batch_dim(batch_size)
         for name, v in (("resample_maps", resample_maps), ("categorical_actions", categorical_actions),
-                        ("agent_flags", agent_flags)):  # fmt: skip
+                        ("agent_flags", agent_flags), ("target_path", target_path)):  # fmt: skip
             if not isinstance(v, bool):
                 raise ValueError(f"{name}: expected True or False, got {v!r}")
         self.categorical_actions, self.agent_flags = categorical_actions, agent_flags
@@ -171,6 +173,8 @@ class FormationEnv(EnvBase):
         self.agent_names = [f"agent_{k}" for k in range(K)]
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
+        self.target_path = target_path
+        self._fields: torch.Tensor | None = None
         self._static_masks()
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
@@ -232,6 +236,7 @@ class FormationEnv(EnvBase):
             obs=task.obs,
             view_radius=task.view_radius,
             resample_maps=resample_maps,
+            target_path=task.target_path,
             **kw,
         )
 
@@ -294,6 +299,8 @@ class FormationEnv(EnvBase):
         self.tables = self.tables.to(dev)
         self.observer.to(self.tables)
         self._static_masks()
+        if self._fields is not None:
+            self._fields = self._fields.to(dev)
         self.st = self.st.to(dev)
         self.over = self.over.to(dev)
         return self
@@ -313,6 +320,11 @@ class FormationEnv(EnvBase):
             **self.observer.specs(),
             shape=(K,),
         )
+        if self.target_path:
+            F = agents["observation"].shape[-1] + N_ACTIONS
+            agents["observation"] = Unbounded(shape=(K, F), dtype=torch.float32)
+            agents["target_step"] = Bounded(low=0.0, high=1.0, shape=(K, N_ACTIONS),
+                                            dtype=torch.float32)  # fmt: skip
         if self.agent_flags:
             # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
             # the env has one reset key, "_reset", that transforms infer.
@@ -492,7 +504,38 @@ class FormationEnv(EnvBase):
     @property
     def obs_size(self) -> int:
         """F, the features of one agent's ``("agents", "observation")``."""
-        return self.observer.size
+        return self.observer.size + (N_ACTIONS if self.target_path else 0)
+
+    def target_distances(self) -> torch.Tensor:
+        """``[M, K, S]`` int32 BFS distance from every cell to target ``j`` of each map (``S``
+        where unreachable), computed once (the target path and the shaping read it)."""
+        if self._fields is None:
+            self._fields = torch.from_numpy(distance_fields(self.worlds)).to(self.device)
+        return self._fields
+
+    def nearest_free(self, map_idx: torch.Tensor, cells: torch.Tensor,
+                     taken: torch.Tensor) -> torch.Tensor:  # fmt: skip
+        """``[N, K, ...]`` the BFS distance from cells ``cells [N, K, ...]`` of maps ``map_idx
+        [N]`` to the nearest target not ``taken [N, Kt]``: ``inf`` where none is free or
+        reachable (float)."""
+        D = self.target_distances()
+        N, Kt = taken.shape
+        lead = cells.shape[1:]
+        flat = cells.reshape(N, -1).long()  # [N, C]
+        j = torch.arange(Kt, device=cells.device)
+        d = D[map_idx[:, None, None], j[None, None, :], flat[:, :, None]].float()  # [N, C, Kt]
+        d = d.masked_fill(taken[:, None, :] | (d >= self.tables.n_states), float("inf"))
+        return d.amin(-1).reshape(N, *lead)
+
+    def target_steps(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
+        """``[N, K, A]`` float: 1 for each move that takes the agent one step nearer (by BFS) to
+        its nearest free target, a shortest path's directions (all 0 once none is free or
+        reachable)."""
+        pos = state["pos"].long()
+        nxt = self.tables.next_state[map_idx[:, None], pos]  # [N, K, A]; a wall keeps the cell
+        here = self.nearest_free(map_idx, pos, state["taken"])
+        there = self.nearest_free(map_idx, nxt, state["taken"])
+        return (there < here[..., None]).float()
 
     def obs_state(self) -> dict[str, torch.Tensor]:
         """The world state an observation is a function of, besides the map (what the deep loop's
@@ -511,7 +554,11 @@ class FormationEnv(EnvBase):
         """The observation entries (``"observation"`` ``[N, K, F]``, and ``"view"``, ``"vector"``
         for the local view) of the states ``state`` (:meth:`obs_state`'s fields, ``[N, ...]``) on
         maps ``map_idx`` ``[N]``: a pure function of them."""
-        return self.observer(map_idx, state["pos"].long(), state["taken"], state["step"].long())
+        d = self.observer(map_idx, state["pos"].long(), state["taken"], state["step"].long())
+        if self.target_path:
+            d["target_step"] = self.target_steps(map_idx, state)
+            d["observation"] = torch.cat([d["observation"], d["target_step"]], -1)
+        return d
 
     def observation(self) -> dict:
         """The agents' observation entries of the current state."""

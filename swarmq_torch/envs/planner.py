@@ -29,7 +29,26 @@ from swarmq_torch.sim import paths
 from swarmq_torch.sim.bounds import bfs_fields, bottleneck_assignment
 
 #: Policies ``swarmq evaluate --policy`` runs without a trained run on the phase-1 task.
-POLICIES = ("planner",)
+POLICIES = ("planner", "target-path")
+
+
+class PathFollower:
+    """``target-path``: every agent takes the first move its target path marks (the observation's
+    ``("agents", "target_step")``: a shortest path to its nearest free target, re-read every step),
+    or ``up`` where none is marked. What a network given the target path could do by copying it."""
+
+    name = "target-path"
+
+    def bind(self, env):
+        if not getattr(env, "target_path", False):
+            raise ValueError("policy: target-path needs an env built with target_path=True")
+
+        def act(td):
+            bits = env.target_steps(env.map_idx, env.obs_state())  # [B, K, A]
+            td.set(("agents", "action"), bits.argmax(-1))
+            return td
+
+        return act
 
 
 class Planner:

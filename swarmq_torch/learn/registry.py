@@ -13,7 +13,7 @@ import importlib
 from dataclasses import dataclass, field
 
 from swarmq_torch.config import err
-from swarmq_torch.learn.deep.config import DEEP_SPECS, DQN_METHODS, DQNConfig
+from swarmq_torch.learn.deep.config import DEEP_SPECS, DQN_METHODS, SIE_RULE, DQNConfig
 from swarmq_torch.learn.tabular.config import METHODS as TABULAR_SPECS
 from swarmq_torch.learn.tabular.config import TrainConfig
 
@@ -63,6 +63,9 @@ class Family:
     #: ``"module:attr"``: ``(name, saved text, text) -> bool``, whether a start file read back is
     #: the one the config gives (None: the same text).
     start_check: str | None = None
+    #: ``"module:attr"``: ``(saved config dict) -> dict``, a run folder's saved config in today's
+    #: names (None: as it is).
+    saved: str | None = None
 
     def files_at_start(self, cfg) -> dict[str, str]:
         return self.load("start_files")(cfg) if self.start_files else {}
@@ -132,6 +135,7 @@ DEEP = Family(
     default_maps="heldout",
     start_files="swarmq_torch.learn.deep.trainer:start_files",
     start_check="swarmq_torch.learn.deep.trainer:same_start_file",
+    saved="swarmq_torch.learn.deep.config:read_saved",
 )
 FAMILIES = {f.name: f for f in (TABULAR, DEEP)}
 
@@ -160,7 +164,15 @@ for _name, _spec in TABULAR_SPECS.items():
 _DEEP_DOCS = {
     "dqn": "one Q-network per agent, no sharing (the deep SQL)",
     "dqn-shared": "one Q-network for every agent (parameter sharing)",
-    "dqn-sie": "one Q-network per agent and deep Eq. 6: periodic distillation toward the max",
+    "dqn-sie": "one Q-network per agent with knowledge sharing: the sharing study's rule "
+    f"({SIE_RULE}, docs/dqn.md)",
+    "dqn-sie-distill": "one Q-network per agent and deep Eq. 6 by periodic distillation toward the "
+    "max (dqn-sie before 2026-12-21)",
+    "dqn-sie-target": "one Q-network per agent, deep Eq. 6 in the TD target: the max over the agents' "
+    "target networks",
+    "dqn-se": "one Q-network per agent, each learning from every agent's transitions (SEAC's shared "
+    "experience)",
+    "dqn-se-max": "dqn-se with dqn-sie-target's max in the TD target",
 }
 for _name in DQN_METHODS:
     register(Method(_name, DEEP, _DEEP_DOCS[_name], traits=vars(DEEP_SPECS[_name])))
@@ -178,6 +190,15 @@ def family_of(cfg) -> Family:
         if type(cfg) is f.config:
             return f
     raise TypeError(f"config: {type(cfg).__name__} is not the config of a registered family")
+
+
+def saved_config_from_dict(d: dict):
+    """The config of a run folder's saved ``d`` (its config.json, a checkpoint's config), in the
+    names of today (``Family.saved``: a method renamed since the run was written)."""
+    m = METHODS.get(d.get("method")) if isinstance(d, dict) else None
+    if m is not None and m.family.saved:
+        d = m.family.load("saved")(d)
+    return config_from_dict(d)
 
 
 def config_from_dict(d: dict, default_method: str = "sql-sie"):

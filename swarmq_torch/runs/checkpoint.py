@@ -109,7 +109,8 @@ def read_checkpoint(path) -> Checkpoint:
         )
     cfg = _config(raw["config"], where)
     family = registry.family_of(cfg)
-    if family.name != raw["family"] or cfg.method != raw["method"]:
+    # The config's own method name, before a rename since (the config reads in today's names).
+    if family.name != raw["family"] or raw["config"].get("method") != raw["method"]:
         raise ValueError(f"{where}: its config's method {cfg.method!r} is not the method it was "
                          f"saved for ({raw['method']!r})")  # fmt: skip
     return Checkpoint(path, raw["run_id"], family, cfg, raw["payload"])
@@ -117,7 +118,7 @@ def read_checkpoint(path) -> Checkpoint:
 
 def _config(d: dict, where: str):
     try:
-        return registry.config_from_dict(d)
+        return registry.saved_config_from_dict(d)
     except (ValueError, TypeError, KeyError) as e:
         raise ValueError(f"{where}: invalid config ({e})") from None
 

@@ -291,7 +291,7 @@ def resume_point(folder: RunFolder):
     if info is None or info.get("status") != "running":
         raise _err("resume", f"{folder.path} holds no run to resume ({folder.describe()})")
     try:
-        saved = registry.config_from_dict(load_file(folder.path / "config.json", "config"))
+        saved = registry.saved_config_from_dict(load_file(folder.path / "config.json", "config"))
     except (ValueError, TypeError) as e:
         raise _err("resume", f"{folder.path}/config.json is not a valid config ({e})") from None
     return None, info["run_id"], saved

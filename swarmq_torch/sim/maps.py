@@ -31,6 +31,7 @@ import numpy as np
 
 from swarmq_torch.config import (
     SEED_MAX,
+    Check,
     Choice,
     ConfigError,
     Float,
@@ -42,6 +43,7 @@ from swarmq_torch.config import (
 from swarmq_torch.config import err as _err
 from swarmq_torch.rng import mix32
 from swarmq_torch.sim.bounds import bfs_fields
+from swarmq_torch.sim.families import FAMILIES, family_map, family_seed
 from swarmq_torch.sim.world import (
     MAX_SIDE,
     World,
@@ -57,6 +59,29 @@ START_MODES = ("base", "anywhere", "mixed")
 HELDOUT_BASE = 2**31
 #: Keys the density and start draws apart from the obstacle draw of the same map seed.
 MAP_SALT = 0x3A9
+
+
+@dataclass(frozen=True)
+class FamilyNames(Check):
+    """A comma-separated list of map-family names (sim/families.py), or "" for none."""
+
+    def describe(self) -> str:
+        return "comma-separated names of map families, or ''"
+
+    def check(self, name, v):
+        if not isinstance(v, str):
+            raise _err(name, f"expected {self.describe()}, got {v!r}")
+        names = [x.strip() for x in v.split(",") if x.strip()]
+        bad = [x for x in names if x not in FAMILIES]
+        if bad:
+            raise _err(name, f"{', '.join(map(repr, bad))} is no map family; families: "
+                             f"{', '.join(FAMILIES)}")  # fmt: skip
+        if len(set(names)) != len(names):
+            raise _err(name, f"a family is named twice in {v!r}")
+        return ",".join(names)
+
+    def bad_values(self) -> list:
+        return [*super().bad_values(), 5, "no-such-family", "maze,maze"]
 
 
 @dataclass
@@ -80,6 +105,10 @@ class MapDistribution:
     """Training maps in the pool (each world draws one per episode)."""
     seed: int = checked(0, Int(0, SEED_MAX))
     """Seed of the training set (held-out maps do not depend on it)."""
+    families: str = checked("", FamilyNames())
+    """Train on a mixture of the suite's map families (comma-separated names, docs/maps.md): map
+    ``i`` is map ``i // n`` of the training split of family ``i mod n``, its obstacles the family's
+    (density_min/max and seed then do not apply; starts does). "": the paper's generator."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -100,6 +129,19 @@ class MapDistribution:
     @classmethod
     def from_dict(cls, d: dict, prefix: str = "maps") -> MapDistribution:
         return from_dict(cls, d, prefix)
+
+
+def family_names(dist: MapDistribution) -> list[str]:
+    """The families ``dist`` trains on, in order ([] for the paper's generator)."""
+    return [x for x in dist.families.split(",") if x]
+
+
+def pool_seed(dist: MapDistribution, i: int) -> int:
+    """The seed of training map ``i`` of ``dist``'s pool."""
+    names = family_names(dist)
+    if not names:
+        return train_seed(dist.seed, i)
+    return family_seed(names[i % len(names)], "train", i // len(names))
 
 
 def train_seed(set_seed: int, i: int) -> int:
@@ -147,9 +189,18 @@ def train_maps(world: WorldConfig, dist: MapDistribution, n: int | None = None) 
     floor(i * f)``)."""
     n = dist.n_train if n is None else n
     f = {"base": 0.0, "anywhere": 1.0, "mixed": dist.anywhere_fraction}[dist.starts]
-    rng = (dist.density_min, dist.density_max)
-    return [make_map(world, train_seed(dist.seed, i), rng, int((i + 1) * f) > int(i * f))
-            for i in range(n)]  # fmt: skip
+    anywhere = lambda i: int((i + 1) * f) > int(i * f)  # noqa: E731
+    names = family_names(dist)
+    if not names:
+        rng = (dist.density_min, dist.density_max)
+        return [make_map(world, train_seed(dist.seed, i), rng, anywhere(i)) for i in range(n)]
+    pool = []
+    for i in range(n):  # map j of a family starts anywhere as map j of the generator would
+        j = i // len(names)
+        w = family_map(names[i % len(names)], "train", j)
+        pool.append(_anywhere_starts(w, np.random.default_rng([w.seed, MAP_SALT])) if anywhere(j)
+                    else w)  # fmt: skip
+    return pool
 
 
 def heldout_maps(world: WorldConfig, dist: MapDistribution, n: int) -> list[World]:

@@ -87,6 +87,10 @@ class TaskConfig(ConfigBase):
     methods read the cell index whatever it is."""
     view_radius: int = checked(5, Int(1, 64))
     """r of the local view, (2r+1) x (2r+1) cells."""
+    target_path: bool = checked(False, Bool())
+    """kind=form: append to the observation 4 numbers, one per move, 1 where the move lowers the
+    BFS distance to the nearest free target (a planner feature, the direction of a shortest path,
+    as POGEMA's Follower uses; ``("agents", "target_step")``; docs/dqn.md)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -96,14 +100,34 @@ class TaskConfig(ConfigBase):
         if self.kind == "move" and self.obs != "local":
             raise _err("obs", f"kind=move observes the local view and the slot and goal offsets; "
                               f"got obs={self.obs!r}")  # fmt: skip
+        if self.kind == "move" and self.target_path:
+            raise _err("target_path", "kind=move has its own path feature (move.guide_path)")
         if self.kind == "move" and self.roi_border == "wall":
             raise _err("roi_border", "kind=move: the formation leaves the ROI; wall cannot hold")
+        if self.maps is not None and self.maps.families:
+            self._check_families()
         if self.maps is not None and self.world._map_rows() is not None:
             raise _err(
                 "maps",
                 "a distribution draws its own obstacles; give world without obstacle_map or "
                 "ascii_map (or maps = None for that one map)",
             )
+
+    def _check_families(self) -> None:
+        """The families trained on have the task's layout (their maps are the task's worlds)."""
+        from swarmq_torch.sim.families import FAMILIES
+        from swarmq_torch.sim.maps import family_names
+
+        if self.kind != "form":
+            raise _err("maps.families", f"kind={self.kind} draws its own maps; a mixture of "
+                                        "families is for kind=form")  # fmt: skip
+        shape = lambda w: (w.width, w.height, w.agents)  # noqa: E731
+        for name in family_names(self.maps):
+            if shape(FAMILIES[name].layout) != shape(self.world):
+                w, h, k = shape(FAMILIES[name].layout)
+                raise _err("maps.families", f"{name!r} has {w} x {h} maps with {k} agents; the "
+                                            f"task's world is {self.world.width} x "
+                                            f"{self.world.height} with {self.world.agents}")  # fmt: skip
 
     @classmethod
     def from_dict(cls, d: dict, prefix: str = "task") -> TaskConfig:
@@ -145,7 +169,9 @@ class TaskConfig(ConfigBase):
     def observation_size(self, world: World) -> int:
         """F, the features of one agent's observation on maps of ``world``'s shape."""
         F = observation_size(self.obs, world.n_states, world.n_agents, self.view_radius)
-        return F + move_features(self.move) if self.kind == "move" else F
+        if self.kind == "move":
+            return F + move_features(self.move)
+        return F + (N_ACTIONS if self.target_path else 0)
 
     def train_pool(self) -> list:
         """The distribution's training pool, ``World``s (kind=form) or ``MoveMap``s (kind=move;

@@ -190,7 +190,9 @@ def run_cell(config: dict, folder: str, logger: str | None = None) -> dict:
         summary_path = folder / "summary.json"
         info = RunFolder(folder).run_info() if folder.is_dir() else None
         if info and info.get("status") == "finished" and summary_path.is_file():
-            saved = registry.config_from_dict(json.loads((folder / "config.json").read_text()))
+            saved = registry.saved_config_from_dict(
+                json.loads((folder / "config.json").read_text())
+            )
             same = [f for f in changed_fields(saved.to_dict(), cfg.to_dict())
                     if f.split(".")[0] not in family.resume_free]  # fmt: skip
             if not same:

@@ -31,14 +31,47 @@ class DeepSpec:
     shared: bool
     #: none | distill (every ``distill_every`` episodes, each network regressed toward the max)
     sharing: str
+    #: The TD target's next value: own (the agent's own target network) | max (the element-wise
+    #: max over every agent's target network, Eq. 6 applied before the update, as in the table)
+    target: str = "own"
+    #: What each network learns from: own (its own agent's transitions) | all (every agent's, as
+    #: in SEAC's shared experience: K times the samples and the arithmetic of ``own``)
+    experience: str = "own"
+
+    @property
+    def fused_only(self) -> bool:
+        """Whether the rule exists in the fused loop only (TorchRL's ``DQNLoss`` has no form of it)."""
+        return self.target != "own" or self.experience != "own"
 
 
 DEEP_SPECS = {
     "dqn": DeepSpec(shared=False, sharing="none"),
     "dqn-shared": DeepSpec(shared=True, sharing="none"),
-    "dqn-sie": DeepSpec(shared=False, sharing="distill"),
+    "dqn-sie-distill": DeepSpec(shared=False, sharing="distill"),
+    "dqn-sie-target": DeepSpec(shared=False, sharing="none", target="max"),
+    "dqn-se": DeepSpec(shared=False, sharing="none", experience="all"),
+    "dqn-se-max": DeepSpec(shared=False, sharing="none", target="max", experience="all"),
 }
+#: ``dqn-sie``, the default knowledge-sharing method, is the rule the sharing study chose
+#: (docs/dqn.md, "The sharing study"); the others keep their own names.
+SIE_RULE = "dqn-se-max"
+DEEP_SPECS["dqn-sie"] = DEEP_SPECS[SIE_RULE]
 DQN_METHODS = tuple(DEEP_SPECS)
+#: The version of the method names a config is written with (``DQNConfig.method_names``), and the
+#: names of version 1 (before 2026-12-21) that mean another rule now.
+METHOD_NAMES = 2
+NAMES_V1 = {"dqn-sie": "dqn-sie-distill"}
+
+
+def read_saved(d):
+    """A deep run's saved config (config.json, a checkpoint's) as it was meant: one written before
+    ``method_names`` existed names its methods by version 1 (``NAMES_V1``)."""
+    if not isinstance(d, dict) or "method_names" in d:
+        return d
+    m = d.get("method")
+    return {**d, "method": NAMES_V1.get(m, m), "method_names": METHOD_NAMES}
+
+
 #: The reward scheme of the deep methods (``task.rewards`` overrides it): a step cost gives the dense
 #: signal, and the team bonus is not used.
 DQN_REWARDS = {"target": 10.0, "collision": -1.0, "roi": 0.0, "step": -0.1, "bonus": "none"}
@@ -82,7 +115,12 @@ class DQNConfig(RunConfig):
     RETIRED = DEEP_RETIRED
 
     method: str = checked("dqn-shared", Choice(choices=DQN_METHODS))
-    """dqn (independent networks) | dqn-shared (one network) | dqn-sie (independent + deep Eq. 6)."""
+    """dqn (independent networks) | dqn-shared (one network) | dqn-sie (independent networks with
+    knowledge sharing: the study's rule, SIE_RULE) | dqn-sie-distill | dqn-sie-target | dqn-se |
+    dqn-se-max (the sharing rules of docs/dqn.md)."""
+    method_names: int = checked(METHOD_NAMES, Int(METHOD_NAMES, METHOD_NAMES))
+    """The version of the method names (2 since 2026-12-21, when dqn-sie became the study's rule
+    and the distillation rule dqn-sie-distill); a saved run config without it reads by version 1."""
     task: TaskConfig = task_field(deep_task)
     """The task: by default the paper's layout on a distribution of maps (``task.maps``), 300-step
     training episodes, the local view of radius 4."""
@@ -186,6 +224,9 @@ class DQNConfig(RunConfig):
             raise _err("learning_starts", f"{self.learning_starts} frames before the first update, "
                                           f"but the run collects frames={self.frames}: no update "
                                           "would be made")  # fmt: skip
+        if self.loop == "torchrl" and self.spec.fused_only:
+            raise _err("loop", f"method {self.method!r} shares in the TD loss, which the fused "
+                               "loop computes (loop='fused'); TorchRL's DQNLoss has no form of it")  # fmt: skip
         if self.prioritized:
             _check_prioritized()
             if self.loop == "fused":

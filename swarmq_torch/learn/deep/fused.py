@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from swarmq_torch.learn.deep.networks import mlp_forward
+from swarmq_torch.learn.seam import agent_max
 
 
 def burn_collector_draws(run) -> None:
@@ -108,24 +109,47 @@ def anneal(egreedy, frames: int) -> None:
 
 
 def td_loss(run, batch: dict) -> torch.Tensor:
-    """``[N, K]`` per-agent TD losses of a sampled batch, as ``DQNLoss`` computes them."""
-    cfg = run.cfg
-    q = mlp_forward(run.online, run.shared, batch["observation"])  # [N, K, A]
-    pred = q.gather(-1, batch["action"][..., None]).squeeze(-1)
+    """``[N, K]`` per-agent TD losses of a sampled batch, as ``DQNLoss`` computes them; with the
+    method's sharing in the loss (``DeepSpec.target``, ``DeepSpec.experience``), the max over the
+    agents' target networks in the target, and every network on every agent's transition (each
+    agent's loss then the mean over the networks)."""
+    cfg, spec = run.cfg, run.cfg.spec
+    every = spec.experience == "all"
+    q = _values(run, run.online, batch["observation"], every)  # [N, K, M, A]
+    index = batch["action"][..., None, None].expand(*q.shape[:-1], 1)
+    pred = q.gather(-1, index).squeeze(-1)  # [N, K, M]
     with torch.no_grad():
         nxt = batch["next_observation"]
-        next_q = mlp_forward(run.target_layers, run.shared, nxt)
-        pick = mlp_forward(run.online, run.shared, nxt) if cfg.double_dqn else next_q
+        pooled = spec.target == "max"
+        next_q = _values(run, run.target_layers, nxt, every or pooled)
+        pick = _values(run, run.online, nxt, every or pooled) if cfg.double_dqn else next_q
+        if pooled:  # Eq. 6 before the update: every network's best estimate, for every network
+            next_q, pick = agent_max(next_q, dim=2), agent_max(pick, dim=2)
         if cfg.action_mask:
             # The env's action_mask also pins an agent on its target to action 0; such an agent is
             # terminated, so its target never reads the next value, and the moves' legality is all
             # the target needs (the same target as TorchRL's loss on the stored masks, tested).
-            pick = _masked(pick, run.env.legal_actions(batch["map"].long(), batch["next_pos"]))
+            legal = run.env.legal_actions(batch["map"].long(), batch["next_pos"])
+            pick = _masked(pick, legal[..., None, :])
         next_action = pick.argmax(-1, keepdim=True)
-        next_value = next_q.gather(-1, next_action)  # [N, K, 1]
+        next_value = next_q.gather(-1, next_action).squeeze(-1)  # [N, K, M or 1]
         reward = batch["reward"][..., None]
         not_terminated = (~batch["next_terminated"][..., None]).int()
-        target = (reward + run.gamma * not_terminated * next_value).squeeze(-1)
+        target = reward + run.gamma * not_terminated * next_value
+    target = target.expand_as(pred)
     if cfg.loss_function == "l2":
-        return F.mse_loss(pred, target, reduction="none")
-    return F.smooth_l1_loss(pred, target, reduction="none")
+        td = F.mse_loss(pred, target, reduction="none")
+    else:
+        td = F.smooth_l1_loss(pred, target, reduction="none")
+    return td.squeeze(-1) if td.shape[-1] == 1 else td.mean(-1)
+
+
+def _values(run, layers, obs: torch.Tensor, every: bool) -> torch.Tensor:
+    """``obs [N, K, F]`` -> ``[N, K, M, A]``: each agent's own network on its observation
+    (``M = 1``), or ``every`` network on every agent's observation (``M = K``, network ``m`` at
+    ``[:, :, m]``)."""
+    if not every:
+        return mlp_forward(layers, run.shared, obs)[:, :, None, :]
+    N, K, F_ = obs.shape
+    x = obs[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_)
+    return mlp_forward(layers, run.shared, x).reshape(N, K, K, -1)

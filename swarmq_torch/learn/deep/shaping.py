@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import torch
 
-from swarmq_torch.sim.maps import distance_fields
-
 
 class Shaping:
     """Potential-based shaping of the per-agent rewards of collected transitions (see the module
@@ -25,9 +23,7 @@ class Shaping:
         self.own = hasattr(env, "slot_distances")
         self.guide = env.guide_lag if getattr(env, "guided", False) else None
         if self.guide is None:
-            fields = (
-                env.slot_distances() if self.own else torch.from_numpy(distance_fields(env.worlds))
-            )
+            fields = env.slot_distances() if self.own else env.target_distances()
             self.d = fields.to(device)
         self.coef, self.gamma = coef, gamma
 

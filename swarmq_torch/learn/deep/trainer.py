@@ -16,7 +16,7 @@ from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.loop import iterations
 from swarmq_torch.learn.deep.networks import greedy_policy
 from swarmq_torch.learn.deep.run import DeepRun
-from swarmq_torch.sim.maps import group_by_shape, heldout_seed, train_seed
+from swarmq_torch.sim.maps import group_by_shape, heldout_seed, pool_seed
 from swarmq_torch.sim.metrics import summarise
 from swarmq_torch.sim.moving import MOVE_MAP_FIELDS, MoveConfig, pool_worlds
 from swarmq_torch.sim.world import worlds_hash
@@ -191,7 +191,7 @@ def start_files(cfg: DQNConfig) -> dict[str, str]:
     d = {
         "distribution": task.maps.to_dict(),
         "world": task.world.to_dict(),
-        "train_seeds": [train_seed(task.maps.seed, i) for i in range(task.maps.n_train)],
+        "train_seeds": [pool_seed(task.maps, i) for i in range(task.maps.n_train)],
         "heldout_seeds": [heldout_seed(i) for i in range(n_held)],
         "heldout_density": list(task.maps.heldout_range()),
         "rule": "train seeds lie in [0, 2**31), held-out seeds in [2**31, 2**32) (sim/maps.py)",
@@ -208,16 +208,20 @@ def start_files(cfg: DQNConfig) -> dict[str, str]:
 def same_start_file(name: str, saved: str, text: str) -> bool:
     """A start file read back is the one the config gives: the same text, or for ``maps.json``
     the same JSON once the saved ``move`` table is cut to the fields that make maps (a run written
-    before 2026-12-16 lists the whole table, whose other fields may have grown since)."""
+    before 2026-12-16 lists the whole table, whose other fields may have grown since) and a saved
+    distribution without ``families`` (written before 2026-12-21) reads as the generator's ("")."""
     if saved == text:
         return True
     try:
         a, b = json.loads(saved), json.loads(text)
     except ValueError:
         return False
-    if name != "maps.json" or not isinstance(a, dict) or not isinstance(a.get("move"), dict):
+    if name != "maps.json" or not isinstance(a, dict):
         return False
-    a["move"] = {k: v for k, v in a["move"].items() if k in MOVE_MAP_FIELDS}
+    if isinstance(a.get("distribution"), dict):  # written before task.maps.families existed
+        a["distribution"].setdefault("families", "")
+    if isinstance(a.get("move"), dict):
+        a["move"] = {k: v for k, v in a["move"].items() if k in MOVE_MAP_FIELDS}
     return a == b
 
 
