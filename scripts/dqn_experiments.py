@@ -3,7 +3,7 @@
 under OUT and writes OUT/PART.json; a finished run folder is reused, not retrained.
 
     python3 scripts/dqn_experiments.py paper --out runs/dqn    # 3 methods x 1 seed, default config
-    python3 scripts/dqn_experiments.py small --out runs/dqn    # 20 x 20, 8 agents, 3 methods x 3 seeds
+    python3 scripts/dqn_experiments.py small --out runs/dqn    # 20 x 20, 8 agents, every rule x 3 seeds
     python3 scripts/dqn_experiments.py tabular --out runs/dqn  # SQL-SIE retrained on 5 held-out maps (needs paper)
     python3 scripts/dqn_experiments.py ablation --out runs/dqn # dqn-shared without shaping (needs paper)
 """
@@ -31,8 +31,11 @@ SMALL = {"task.world.width": 20, "task.world.height": 20, "task.world.agents": 8
          "task.maps.heldout_density_min": None, "task.maps.heldout_density_max": None,
          "task.max_steps": 150, "frames": 250_000, "eps_frames": 125_000}  # fmt: skip
 SEEDS = (0, 1, 2)
-#: The methods of the sharing study (``--methods``), and how many runs train at a time (``--jobs``).
-METHODS = DQN_METHODS
+#: The methods of the sharing study (``--methods``; dqn-sie is one of the rules under its default
+#: name, so it is left out), and how many runs train at a time (``--jobs``).
+METHODS = tuple(m for m in DQN_METHODS if m != "dqn-sie")
+#: The paper part's methods (1 000 000 frames each at K = 16).
+PAPER_METHODS = ("dqn", "dqn-shared", "dqn-sie-distill")
 JOBS = 1
 #: Fields every run of this script sets (``--threads``): two parts can then run side by side.
 COMMON: dict = {}
@@ -77,7 +80,7 @@ def paper(out: Path) -> dict:
     files = {
         k: _maps_file(out / f"heldout_{i}.json", d, 50) for i, (k, d) in enumerate(scale.items())
     }
-    for m in METHODS:
+    for m in PAPER_METHODS:
         run = out / "paper" / m
         s = _train(base.replace(method=m), run)
         r = {"train": {k: s[k] for k in ("frames", "updates", "train_episodes", "collect_seconds",
@@ -185,7 +188,7 @@ def tabular(out: Path, n_maps: int = 5) -> dict:
     from swarmq_torch.sim.maps import heldout_seed
 
     zero_shot = {
-        m: evaluate_run(out / "paper" / m, "heldout", n_maps)["per_map"] for m in DQN_METHODS
+        m: evaluate_run(out / "paper" / m, "heldout", n_maps)["per_map"] for m in PAPER_METHODS
     }
     res: dict = {"episodes": list(TABULAR_EPISODES), "maps": []}
     for i in range(n_maps):
@@ -200,7 +203,7 @@ def tabular(out: Path, n_maps: int = 5) -> dict:
             curve.append({"episodes": E, "wall_seconds": wall, "greedy_team_steps": greedy})
         entry = {"map": i, "seed": heldout_seed(i), "lower_bound": r.lower_bound[0], "curve": curve,
                  "match": {}}  # fmt: skip
-        for m in DQN_METHODS:
+        for m in PAPER_METHODS:
             target = zero_shot[m][i]["team_steps"]
             hit = [c for c in curve if c["greedy_team_steps"] <= target]
             entry["match"][m] = {"dqn_team_steps": target,
@@ -322,6 +325,7 @@ def _report_welch(sm: dict) -> list[str]:
 
 def _report_tabular(tb: dict) -> list[str]:
     eps = tb["episodes"]
+    methods = list(tb["maps"][0]["match"]) if tb["maps"] else []
     lines = ["### SQL-SIE retrained on held-out maps (1 trial each): greedy team steps after E episodes", "",
              "| map | lower bound | " + " | ".join(f"E = {e}" for e in eps) + " | wall at E = "
              f"{eps[-1]} (s) |", "|---|---|" + "---|" * (len(eps) + 1)]  # fmt: skip
@@ -330,11 +334,11 @@ def _report_tabular(tb: dict) -> list[str]:
                      + " | ".join(f"{c['greedy_team_steps']:.1f}" for c in e["curve"])
                      + f" | {e['curve'][-1]['wall_seconds']:.2f} |")  # fmt: skip
     lines += ["", "| map | " + " | ".join(f"{m}: zero-shot team steps; SQL-SIE episodes (wall) to match"
-                                          for m in DQN_METHODS) + " |",
-              "|---|" + "---|" * len(DQN_METHODS)]  # fmt: skip
+                                          for m in methods) + " |",
+              "|---|" + "---|" * len(methods)]  # fmt: skip
     for e in tb["maps"]:
         cells = []
-        for m in DQN_METHODS:
+        for m in methods:
             x = e["match"][m]
             if x["dqn_team_steps"] >= DQNConfig().eval_max_steps:
                 to = "the network fails"
@@ -356,8 +360,42 @@ def _report_ablation(ab: dict) -> list[str]:
     return lines
 
 
+def _curves_figure(sm: dict, out: Path, path: Path, window: int = 200) -> None:
+    """The sharing study's learning curves: training success over the last ``window`` episodes
+    against frames, the mean over seeds (a band from the lowest to the highest seed), per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    grid = np.linspace(0, SMALL["frames"], 101)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for m in [m for m in DQN_METHODS if m in sm]:
+        ys = []
+        for r in sm[m]["runs"]:
+            ep = _episodes(out / "small" / run_name(m, r["seed"]))
+            frames = np.array([e[0] for e in ep], dtype=float)
+            ok = np.array([e[3] for e in ep], dtype=float)
+            roll = np.convolve(ok, np.ones(window) / window, "valid")
+            ys.append(np.interp(grid, frames[window - 1 :], roll, left=np.nan))
+        y = np.array(ys)
+        keep = ~np.isnan(y).all(0)  # before the first window of episodes there is no curve
+        y, x = y[:, keep], grid[keep]
+        ax.plot(x, np.nanmean(y, 0), label=m)
+        ax.fill_between(x, np.nanmin(y, 0), np.nanmax(y, 0), alpha=0.15)
+    ax.set_xlabel("frames")
+    ax.set_ylabel(f"training success (last {window} episodes)")
+    ax.set_title("20 x 20, K = 8: mean over seeds, band = lowest to highest seed")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def report(out: Path) -> dict:
-    """The Markdown tables of docs/dqn.md, from the parts' JSON files (printed and returned)."""
+    """The Markdown tables of docs/dqn.md, from the parts' JSON files (printed and returned); with
+    the study's runs, its learning curves in OUT/sharing_curves.png."""
     parts = (("paper", lambda d: _report_paper(d, out)), ("small", lambda d: _report_small(d, out)),
              ("tabular", _report_tabular), ("ablation", _report_ablation))  # fmt: skip
     lines: list[str] = []
@@ -365,12 +403,17 @@ def report(out: Path) -> dict:
         f = out / f"{name}.json"
         if f.is_file():
             lines += [*fn(json.loads(f.read_text())), ""]
+    if (out / "small.json").is_file():
+        _curves_figure(
+            json.loads((out / "small.json").read_text()), out, out / "sharing_curves.png"
+        )
     text = "\n".join(lines)
     print(text)
     return {"markdown": text}
 
 
 def main() -> None:
+    global SEEDS, METHODS, JOBS
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("part", choices=["paper", "small", "tabular", "ablation", "report"])
     p.add_argument("--out", default="runs/dqn")
@@ -378,12 +421,11 @@ def main() -> None:
     p.add_argument("--seeds", default="0,1,2", help="small: the seeds, comma-separated")
     p.add_argument(
         "--methods",
-        default=",".join(DQN_METHODS),
-        help="small: the methods, comma-separated (default: every deep method)",
+        default=",".join(METHODS),
+        help="small: the methods, comma-separated (default: every sharing rule)",
     )
     p.add_argument("--jobs", type=int, default=1, help="small: runs trained at a time")
     a = p.parse_args()
-    global SEEDS, METHODS, JOBS
     SEEDS = tuple(int(x) for x in a.seeds.split(","))
     METHODS = tuple(a.methods.split(","))
     unknown = [m for m in METHODS if m not in DQN_METHODS]
