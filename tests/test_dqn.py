@@ -253,9 +253,12 @@ def test_sie_shares_and_dqn_does_not():
     assert sie.summary()["last_share"]["observations"] > 0
 
 
-@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max"])
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move"])
 def test_resume_is_exact(tmp_path, method):
-    cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64)
+    extra = {"task": {"last_move": True}} if method == "last-move" else {}
+    method = "dqn-shared" if method == "last-move" else method
+    cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64,
+               **extra)  # fmt: skip
     whole = train(cfg, out=tmp_path / "whole")
     part = tmp_path / "part"
     train(cfg, out=part, stop_after=3 * BATCH)
@@ -403,9 +406,10 @@ def test_the_fused_loop_is_the_torchrl_loop(method):
 
 
 def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop():
-    """The compact replay rebuilds the target path from the stored state, as the env built it."""
+    """The compact replay rebuilds the target path and the last move from the stored state, as the
+    env built them."""
     kw = dict(frames=1024, learning_starts=128, eval_maps=2, action_mask=True,
-              task={"target_path": True})  # fmt: skip
+              task={"target_path": True, "last_move": True})  # fmt: skip
     a, b = train(tiny(loop="torchrl", **kw)), train(tiny(loop="fused", **kw))
     wa, wb = _weights(a), _weights(b)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)

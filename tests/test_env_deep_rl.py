@@ -307,6 +307,34 @@ def test_the_target_path_is_a_task_option_and_not_for_the_moving_task():
     assert env.target_path and env.obs_size == t.observation_size(env.worlds[0])
     with pytest.raises(ConfigError) as e:
         TaskConfig.from_dict({"kind": "move", "target_path": True})
+    with pytest.raises(ConfigError, match="last_move"):
+        TaskConfig.from_dict({"kind": "move", "last_move": True})
     assert e.value.field == "task.target_path"
     with pytest.raises(ValueError, match="target_path"):
         FormationEnv(make_world(small()), target_path=1)
+
+
+def test_the_last_move_is_the_move_of_the_last_step_and_nothing_at_a_start():
+    env = FormationEnv(make_world(small()), batch_size=2, last_move=True, target_path=True,
+                       max_steps=5)  # fmt: skip
+    check_env_specs(env)
+    td = env.reset()
+    assert td["agents", "last_move"].sum() == 0
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        a = torch.randint(0, 4, (2, env.n_agents), generator=g)
+        td = env.step(td.set(("agents", "action"), a))["next"]
+        want = torch.nn.functional.one_hot(a, 4).float()
+        assert torch.equal(td["agents", "last_move"], want)
+        assert torch.equal(td["agents", "observation"][..., -4:], want)
+    st = env.get_state()
+    env.reset_worlds(torch.tensor([True, False]))
+    assert (
+        env.observation()["last_move"][0].sum() == 0 and env.observation()["last_move"][1].sum() > 0
+    )
+    env.set_state(st)
+    assert torch.equal(env.observation()["last_move"], want)
+    bad = {**st, "last": st["last"] + 9}
+    with pytest.raises(ValueError, match="env state last"):
+        env.set_state(bad)
+    assert env.obs_size == env.observer.size + 8

@@ -135,6 +135,7 @@ class FormationEnv(EnvBase):
         categorical_actions: bool = True,
         agent_flags: bool = True,
         target_path: bool = False,
+        last_move: bool = False,
     ):
         if world is None:
             world = WorldConfig()
@@ -143,7 +144,8 @@ class FormationEnv(EnvBase):
         worlds = [world] if isinstance(world, World) else list(world)
         B = _batch_dim(batch_size)
         for name, v in (("resample_maps", resample_maps), ("categorical_actions", categorical_actions),
-                        ("agent_flags", agent_flags), ("target_path", target_path)):  # fmt: skip
+                        ("agent_flags", agent_flags), ("target_path", target_path),
+                        ("last_move", last_move)):  # fmt: skip
             if not isinstance(v, bool):
                 raise ValueError(f"{name}: expected True or False, got {v!r}")
         self.categorical_actions, self.agent_flags = categorical_actions, agent_flags
@@ -173,13 +175,15 @@ class FormationEnv(EnvBase):
         self.agent_names = [f"agent_{k}" for k in range(K)]
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
-        self.target_path = target_path
+        self.target_path, self.last_move = target_path, last_move
         self._fields: torch.Tensor | None = None
         self._static_masks()
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
         self.st = self._episode_layer(map_idx)
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
+        #: [B, K] each agent's move of the last step, N_ACTIONS at an episode's start (last_move)
+        self.last = torch.full((B, K), N_ACTIONS, dtype=torch.int64, device=self.device)
         self.trajectory: list[torch.Tensor] = []
         self.rng = torch.Generator(device="cpu")
         self._set_seed(0 if seed is None else seed)
@@ -237,17 +241,21 @@ class FormationEnv(EnvBase):
             view_radius=task.view_radius,
             resample_maps=resample_maps,
             target_path=task.target_path,
+            last_move=task.last_move,
             **kw,
         )
 
     def get_state(self) -> dict:
         """The env's whole state: the worlds' episode state, which worlds are over, and the
         generator of map draws and random actions (what a checkpoint holds to continue exactly)."""
-        return {
+        d = {
             "episode": {k: v.detach().cpu() for k, v in self.st.state_dict().items()},
             "over": self.over.detach().cpu(),
             "rng": self.rng.get_state(),
         }
+        if self.last_move:
+            d["last"] = self.last.detach().cpu()
+        return d
 
     def set_state(self, d: dict) -> None:
         """Restore :meth:`get_state`'s dict, checked first (names, shapes, dtypes, cells and map
@@ -279,6 +287,13 @@ class FormationEnv(EnvBase):
         rng = d.get("rng")
         if not isinstance(rng, torch.Tensor) or rng.dtype != torch.uint8:
             raise ValueError("env state rng: expected a generator state (uint8 tensor)")
+        if self.last_move:
+            last = d.get("last")
+            if (not isinstance(last, torch.Tensor) or last.shape != self.last.shape
+                    or last.dtype != torch.int64 or bool(((last < 0) | (last > N_ACTIONS)).any())):  # fmt: skip
+                raise ValueError(f"env state last: expected {tuple(self.last.shape)} int64 moves "
+                                 f"in 0..{N_ACTIONS}")  # fmt: skip
+            self.last = last.to(self.device)
         self.st = EpisodeState.from_state_dict(ep).to(self.device)
         self.over = over.to(self.device)
         self.rng.set_state(rng)
@@ -303,6 +318,7 @@ class FormationEnv(EnvBase):
             self._fields = self._fields.to(dev)
         self.st = self.st.to(dev)
         self.over = self.over.to(dev)
+        self.last = self.last.to(dev)
         return self
 
     # ------------------------------------------------------------------ specs
@@ -320,11 +336,12 @@ class FormationEnv(EnvBase):
             **self.observer.specs(),
             shape=(K,),
         )
-        if self.target_path:
-            F = agents["observation"].shape[-1] + N_ACTIONS
-            agents["observation"] = Unbounded(shape=(K, F), dtype=torch.float32)
-            agents["target_step"] = Bounded(low=0.0, high=1.0, shape=(K, N_ACTIONS),
-                                            dtype=torch.float32)  # fmt: skip
+        unit = lambda: Bounded(low=0.0, high=1.0, shape=(K, N_ACTIONS), dtype=torch.float32)  # noqa: E731
+        for name, on in (("target_step", self.target_path), ("last_move", self.last_move)):
+            if on:
+                F = agents["observation"].shape[-1] + N_ACTIONS
+                agents["observation"] = Unbounded(shape=(K, F), dtype=torch.float32)
+                agents[name] = unit()
         if self.agent_flags:
             # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
             # the env has one reset key, "_reset", that transforms infer.
@@ -496,6 +513,7 @@ class FormationEnv(EnvBase):
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
+        self.last = torch.where(running[:, None], a, self.last)
         self.over = self.over | end
         bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())
@@ -504,7 +522,7 @@ class FormationEnv(EnvBase):
     @property
     def obs_size(self) -> int:
         """F, the features of one agent's ``("agents", "observation")``."""
-        return self.observer.size + (N_ACTIONS if self.target_path else 0)
+        return self.observer.size + N_ACTIONS * (int(self.target_path) + int(self.last_move))
 
     def target_distances(self) -> torch.Tensor:
         """``[M, K, S]`` int32 BFS distance from every cell to target ``j`` of each map (``S``
@@ -540,15 +558,21 @@ class FormationEnv(EnvBase):
     def obs_state(self) -> dict[str, torch.Tensor]:
         """The world state an observation is a function of, besides the map (what the deep loop's
         compact replay stores, :meth:`observe_state` rebuilds the observation from it)."""
-        return {"pos": self.pos, "taken": self.taken, "step": self.steps}
+        state = {"pos": self.pos, "taken": self.taken, "step": self.steps}
+        if self.last_move:
+            state["last"] = self.last
+        return state
 
     def obs_state_spec(self) -> dict[str, tuple[tuple, torch.dtype, int | None]]:
         """``{field: (shape of one world's, storage dtype, largest value or None)}`` of
         :meth:`obs_state`."""
         K = self.n_agents
-        return {"pos": ((K,), torch.int32, self.tables.n_states - 1),
+        spec = {"pos": ((K,), torch.int32, self.tables.n_states - 1),
                 "taken": ((K,), torch.bool, None),
                 "step": ((), torch.int32, self.max_steps)}  # fmt: skip
+        if self.last_move:
+            spec["last"] = ((K,), torch.uint8, N_ACTIONS)
+        return spec
 
     def observe_state(self, map_idx: torch.Tensor, state: dict) -> dict:
         """The observation entries (``"observation"`` ``[N, K, F]``, and ``"view"``, ``"vector"``
@@ -558,6 +582,10 @@ class FormationEnv(EnvBase):
         if self.target_path:
             d["target_step"] = self.target_steps(map_idx, state)
             d["observation"] = torch.cat([d["observation"], d["target_step"]], -1)
+        if self.last_move:  # one-hot; all 0 before the episode's first move
+            hot = torch.nn.functional.one_hot(state["last"].long(), N_ACTIONS + 1)
+            d["last_move"] = hot[..., :N_ACTIONS].float()
+            d["observation"] = torch.cat([d["observation"], d["last_move"]], -1)
         return d
 
     def observation(self) -> dict:
@@ -576,6 +604,7 @@ class FormationEnv(EnvBase):
             self._draw_maps(mask)
         reset_worlds(self.st, mask, self._starts(self.st))
         self.over = self.over & ~mask
+        self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
         self.trajectory = [self.pos.clone()]
 
     def _one_hot_action(self, a: torch.Tensor) -> torch.Tensor:

@@ -91,6 +91,9 @@ class TaskConfig(ConfigBase):
     """kind=form: append to the observation 4 numbers, one per move, 1 where the move lowers the
     BFS distance to the nearest free target (a planner feature, the direction of a shortest path,
     as POGEMA's Follower uses; ``("agents", "target_step")``; docs/dqn.md)."""
+    last_move: bool = checked(False, Bool())
+    """kind=form: append to the observation the agent's move of the last step (one-hot of 4, all 0
+    at an episode's start; ``("agents", "last_move")``): a one-step memory, against greedy loops."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -102,6 +105,8 @@ class TaskConfig(ConfigBase):
                               f"got obs={self.obs!r}")  # fmt: skip
         if self.kind == "move" and self.target_path:
             raise _err("target_path", "kind=move has its own path feature (move.guide_path)")
+        if self.kind == "move" and self.last_move:
+            raise _err("last_move", "is for kind=form (the moving task's env keeps no last move)")
         if self.kind == "move" and self.roi_border == "wall":
             raise _err("roi_border", "kind=move: the formation leaves the ROI; wall cannot hold")
         if self.maps is not None and self.maps.families:
@@ -171,7 +176,7 @@ class TaskConfig(ConfigBase):
         F = observation_size(self.obs, world.n_states, world.n_agents, self.view_radius)
         if self.kind == "move":
             return F + move_features(self.move)
-        return F + (N_ACTIONS if self.target_path else 0)
+        return F + N_ACTIONS * (int(self.target_path) + int(self.last_move))
 
     def train_pool(self) -> list:
         """The distribution's training pool, ``World``s (kind=form) or ``MoveMap``s (kind=move;
