@@ -513,7 +513,8 @@ class FormationEnv(EnvBase):
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
-        self.last = torch.where(running[:, None], a, self.last)
+        if self.last_move:  # only a run that observes it pays for it
+            self.last = torch.where(running[:, None], a, self.last)
         self.over = self.over | end
         bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())
@@ -604,7 +605,8 @@ class FormationEnv(EnvBase):
             self._draw_maps(mask)
         reset_worlds(self.st, mask, self._starts(self.st))
         self.over = self.over & ~mask
-        self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
+        if self.last_move:
+            self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
         self.trajectory = [self.pos.clone()]
 
     def _one_hot_action(self, a: torch.Tensor) -> torch.Tensor:
