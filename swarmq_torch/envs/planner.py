@@ -28,9 +28,6 @@ import torch
 from swarmq_torch.sim import paths
 from swarmq_torch.sim.bounds import bfs_fields, bottleneck_assignment
 
-#: Policies ``swarmq evaluate --policy`` runs without a trained run on the phase-1 task.
-POLICIES = ("planner", "target-path")
-
 
 class PathFollower:
     """``target-path``: every agent takes the first move its target path marks (the observation's
@@ -145,3 +142,7 @@ class BoundPlanner:
         held = paths.held_cells(nxt, pos) if tables.agent_blocking else None
         action, self.waited = paths.choose(cost, here[..., 0], held, self.waited)
         return torch.where(fin, torch.zeros_like(action), action)
+
+
+#: Policies ``swarmq evaluate --policy`` runs without a trained run on the phase-1 task, by name.
+POLICIES = {p.name: p for p in (Planner, PathFollower)}

@@ -144,7 +144,7 @@ def unsolvable_under_blocking(worlds) -> list[int]:
 
 
 def _form_policy(policy, maps, n_maps, blocking, max_steps):
-    from swarmq_torch.envs.planner import POLICIES, PathFollower, Planner
+    from swarmq_torch.envs.planner import POLICIES
     from swarmq_torch.envs.rollout import greedy_episodes
     from swarmq_torch.sim.dynamics import sql_rewards
     from swarmq_torch.sim.maps import group_by_shape
@@ -155,14 +155,15 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
         raise _err("policy", f"{policy!r} is no policy of the form task; policies: "
                              f"{', '.join(POLICIES)}")  # fmt: skip
     spec = maps or "paper"
-    follow = policy == "target-path"
-    task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell", target_path=follow)
+    # The path follower reads the env's target path, the planner its own BFS fields.
+    task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell",
+                      target_path=policy == "target-path")  # fmt: skip
     task = task.resolved(sql_rewards(), "free")
     worlds = task.map_set(spec, n_maps)
     rows: list[dict] = [{}] * len(worlds)
     for _shape, idx in group_by_shape(worlds).items():
         part = [worlds[i] for i in idx]
-        for i, r in zip(idx, greedy_episodes(PathFollower() if follow else Planner(), part, task)):
+        for i, r in zip(idx, greedy_episodes(POLICIES[policy](), part, task)):
             rows[i] = r
     return worlds, rows, spec, EVAL_METRICS, {}
 

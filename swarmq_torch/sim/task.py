@@ -42,7 +42,8 @@ from swarmq_torch.config import (
 )
 from swarmq_torch.config import err as _err
 from swarmq_torch.sim.dynamics import ROI_BORDERS, RewardScheme, sql_rewards
-from swarmq_torch.sim.maps import MapDistribution
+from swarmq_torch.sim.families import FAMILIES
+from swarmq_torch.sim.maps import MapDistribution, family_names
 from swarmq_torch.sim.metrics import EVAL_METRICS
 from swarmq_torch.sim.moving import MOVE_METRICS, N_MOVE_ACTIONS, MoveConfig, move_features
 from swarmq_torch.sim.observations import OBS_KINDS, observation_size
@@ -120,9 +121,6 @@ class TaskConfig(ConfigBase):
 
     def _check_families(self) -> None:
         """The families trained on have the task's layout (their maps are the task's worlds)."""
-        from swarmq_torch.sim.families import FAMILIES
-        from swarmq_torch.sim.maps import family_names
-
         if self.kind != "form":
             raise _err("maps.families", f"kind={self.kind} draws its own maps; a mixture of "
                                         "families is for kind=form")  # fmt: skip
