@@ -5,6 +5,7 @@ its map sets (docs/moving.md).
     python3 scripts/map_suite.py --n-maps 100 --out runs/suite
     python3 scripts/map_suite.py --task move --n-maps 100 --out runs/move
     python3 scripts/map_suite.py --run runs/dqn-shared --n-maps 100 --out runs/suite-dqn-shared
+    python3 scripts/map_suite.py --policy assigned-path --blocking no --n-maps 100 --out runs/suite-ap
 
 write ``<out>/<policy>-<set>[-blocking].json`` (the reports of ``swarmq evaluate --policy``) and
 ``<out>/table.md``; with ``--run DIR`` the trained run is evaluated greedily on every family
@@ -55,6 +56,8 @@ def main() -> None:
     ap.add_argument("--blocking", choices=["both", "no", "yes"], default="both",
                     help="evaluate without agent blocking, with it, or both")  # fmt: skip
     ap.add_argument("--run", help="a trained run to evaluate on every family (task form)")
+    ap.add_argument("--policy", help="task form: the baseline to run instead of the planner "
+                    "(target-path, assigned-path)")  # fmt: skip
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args()
     out = Path(args.out)
@@ -62,7 +65,9 @@ def main() -> None:
     names = (
         args.sets.split(",") if args.sets else list(FAMILIES if args.task == "form" else MOVE_SETS)
     )
-    policies = ["planner"] if args.task == "form" else ["shortest", "leader"]
+    policies = [args.policy or "planner"] if args.task == "form" else ["shortest", "leader"]
+    if args.policy and (args.run or args.task != "form"):
+        ap.error("--policy: a baseline of the form task, instead of --run")
     if args.run and args.task != "form":
         ap.error("--run: the map families are of the form task")
     policies = ["run"] if args.run else policies

@@ -68,3 +68,15 @@ def tensorboard_scalars(folder):
     acc = EventAccumulator(str(events[0].parent))
     acc.Reload()
     return acc
+
+
+def load_script(name: str):
+    """``(path, module)`` of the script ``scripts/NAME.py``, to call its functions in this process."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"script_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return path, mod

@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from conftest import tensorboard_scalars
+from conftest import load_script, tensorboard_scalars
 from swarmq_torch.config import ConfigError, field_checks
 from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.networks import (
@@ -154,6 +154,34 @@ def test_the_loss_side_sharing_rules_are_their_hand_computed_targets(method):
     assert all(float(w.grad[k].abs().sum()) > 0 for w, _ in run.online for k in range(K))
 
 
+@pytest.mark.parametrize("where", ["acting", "values"])
+def test_the_path_prior_biases_acting_and_enters_the_loss_only_as_values(where):
+    """``path_prior``: the agents act by ``argmax Q + xi * target_step``; with ``acting`` (HAQL)
+    the TD loss is the plain one of the same network, with ``values`` it is the loss of ``Q + xi *
+    target_step``; a prior without the target path is refused, naming the field."""
+    from swarmq_torch.learn.deep import fused
+
+    task = {"world": {"width": 8, "height": 8, "agents": 3}, "target_path": True}
+    run = DeepRun(tiny(path_prior=100.0, path_prior_in=where, task=task))
+    plain = DeepRun(tiny(task=task))
+    N, K, F = 5, run.K, run.env.obs_size
+    g = torch.Generator().manual_seed(1)
+    bits = lambda: torch.nn.functional.one_hot(torch.randint(0, 4, (N, K), generator=g), 4)  # noqa: E731
+    obs, nxt = torch.rand(N, K, F, generator=g), torch.rand(N, K, F, generator=g)
+    obs[..., -4:], nxt[..., -4:] = bits(), bits()
+    batch = {"observation": obs, "next_observation": nxt,
+             "action": torch.randint(0, 4, (N, K), generator=g),
+             "reward": torch.rand(N, K, generator=g) * 10 - 1,
+             "next_terminated": torch.rand(N, K, generator=g) < 0.3}  # fmt: skip
+    same = torch.allclose(fused.td_loss(run, batch), fused.td_loss(plain, batch))
+    assert same == (where == "acting")
+    td = TensorDict({"agents": {"observation": obs[0]}}, batch_size=[])
+    acted = run.policy(td.clone())["agents", "action"]
+    assert torch.equal(acted, obs[0, :, -4:].argmax(-1))  # the prior outweighs the values
+    with pytest.raises(ConfigError, match="^path_prior"):
+        tiny(path_prior=1.0)
+
+
 def test_soft_and_hard_target_updates():
     K, F = 2, 4
     value = value_network(F, K, True, 8, 1)
@@ -253,10 +281,12 @@ def test_sie_shares_and_dqn_does_not():
     assert sie.summary()["last_share"]["observations"] > 0
 
 
-@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move"])
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move",
+                                    "assigned"])  # fmt: skip
 def test_resume_is_exact(tmp_path, method):
-    extra = {"task": {"last_move": True}} if method == "last-move" else {}
-    method = "dqn-shared" if method == "last-move" else method
+    extra = {"last-move": {"task": {"last_move": True}},
+             "assigned": {"task": {"target_path": True, "path_to": "assigned"}}}.get(method, {})  # fmt: skip
+    method = "dqn-shared" if method in ("last-move", "assigned") else method
     cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64,
                **extra)  # fmt: skip
     whole = train(cfg, out=tmp_path / "whole")
@@ -405,11 +435,16 @@ def test_the_fused_loop_is_the_torchrl_loop(method):
     assert ha == hb
 
 
-def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop():
-    """The compact replay rebuilds the target path and the last move from the stored state, as the
-    env built them."""
-    kw = dict(frames=1024, learning_starts=128, eval_maps=2, action_mask=True,
-              task={"target_path": True, "last_move": True})  # fmt: skip
+@pytest.mark.parametrize("path_to,prior,where", [("nearest", 0.0, "acting"),
+                                                 ("assigned", 0.0, "acting"),
+                                                 ("assigned", 0.5, "acting"),
+                                                 ("assigned", 0.5, "values")])  # fmt: skip
+def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop(path_to, prior, where):
+    """The compact replay rebuilds the target path (to the nearest or the assigned target), the
+    last move and the shaping from the stored state, as the env built them; the path prior enters
+    the fused loop's values as it enters DQNLoss's."""
+    kw = dict(frames=1024, learning_starts=128, eval_maps=2, action_mask=True, path_prior=prior,
+              path_prior_in=where, task={"target_path": True, "last_move": True, "path_to": path_to})  # fmt: skip
     a, b = train(tiny(loop="torchrl", **kw)), train(tiny(loop="fused", **kw))
     wa, wb = _weights(a), _weights(b)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
@@ -578,3 +613,26 @@ def test_a_dqn_sie_run_written_before_the_rename_reads_as_dqn_sie_distill(tmp_pa
     resumed = train(cfg.replace(frames=1024), out=run, resume=True)
     a, b = _weights(whole), _weights(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_path_agreement_and_seed_table_scripts(tmp_path):
+    """``scripts/path_agreement.py``: with a prior that outweighs the values every greedy move is
+    one the target path marks; ``scripts/seed_table.py``: one row per family over the seeds' suites."""
+    _, agree = load_script("path_agreement")
+    cfg = tiny(path_prior=100.0, eval_maps=0, task={"target_path": True, "path_to": "assigned"})
+    train(cfg, out=tmp_path / "run")
+    got = agree.agreement(str(tmp_path / "run"), "heldout", 3, show_loop=True)
+    assert got["moving"] > 0 and got["on_path"] == 1.0
+    _, seeds = load_script("seed_table")
+    for s, succ in enumerate((1.0, 0.5)):
+        d = tmp_path / f"suite-s{s}"
+        d.mkdir()
+        rows = [
+            {"success_rate": 1.0, "team_steps": 12, "lower_bound": 10},
+            {"success_rate": float(succ == 1.0), "team_steps": 40, "lower_bound": 10},
+        ]
+        rep = {"maps": "maze", "agent_blocking": False, "success_rate": {"mean": (1 + succ) / 2},
+               "per_map": rows}  # fmt: skip
+        (d / "dqn-shared-maze.json").write_text(json.dumps(rep))
+    table = seeds.table([tmp_path / "suite-s0", tmp_path / "suite-s1"], blocking=False)
+    assert table.splitlines()[-1] == "| maze | 1.00, 0.75 | 0.875 ± 0.177 | 2.60, 1.20 |"

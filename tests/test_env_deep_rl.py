@@ -314,6 +314,84 @@ def test_the_target_path_is_a_task_option_and_not_for_the_moving_task():
         FormationEnv(make_world(small()), target_path=1)
 
 
+def _bottleneck_by_search(cost) -> int:
+    """The bottleneck of a perfect assignment by trying every permutation (small K only)."""
+    import itertools
+
+    n = len(cost)
+    return min(max(cost[i][p[i]] for i in range(n)) for p in itertools.permutations(range(n)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_assigned_target_path_follows_a_bottleneck_assignment_kept_in_the_state(seed):
+    """``path_to="assigned"``: every unfinished agent holds a distinct free target whose largest
+    BFS distance (plain Python here) is the bottleneck found by search; finished agents hold K; the
+    assignment changes only when a target is taken; the target path points along a shortest path to
+    the agent's own target; the state round-trips and a bad one is refused, naming the entry."""
+    world = make_world(small(seed=seed, obstacle_density=0.2))
+    env = FormationEnv(world, batch_size=2, target_path=True, path_to="assigned", max_steps=40,
+                       seed=seed)  # fmt: skip
+    check_env_specs(env)
+    td = env.reset()
+    K, H = env.n_agents, world.height
+    fields = [_bfs(world, tuple(map(int, t))) for t in world.targets]
+    g = torch.Generator().manual_seed(seed)
+    fresh = torch.ones(2, dtype=torch.bool)  # assigned at this step (at the reset, or on a take)
+    for _ in range(12):
+        a = env.assigned
+        for b in range(2):
+            fin, taken = env.finished[b], env.taken[b]
+            agents = [k for k in range(K) if not fin[k]]
+            assert all(int(a[b, k]) == K for k in range(K) if fin[k])
+            mine = [int(a[b, k]) for k in agents]
+            assert len(set(mine)) == len(mine) and not any(bool(taken[j]) for j in mine)
+            cells = [(int(env.pos[b, k]) // H, int(env.pos[b, k]) % H) for k in agents]
+            free = [j for j in range(K) if not taken[j]]
+            cost = [[fields[j][c] for j in free] for c in cells]
+            if agents and fresh[b]:
+                got = max(fields[j][c] for j, c in zip(mine, cells))
+                assert got == _bottleneck_by_search(cost)
+            bits = td["agents", "target_step"][b]
+            for k, c in zip(agents, cells):
+                s = int(env.pos[b, k])
+                here = fields[int(a[b, k])][c]
+                for act in range(4):
+                    n = int(env.tables.next_state[0, s, act])
+                    nearer = fields[int(a[b, k])][(n // H, n % H)] < here
+                    assert bits[k, act].item() == float(nearer), (b, k, act)
+        before_taken, before = env.taken.clone(), env.assigned.clone()
+        act = td["agents", "target_step"].argmax(-1)
+        act = torch.where(
+            torch.rand(2, K, generator=g) < 0.3, torch.randint(0, 4, (2, K), generator=g), act
+        )
+        td = env.step(td.set(("agents", "action"), act))["next"]
+        same = (env.taken == before_taken).all(1)
+        fresh = ~same
+        assert torch.equal(env.assigned[same], before[same])
+        assert torch.equal(td["agents", "assigned"], env.assigned)
+    st = env.get_state()
+    env.reset_worlds(torch.tensor([True, True]))
+    env.set_state(st)
+    assert torch.equal(env.assigned, st["assigned"])
+    with pytest.raises(ValueError, match="env state assigned"):
+        env.set_state({**st, "assigned": st["assigned"] + K + 1})
+    with pytest.raises(ValueError, match="path_to"):
+        FormationEnv(world, path_to="farthest")
+
+
+def test_path_to_is_a_task_option_and_not_for_the_moving_task():
+    from swarmq_torch.config import ConfigError
+
+    t = TaskConfig.from_dict({"world": dict(SMALL), "target_path": True, "path_to": "assigned"})
+    assert FormationEnv.from_config(t).assigning
+    with pytest.raises(ConfigError) as e:
+        TaskConfig.from_dict({"kind": "move", "path_to": "assigned"})
+    assert e.value.field == "task.path_to"
+    with pytest.raises(ConfigError) as e:
+        TaskConfig.from_dict({"path_to": "farthest"})
+    assert e.value.field == "task.path_to"
+
+
 def test_the_last_move_is_the_move_of_the_last_step_and_nothing_at_a_start():
     env = FormationEnv(make_world(small()), batch_size=2, last_move=True, target_path=True,
                        max_steps=5)  # fmt: skip

@@ -317,10 +317,12 @@ def test_a_run_written_before_families_existed_reads_back():
     assert seeds == [w.seed for w in mixed.task.train_pool()]
 
 
-def test_the_target_path_follower_solves_mazes_within_the_bound_bracket():
-    """``--policy target-path`` (each agent along its target path) is a feasible policy: it solves
-    these maps, never below the lower bound, and refuses an env without the feature."""
-    rep = evaluate_policy("target-path", "maze:validation", 2)
+@pytest.mark.parametrize("policy", ["target-path", "assigned-path"])
+def test_the_target_path_follower_solves_mazes_within_the_bound_bracket(policy):
+    """``--policy target-path`` / ``assigned-path`` (each agent along its target path) is a
+    feasible policy: it solves these maps, never below the lower bound, and refuses an env without
+    the feature."""
+    rep = evaluate_policy(policy, "maze:validation", 2)
     assert rep["success_rate"]["mean"] == 1.0
     for r in rep["per_map"]:
         assert r["team_steps"] >= r["lower_bound"]

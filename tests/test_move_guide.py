@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import load_script
 from swarmq_torch import train
 from swarmq_torch.config import ConfigError
 from swarmq_torch.envs.moving import MoveEnv
@@ -466,18 +467,6 @@ def test_a_run_whose_maps_file_lists_the_whole_move_table_is_still_read(tmp_path
         evaluate_run(out, n_maps=2)
 
 
-def _script(name: str):
-    """The script ``scripts/NAME.py`` as a module, to call its ``main(argv)`` in this process."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"script_{name}", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return path, mod
-
-
 def test_the_follow_rate_and_masked_eval_scripts_run_on_a_guided_run(tmp_path, capsys):
     """One subprocess run per script (its command line as a user types it); the other cases call
     its ``main`` in this process."""
@@ -490,7 +479,7 @@ def test_the_follow_rate_and_masked_eval_scripts_run_on_a_guided_run(tmp_path, c
 
     out = tmp_path / "run"
     train(tiny_guided(frames=128, eval_maps=0), out=out)
-    follow, follow_mod = _script("move_follow_rate")
+    follow, follow_mod = load_script("move_follow_rate")
     done = subprocess.run([sys.executable, str(follow), "--run", str(out), "--maps", "heldout",
                            "--n-maps", "2", "--steps", "5"], capture_output=True, text=True,
                           check=True)  # fmt: skip
@@ -503,7 +492,7 @@ def test_the_follow_rate_and_masked_eval_scripts_run_on_a_guided_run(tmp_path, c
     with pytest.raises(SystemExit) as bad:
         follow_mod.main([])
     assert bad.value.code == 2 and "give --run or --policy" in capsys.readouterr().err
-    masked, masked_mod = _script("move_masked_eval")
+    masked, masked_mod = load_script("move_masked_eval")
     done = subprocess.run([sys.executable, str(masked), "--run", str(out), "--maps", "heldout",
                            "--n-maps", "2"], capture_output=True, text=True, check=True)  # fmt: skip
     rep = last_json(done.stdout)

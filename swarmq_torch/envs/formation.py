@@ -64,10 +64,12 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unboun
 from torchrl.envs import EnvBase
 
 from swarmq_torch.sim import dynamics
+from swarmq_torch.sim.bounds import assign_free_targets, path_distance
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
 from swarmq_torch.sim.maps import distance_fields
 from swarmq_torch.sim.observations import Observer
+from swarmq_torch.sim.task import PATH_TARGETS
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
 RENDER_MODES = ("ansi", "rgb_array", "human")
@@ -136,6 +138,7 @@ class FormationEnv(EnvBase):
         agent_flags: bool = True,
         target_path: bool = False,
         last_move: bool = False,
+        path_to: str = "nearest",
     ):
         if world is None:
             world = WorldConfig()
@@ -148,6 +151,9 @@ class FormationEnv(EnvBase):
                         ("last_move", last_move)):  # fmt: skip
             if not isinstance(v, bool):
                 raise ValueError(f"{name}: expected True or False, got {v!r}")
+        if path_to not in PATH_TARGETS:
+            raise ValueError(f"path_to: got {path_to!r}, allowed values are "
+                             f"{', '.join(map(repr, PATH_TARGETS))}")  # fmt: skip
         self.categorical_actions, self.agent_flags = categorical_actions, agent_flags
         if len(worlds) not in (1, B) and not resample_maps:
             raise ValueError(
@@ -176,6 +182,7 @@ class FormationEnv(EnvBase):
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self.target_path, self.last_move = target_path, last_move
+        self.path_to, self.assigning = path_to, path_to == "assigned"
         self._fields: torch.Tensor | None = None
         self._static_masks()
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
@@ -184,6 +191,9 @@ class FormationEnv(EnvBase):
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
         #: [B, K] each agent's move of the last step, N_ACTIONS at an episode's start (last_move)
         self.last = torch.full((B, K), N_ACTIONS, dtype=torch.int64, device=self.device)
+        #: [B, K] each agent's assigned target, K once it is finished (path_to="assigned")
+        self.assigned = torch.full((B, K), K, dtype=torch.int64, device=self.device)
+        self._assign(torch.ones(B, dtype=torch.bool))
         self.trajectory: list[torch.Tensor] = []
         self.rng = torch.Generator(device="cpu")
         self._set_seed(0 if seed is None else seed)
@@ -242,6 +252,7 @@ class FormationEnv(EnvBase):
             resample_maps=resample_maps,
             target_path=task.target_path,
             last_move=task.last_move,
+            path_to=task.path_to,
             **kw,
         )
 
@@ -255,6 +266,8 @@ class FormationEnv(EnvBase):
         }
         if self.last_move:
             d["last"] = self.last.detach().cpu()
+        if self.assigning:
+            d["assigned"] = self.assigned.detach().cpu()
         return d
 
     def set_state(self, d: dict) -> None:
@@ -288,12 +301,10 @@ class FormationEnv(EnvBase):
         if not isinstance(rng, torch.Tensor) or rng.dtype != torch.uint8:
             raise ValueError("env state rng: expected a generator state (uint8 tensor)")
         if self.last_move:
-            last = d.get("last")
-            if (not isinstance(last, torch.Tensor) or last.shape != self.last.shape
-                    or last.dtype != torch.int64 or bool(((last < 0) | (last > N_ACTIONS)).any())):  # fmt: skip
-                raise ValueError(f"env state last: expected {tuple(self.last.shape)} int64 moves "
-                                 f"in 0..{N_ACTIONS}")  # fmt: skip
-            self.last = last.to(self.device)
+            self.last = _bounded_state(d, "last", self.last, N_ACTIONS, "moves").to(self.device)
+        if self.assigning:
+            got = _bounded_state(d, "assigned", self.assigned, self.n_agents, "targets")
+            self.assigned = got.to(self.device)
         self.st = EpisodeState.from_state_dict(ep).to(self.device)
         self.over = over.to(self.device)
         self.rng.set_state(rng)
@@ -319,6 +330,7 @@ class FormationEnv(EnvBase):
         self.st = self.st.to(dev)
         self.over = self.over.to(dev)
         self.last = self.last.to(dev)
+        self.assigned = self.assigned.to(dev)
         return self
 
     # ------------------------------------------------------------------ specs
@@ -342,6 +354,8 @@ class FormationEnv(EnvBase):
                 F = agents["observation"].shape[-1] + N_ACTIONS
                 agents["observation"] = Unbounded(shape=(K, F), dtype=torch.float32)
                 agents[name] = unit()
+        if self.assigning:
+            agents["assigned"] = Categorical(n=K + 1, shape=(K,), dtype=torch.int64)
         if self.agent_flags:
             # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
             # the env has one reset key, "_reset", that transforms infer.
@@ -510,11 +524,14 @@ class FormationEnv(EnvBase):
         a = self._check_action(action)
         running = ~self.over
         st = self.st
+        taken = st.taken.clone() if self.assigning else None
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
         if self.last_move:  # only a run that observes it pays for it
             self.last = torch.where(running[:, None], a, self.last)
+        if self.assigning:  # a taken target makes the assignment stale
+            self._assign((st.taken != taken).any(1))
         self.over = self.over | end
         bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())
@@ -532,29 +549,41 @@ class FormationEnv(EnvBase):
             self._fields = torch.from_numpy(distance_fields(self.worlds)).to(self.device)
         return self._fields
 
-    def nearest_free(self, map_idx: torch.Tensor, cells: torch.Tensor,
-                     taken: torch.Tensor) -> torch.Tensor:  # fmt: skip
-        """``[N, K, ...]`` the BFS distance from cells ``cells [N, K, ...]`` of maps ``map_idx
-        [N]`` to the nearest target not ``taken [N, Kt]``: ``inf`` where none is free or
-        reachable (float)."""
-        D = self.target_distances()
-        N, Kt = taken.shape
-        lead = cells.shape[1:]
-        flat = cells.reshape(N, -1).long()  # [N, C]
-        j = torch.arange(Kt, device=cells.device)
-        d = D[map_idx[:, None, None], j[None, None, :], flat[:, :, None]].float()  # [N, C, Kt]
-        d = d.masked_fill(taken[:, None, :] | (d >= self.tables.n_states), float("inf"))
-        return d.amin(-1).reshape(N, *lead)
+    def path_distance(
+        self, map_idx: torch.Tensor, cells: torch.Tensor, state: dict
+    ) -> torch.Tensor:
+        """``[N, K, ...]`` float: the BFS distance from cells ``cells [N, K, ...]`` of maps
+        ``map_idx [N]`` in states ``state`` (:meth:`obs_state`'s fields) to the target each agent is
+        led to (``path_to``): :func:`path_distance` on the env's distance fields."""
+        return path_distance(self.target_distances(), map_idx, cells, state["taken"],
+                             state["assigned"] if self.assigning else None)  # fmt: skip
 
     def target_steps(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
         """``[N, K, A]`` float: 1 for each move that takes the agent one step nearer (by BFS) to
-        its nearest free target, a shortest path's directions (all 0 once none is free or
-        reachable)."""
+        the target it is led to (``path_to``), a shortest path's directions (all 0 once there is
+        none, or it is unreachable)."""
         pos = state["pos"].long()
         nxt = self.tables.next_state[map_idx[:, None], pos]  # [N, K, A]; a wall keeps the cell
-        here = self.nearest_free(map_idx, pos, state["taken"])
-        there = self.nearest_free(map_idx, nxt, state["taken"])
+        here = self.path_distance(map_idx, pos, state)
+        there = self.path_distance(map_idx, nxt, state)
         return (there < here[..., None]).float()
+
+    def _assign(self, worlds: torch.Tensor) -> None:
+        """Recompute the assignment (``path_to="assigned"``) of the worlds ``worlds`` ``[B]`` bool
+        (``bounds.assign_free_targets`` on the plain BFS distances, one world at a time)."""
+        if not self.assigning:
+            return
+        stale = torch.nonzero(worlds.cpu()).flatten().tolist()
+        if not stale:
+            return
+        K, D = self.n_agents, self.target_distances()
+        pos, fin, taken, m = (t.cpu() for t in (self.pos, self.finished, self.taken, self.map_idx))
+        new = self.assigned.cpu().clone()  # a new tensor: observations handed out keep theirs
+        for b in stale:
+            new[b] = assign_free_targets(
+                D[int(m[b])].cpu(), pos[b].long(), fin[b], taken[b], none=K
+            )
+        self.assigned = new.to(self.device)
 
     def obs_state(self) -> dict[str, torch.Tensor]:
         """The world state an observation is a function of, besides the map (what the deep loop's
@@ -562,6 +591,8 @@ class FormationEnv(EnvBase):
         state = {"pos": self.pos, "taken": self.taken, "step": self.steps}
         if self.last_move:
             state["last"] = self.last
+        if self.assigning:
+            state["assigned"] = self.assigned
         return state
 
     def obs_state_spec(self) -> dict[str, tuple[tuple, torch.dtype, int | None]]:
@@ -573,6 +604,8 @@ class FormationEnv(EnvBase):
                 "step": ((), torch.int32, self.max_steps)}  # fmt: skip
         if self.last_move:
             spec["last"] = ((K,), torch.uint8, N_ACTIONS)
+        if self.assigning:
+            spec["assigned"] = ((K,), torch.uint8, K)
         return spec
 
     def observe_state(self, map_idx: torch.Tensor, state: dict) -> dict:
@@ -587,6 +620,8 @@ class FormationEnv(EnvBase):
             hot = torch.nn.functional.one_hot(state["last"].long(), N_ACTIONS + 1)
             d["last_move"] = hot[..., :N_ACTIONS].float()
             d["observation"] = torch.cat([d["observation"], d["last_move"]], -1)
+        if self.assigning:
+            d["assigned"] = state["assigned"].long()
         return d
 
     def observation(self) -> dict:
@@ -607,6 +642,7 @@ class FormationEnv(EnvBase):
         self.over = self.over & ~mask
         if self.last_move:
             self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
+        self._assign(mask)
         self.trajectory = [self.pos.clone()]
 
     def _one_hot_action(self, a: torch.Tensor) -> torch.Tensor:
@@ -679,6 +715,16 @@ class FormationEnv(EnvBase):
 
     def _paint_extra(self, img: torch.Tensor, col: dict) -> None:
         """Paint what a task adds (``img`` ``[B, S, 3]``) under the agents; nothing here."""
+
+
+def _bounded_state(d: dict, name: str, ref: torch.Tensor, hi: int, what: str) -> torch.Tensor:
+    """Entry ``name`` of an env state dict, checked to be an int64 tensor of ``ref``'s shape with
+    values in ``0..hi``; raises ``ValueError`` naming the entry."""
+    got = d.get(name)
+    if (not isinstance(got, torch.Tensor) or got.shape != ref.shape or got.dtype != torch.int64
+            or bool(((got < 0) | (got > hi)).any())):  # fmt: skip
+        raise ValueError(f"env state {name}: expected {tuple(ref.shape)} int64 {what} in 0..{hi}")
+    return got
 
 
 def render_one(env: FormationEnv, mode: str | None):

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from swarmq_torch.sim import paths
-from swarmq_torch.sim.bounds import bfs_fields, bottleneck_assignment
+from swarmq_torch.sim.bounds import assign_free_targets, bfs_fields
 
 
 class PathFollower:
@@ -35,10 +35,12 @@ class PathFollower:
     or ``up`` where none is marked. What a network given the target path could do by copying it."""
 
     name = "target-path"
+    #: The task fields the policy's env is built with.
+    task = {"target_path": True}
 
     def bind(self, env):
         if not getattr(env, "target_path", False):
-            raise ValueError("policy: target-path needs an env built with target_path=True")
+            raise ValueError(f"policy: {self.name} needs an env built with target_path=True")
 
         def act(td):
             bits = env.target_steps(env.map_idx, env.obs_state())  # [B, K, A]
@@ -48,10 +50,20 @@ class PathFollower:
         return act
 
 
+class AssignedPathFollower(PathFollower):
+    """``assigned-path``: the follower of the target path to each agent's assigned target
+    (``task.path_to="assigned"``: the planner's bottleneck assignment on plain BFS distances,
+    recomputed whenever a target is taken), what a network given that path could do by copying it."""
+
+    name = "assigned-path"
+    task = {"target_path": True, "path_to": "assigned"}
+
+
 class Planner:
     """The planner as a policy factory: ``bind(env)`` gives the policy of that env's worlds."""
 
     name = "planner"
+    task: dict = {}
 
     def bind(self, env) -> BoundPlanner:
         return BoundPlanner(env)
@@ -110,21 +122,8 @@ class BoundPlanner:
 
     def _assignment(self, field, pos, fin, taken) -> torch.Tensor:
         """``[K]`` the target of every unfinished agent (0 for finished ones): the bottleneck
-        assignment on the BFS distances ``field`` ``[K, S]`` (unreachable pairs forbidden)."""
-        S = field.shape[-1]
-        out = torch.zeros(pos.shape[0], dtype=torch.int64)
-        agents = torch.nonzero(~fin).flatten()
-        free = torch.nonzero(~taken).flatten()
-        if agents.numel() == 0 or free.numel() == 0:
-            return out
-        cost = field[free][:, pos[agents]].T.numpy()  # [agents, free targets]
-        cost = np.where(cost >= S, -1, cost)
-        try:
-            _, pick = bottleneck_assignment(cost)
-        except ValueError:  # no complete assignment (cut off): each agent its nearest target
-            pick = np.argmin(np.where(cost < 0, S, cost), axis=1)
-        out[agents] = free[torch.as_tensor(pick)]
-        return out
+        assignment on the distances ``field`` ``[K, S]`` (``bounds.assign_free_targets``)."""
+        return assign_free_targets(field, pos, fin, taken)
 
     def _moves(self, m, pos, fin, taken) -> torch.Tensor:
         """``[B, K]`` the action of every agent (rules 1-3 of the module docstring)."""
@@ -145,4 +144,4 @@ class BoundPlanner:
 
 
 #: Policies ``swarmq evaluate --policy`` runs without a trained run on the phase-1 task, by name.
-POLICIES = {p.name: p for p in (Planner, PathFollower)}
+POLICIES = {p.name: p for p in (Planner, PathFollower, AssignedPathFollower)}

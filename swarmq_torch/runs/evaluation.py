@@ -155,9 +155,9 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
         raise _err("policy", f"{policy!r} is no policy of the form task; policies: "
                              f"{', '.join(POLICIES)}")  # fmt: skip
     spec = maps or "paper"
-    # The path follower reads the env's target path, the planner its own BFS fields.
+    # The path followers read the env's target path, the planner its own BFS fields.
     task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell",
-                      target_path=policy == "target-path")  # fmt: skip
+                      **POLICIES[policy].task)  # fmt: skip
     task = task.resolved(sql_rewards(), "free")
     worlds = task.map_set(spec, n_maps)
     rows: list[dict] = [{}] * len(worlds)

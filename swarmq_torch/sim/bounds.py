@@ -4,6 +4,7 @@ of small maps by search is :mod:`swarmq_torch.sim.optimum`)."""
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 #: Fields (sources x cells) above which the compiled kernel runs, when numba is installed; below it
 #: the vectorised NumPy form is as fast and keeps numba off the tabular start-up path.
@@ -158,6 +159,50 @@ def bottleneck_assignment(dist: np.ndarray) -> tuple[int, np.ndarray]:
         if a >= 0:
             assign[a] = t
     return int(vals[lo]), assign
+
+
+def assign_free_targets(field, pos, finished, taken, none: int = 0):
+    """``[K]`` int64 the target of every unfinished agent (``none`` for the finished ones): the
+    bottleneck assignment of the unfinished agents at cells ``pos`` ``[K]`` to the free targets
+    (``~taken`` ``[Kt]``) on the distances ``field`` ``[Kt, S]`` (``S`` or more: unreachable, a
+    forbidden pair). Where no complete assignment exists (a target cut off), each agent gets its
+    nearest free target. The rule the planner and ``task.path_to=assigned`` share."""
+    field, pos = torch.as_tensor(field), torch.as_tensor(pos)
+    S = field.shape[-1]
+    out = torch.full((pos.shape[0],), none, dtype=torch.int64)
+    agents = torch.nonzero(~torch.as_tensor(finished)).flatten()
+    free = torch.nonzero(~torch.as_tensor(taken)).flatten()
+    if agents.numel() == 0 or free.numel() == 0:
+        return out
+    cost = field[free][:, pos[agents]].T.numpy()  # [agents, free targets]
+    cost = np.where(cost >= S, -1, cost)
+    try:
+        _, pick = bottleneck_assignment(cost)
+    except ValueError:
+        pick = np.argmin(np.where(cost < 0, S, cost), axis=1)
+    out[agents] = free[torch.as_tensor(pick)]
+    return out
+
+
+def path_distance(D: torch.Tensor, map_idx: torch.Tensor, cells: torch.Tensor, taken: torch.Tensor,
+                  assigned: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """``[N, K, ...]`` float: the BFS distance (fields ``D`` ``[M, Kt, S]``, ``S`` where
+    unreachable) from cells ``cells`` ``[N, K, ...]`` of maps ``map_idx`` ``[N]`` to each agent's
+    nearest target not ``taken`` ``[N, Kt]``, or, given ``assigned`` ``[N, K]`` (``Kt``: none), to
+    its assigned target; ``inf`` where there is none or it is unreachable."""
+    N, Kt = taken.shape
+    S = D.shape[-1]
+    if assigned is None:
+        flat = cells.reshape(N, -1).long()  # [N, C]
+        j = torch.arange(Kt, device=cells.device)
+        d = D[map_idx[:, None, None], j[None, None, :], flat[:, :, None]].float()  # [N, C, Kt]
+        d = d.masked_fill(taken[:, None, :] | (d >= S), float("inf"))
+        return d.amin(-1).reshape(N, *cells.shape[1:])
+    tail = (1,) * (cells.dim() - 2)  # the cells' dims after [N, K]
+    a = assigned.long().reshape(*assigned.shape, *tail)
+    m = map_idx.reshape(N, 1, *tail)
+    d = D[m, a.clamp(max=Kt - 1), cells.long()].float()
+    return d.masked_fill((a >= Kt) | (d >= S), float("inf"))
 
 
 def sealed_targets(obstacles: np.ndarray, starts: np.ndarray, targets: np.ndarray) -> np.ndarray:

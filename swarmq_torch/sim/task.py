@@ -50,6 +50,8 @@ from swarmq_torch.sim.observations import OBS_KINDS, observation_size
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
 TASK_KINDS = ("form", "move")
+#: Which target ``task.target_path`` and the shaping lead an agent to (``TaskConfig.path_to``).
+PATH_TARGETS = ("nearest", "assigned")
 #: Named map sets of ``swarmq evaluate --maps`` (besides a PATH of map files).
 MAP_SETS = ("heldout", "train", "paper")
 
@@ -95,6 +97,11 @@ class TaskConfig(ConfigBase):
     last_move: bool = checked(False, Bool())
     """kind=form: append to the observation the agent's move of the last step (one-hot of 4, all 0
     at an episode's start; ``("agents", "last_move")``): a one-step memory, against greedy loops."""
+    path_to: str = checked("nearest", Choice(choices=PATH_TARGETS))
+    """kind=form: the target the target path and the deep methods' shaping lead an agent to:
+    nearest (its nearest free target) | assigned (its target in the bottleneck assignment of the
+    unfinished agents to the free targets on BFS distances, the planner's rule, recomputed whenever
+    a target is taken; part of the env state, ``("agents", "assigned")``; docs/dqn.md)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -108,6 +115,8 @@ class TaskConfig(ConfigBase):
             raise _err("target_path", "kind=move has its own path feature (move.guide_path)")
         if self.kind == "move" and self.last_move:
             raise _err("last_move", "is for kind=form (the moving task's env keeps no last move)")
+        if self.kind == "move" and self.path_to != "nearest":
+            raise _err("path_to", "is for kind=form (the moving task leads each agent to its slot)")
         if self.kind == "move" and self.roi_border == "wall":
             raise _err("roi_border", "kind=move: the formation leaves the ROI; wall cannot hold")
         if self.maps is not None and self.maps.families:

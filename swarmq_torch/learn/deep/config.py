@@ -152,6 +152,14 @@ class DQNConfig(RunConfig):
     "action_mask")``: no move into a wall or off the grid; stay is always legal in the moving task),
     and take the TD target's max over the next state's legal actions (TorchRL's ``action_mask_key``
     of ``QValueModule`` and ``EGreedyModule``). Evaluation acts masked too. False: every action."""
+    path_prior: float = checked(0.0, Float(0.0, 1e3))
+    """xi, a fixed prior on the target path (``task.target_path``): the agents act by
+    ``argmax_a Q(o, a) + xi * target_step(o)[a]`` (greedy, and when exploring does not draw),
+    as heuristically accelerated Q-learning does (Bianchi et al. 2008); docs/dqn.md. 0: none."""
+    path_prior_in: str = checked("acting", Choice(choices=("acting", "values")))
+    """acting: the prior biases the choice of action only; Q is learned by the plain TD rule (HAQL)
+    | values: the prior is part of the values, in the TD target and the loss too (the network
+    learns ``Q - xi * target_step``: a skip connection of fixed weight)."""
     target_update: str = checked("soft", Choice(choices=("soft", "hard")))
     """SoftUpdate (every gradient step, rate tau) | HardUpdate (a copy every hard_update_every)."""
     tau: float = checked(0.005, Float(0.0, 1.0, lo_open=True))
@@ -224,6 +232,8 @@ class DQNConfig(RunConfig):
             raise _err("learning_starts", f"{self.learning_starts} frames before the first update, "
                                           f"but the run collects frames={self.frames}: no update "
                                           "would be made")  # fmt: skip
+        if self.path_prior and not self.task.target_path:
+            raise _err("path_prior", "the prior is on the target path; set task.target_path=true")
         if self.loop == "torchrl" and self.spec.fused_only:
             raise _err("loop", f"method {self.method!r} shares in the TD loss, which the fused "
                                "loop computes (loop='fused'); TorchRL's DQNLoss has no form of it")  # fmt: skip

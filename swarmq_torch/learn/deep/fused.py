@@ -11,7 +11,7 @@ TensorDicts on the hot path.
 * **Learning** computes ``DQNLoss``'s double-DQN target and smooth-L1 (or L2) loss on plain tensors:
   the online network picks the next action, the target network (TorchRL's target parameters, updated by
   TorchRL's ``SoftUpdate``/``HardUpdate``) values it, ``r + gamma * (1 - terminated') * Q'``.
-* **The networks** run as plain tensor operations on their own parameters
+* **The networks** (with ``path_prior``, their values plus the fixed prior where it applies) run as plain tensor operations on their own parameters
   (:func:`~swarmq_torch.learn.deep.networks.mlp_forward`), with no parameter swapping.
 
 ``test_dqn.py::test_the_fused_loop_is_the_torchrl_loop`` trains both and compares the weights.
@@ -59,7 +59,10 @@ def collect(run) -> dict:
     for _ in range(cfg.steps_per_batch):
         rec = dict(cur)
         rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
-        q, legal = mlp_forward(run.online, run.shared, run.obs), _legal(run)
+        q, legal = (
+            _with_prior(run.prior, mlp_forward(run.online, run.shared, run.obs), run.obs),
+            _legal(run),
+        )
         greedy = (q if legal is None else _masked(q, legal)).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
         rand = _random_actions(run, B, K, legal)
@@ -149,7 +152,15 @@ def _values(run, layers, obs: torch.Tensor, every: bool) -> torch.Tensor:
     (``M = 1``), or ``every`` network on every agent's observation (``M = K``, network ``m`` at
     ``[:, :, m]``)."""
     if not every:
-        return mlp_forward(layers, run.shared, obs)[:, :, None, :]
+        return _with_prior(run.value_prior, mlp_forward(layers, run.shared, obs), obs)[
+            :, :, None, :
+        ]
     N, K, F_ = obs.shape
     x = obs[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_)
-    return mlp_forward(layers, run.shared, x).reshape(N, K, K, -1)
+    return _with_prior(run.value_prior, mlp_forward(layers, run.shared, x), x).reshape(N, K, K, -1)
+
+
+def _with_prior(prior, q: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """The network's values ``q`` with the path prior ``prior`` (``DQNConfig.path_prior``; None:
+    none) added."""
+    return q if prior is None else prior(q, obs)

@@ -56,11 +56,36 @@ def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth
     return TensorDictModule(net, in_keys=[OBS_KEY], out_keys=[VALUE_KEY])
 
 
+class PathPrior(torch.nn.Module):
+    """``DQNConfig.path_prior``: ``q + beta * o[..., lo:lo + A]``, the action values ``q [*, K, A]``
+    plus a fixed multiple of the observation's target path (``task.target_path``: 1 for each move a
+    shortest path takes). A skip connection of fixed weight from the planner feature to the values;
+    the network learns the rest. It has no parameters."""
+
+    def __init__(self, beta: float, lo: int, n_actions: int):
+        super().__init__()
+        self.beta, self.lo, self.hi = beta, lo, lo + n_actions
+
+    def forward(self, q: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        return q + self.beta * obs[..., self.lo : self.hi]
+
+
+def path_prior(cfg, n_inputs: int) -> PathPrior | None:
+    """The :class:`PathPrior` of ``cfg`` for observations of ``n_inputs`` features (the target path
+    sits before the last move, at the observation's end), or None without one."""
+    if not cfg.path_prior:
+        return None
+    A = cfg.task.n_actions
+    return PathPrior(cfg.path_prior, n_inputs - A * (1 + int(cfg.task.last_move)), A)
+
+
 def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_end: float,
-                   eps_frames: int, masked: bool = False):  # fmt: skip
+                   eps_frames: int, masked: bool = False, prior: PathPrior | None = None):  # fmt: skip
     """``(policy, explorer, egreedy)``: the greedy Q-value policy, the same with epsilon-greedy
     exploration, and the exploration module (call ``egreedy.step(frames)`` to anneal it);
-    ``masked``: both choose among ``("agents", "action_mask")``'s legal actions only."""
+    ``masked``: both choose among ``("agents", "action_mask")``'s legal actions only; ``prior``:
+    the values are the network's plus the path prior (in acting and in DQNLoss, which reads the
+    policy's values)."""
     from torchrl.modules import EGreedyModule, QValueModule
 
     mask = MASK_KEY if masked else None
@@ -70,7 +95,10 @@ def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_e
         out_keys=[ACTION_KEY, VALUE_KEY, ("agents", "chosen_action_value")],
         action_mask_key=mask,
     )
-    policy = TensorDictSequential(value, qvalue)
+    parts = [value, qvalue]
+    if prior is not None:
+        parts.insert(1, TensorDictModule(prior, in_keys=[VALUE_KEY, OBS_KEY], out_keys=[VALUE_KEY]))
+    policy = TensorDictSequential(*parts)
     egreedy = EGreedyModule(
         spec=action_spec,
         eps_init=eps_start,
@@ -127,7 +155,7 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
     K = n_agents
     spec = Composite(agents=Composite(action=Categorical(A, shape=(K,)), shape=(K,)))
     policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1,
-                                         cfg.action_mask)  # fmt: skip
+                                         cfg.action_mask, path_prior(cfg, n_inputs))  # fmt: skip
     return explorer if epsilon > 0 else policy
 
 

@@ -18,7 +18,13 @@ import torch
 
 from swarmq_torch.learn.deep import fused
 from swarmq_torch.learn.deep.config import DQNConfig
-from swarmq_torch.learn.deep.networks import mlp_layers, policy_modules, share_max, value_network
+from swarmq_torch.learn.deep.networks import (
+    mlp_layers,
+    path_prior,
+    policy_modules,
+    share_max,
+    value_network,
+)
 from swarmq_torch.learn.deep.replay import REPLAY_KEYS, CompactReplay, TorchRLReplay
 from swarmq_torch.learn.deep.shaping import Shaping
 
@@ -102,12 +108,18 @@ class DeepRun:
         spec = env.full_action_spec_unbatched
         self.value = value_network(env.obs_size, self.K, cfg.spec.shared, cfg.hidden,
                                    cfg.depth, self.device, env.n_actions)  # fmt: skip
+        self.prior = path_prior(cfg, env.obs_size)
         self.policy, self.explorer, self.egreedy = policy_modules(
-            self.value, spec, cfg.eps0, cfg.eps_min, cfg.eps_frames, cfg.action_mask
+            self.value, spec, cfg.eps0, cfg.eps_min, cfg.eps_frames, cfg.action_mask, self.prior
         )
         self.policy.to(self.device)
         self.explorer.to(self.device)
-        self.loss, self.target = make_loss(self.policy, spec, cfg)
+        self.value_prior = self.prior if cfg.path_prior_in == "values" else None
+        if self.prior is not None and self.value_prior is None:  # HAQL: the loss sees Q alone
+            scorer = policy_modules(self.value, spec, 1.0, 1.0, 1, cfg.action_mask)[0]
+        else:
+            scorer = self.policy
+        self.loss, self.target = make_loss(scorer, spec, cfg)
         self.opt = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
         self.share_opt = torch.optim.Adam(self.value.parameters(), lr=cfg.distill_lr)
         if self.fused:

@@ -1,8 +1,9 @@
 """Potential-based shaping of the deep methods' training reward (``DQNConfig.shaping``).
 
 ``phi`` is minus ``coef`` times a BFS distance: in the formation task (agents take any free target)
-the agent's distance to the nearest free target, 0 once none is free; in the moving task (slots are
-fixed) the agent's distance to its own slot of the world's current stage, or with the guide
+the agent's distance to the nearest free target, or with ``task.path_to="assigned"`` to its
+assigned target (the assignment is part of the state), 0 once there is none (or it is
+unreachable); in the moving task (slots are fixed) the agent's distance to its own slot of the world's current stage, or with the guide
 (``move.guide="route"``) its lag from its guided slot (``MoveEnv.guide_lag``: L1, or the way inside
 the local view with ``move.guide_lag="way"``; the guide's
 reference is part of the state). Each is a function of the state, so the shaping keeps the optimal
@@ -13,6 +14,8 @@ from __future__ import annotations
 
 import torch
 
+from swarmq_torch.sim.bounds import path_distance
+
 
 class Shaping:
     """Potential-based shaping of the per-agent rewards of collected transitions (see the module
@@ -21,6 +24,7 @@ class Shaping:
 
     def __init__(self, env, coef: float, gamma: float, device):
         self.own = hasattr(env, "slot_distances")
+        self.assigned = getattr(env, "assigning", False)  # path_to="assigned": to that target
         self.guide = env.guide_lag if getattr(env, "guided", False) else None
         if self.guide is None:
             fields = env.slot_distances() if self.own else env.target_distances()
@@ -33,14 +37,11 @@ class Shaping:
         if self.guide is not None:
             return -self.coef * self.guide(m, state).float()
         cells = state["pos"].long()
-        N, K = cells.shape
-        k = torch.arange(K, device=cells.device)
         if self.own:
+            k = torch.arange(cells.shape[1], device=cells.device)
             d = self.d[m[:, None], state["stage"].long()[:, None], k[None, :], cells].float()
             return -self.coef * d
-        j = torch.arange(self.d.shape[1], device=cells.device)
-        d = self.d[m[:, None, None], j[None, None, :], cells[:, :, None]].float()  # [N, K, Kt]
-        d = d.masked_fill(state["taken"][:, None, :], float("inf")).amin(-1)
+        d = path_distance(self.d, m, cells, state["taken"], state.get("assigned"))
         return -self.coef * torch.where(torch.isinf(d), torch.zeros_like(d), d)
 
     def bonus_of(self, m, before: dict, after: dict, next_term) -> torch.Tensor:
@@ -58,6 +59,8 @@ class Shaping:
                 d["stage"] = t["stage"][:, 0]
             if self.guide is not None:
                 d["ref"] = t["guide"][:, 0]
+            if self.assigned:
+                d["assigned"] = t["agents", "assigned"]
             return d
 
         return self.bonus_of(td["map_index"][:, 0], state(td), state(td["next"]),

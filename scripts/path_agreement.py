@@ -1,0 +1,96 @@
+"""How often a trained run's greedy agents take a move their target path marks.
+
+    python3 scripts/path_agreement.py --run runs/DIR --maps maze:validation --n-maps 20 [--show-loop]
+
+For a run trained with ``task.target_path=true``: one greedy episode per map (the evaluation's
+rules), and over the agent-steps of agents still moving (not on a target, world not over), the
+fraction whose move is one the target path marks, overall and over the first 50 steps. With
+``path_prior`` large, the network's own choices hardly show; this says how much (docs/dqn.md).
+``--show-loop``: the last 4 steps of the first agent still moving on the first unsolved map (cell,
+move, target path, values), to see a greedy loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from swarmq_torch.envs.rollout import greedy_episodes
+from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
+from swarmq_torch.runs.folder import RunFolder
+
+
+def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False) -> dict:
+    ck = RunFolder(run).checkpoint()
+    cfg = ck.config
+    if not cfg.task.target_path:
+        raise SystemExit(f"run: {run} was trained without task.target_path")
+    loaded = LoadedPolicy.from_payload(cfg, ck.payload, None, run)
+    task = eval_task(cfg)
+    worlds = cfg.task.map_set(maps, n_maps)
+    policy = loaded.policy(worlds[0], 0.0, task)
+    count = {"moving": 0, "moved_on_path": 0, "moving_first50": 0, "moved_on_path_first50": 0}
+    clock = {"step": 0, "over": None}
+    trace: list = []  # (cell, move, target path, values) of every step, with --show-loop
+
+    def act(td):
+        td = policy(td)
+        a, bits = td["agents", "action"], td["agents", "target_step"]
+        live = ~td["agents", "terminated"][..., 0] & ~clock["over"][:, None]
+        hit = bits.gather(-1, a[..., None])[..., 0] > 0
+        for tag in ("", "_first50") if clock["step"] < 50 else ("",):
+            count["moving" + tag] += int(live.sum())
+            count["moved_on_path" + tag] += int((hit & live).sum())
+        clock["step"] += 1
+        if show_loop:
+            keys = ("cell", "action", "target_step", "action_value")
+            trace.append([td["agents", k].clone() for k in keys])
+        return td
+
+    def watch(env):
+        clock["over"] = env.over.clone()
+        if not bool(env.over.any()) and env.steps.max() == 0:
+            clock["step"] = 0
+
+    rows = greedy_episodes(act, worlds, task, on_step=watch)
+    failed = [i for i, r in enumerate(rows) if r["success_rate"] < 1]
+    loop = _loop(trace, worlds, failed[0]) if show_loop and failed else None
+    return {
+        "run": run, "maps": maps, "n_maps": len(worlds),
+        "success": sum(r["success_rate"] for r in rows) / len(rows),
+        "on_path": count["moved_on_path"] / max(count["moving"], 1),
+        "on_path_first50": count["moved_on_path_first50"] / max(count["moving_first50"], 1),
+        **count,
+        **({"loop": loop} if loop else {}),
+    }  # fmt: skip
+
+
+def _loop(trace: list, worlds: list, b: int) -> dict:
+    """The last 4 steps of map ``b``'s first agent not on a target at the end."""
+    H = worlds[b].height
+    cells = trace[-1][0][b]
+    k = next(k for k in range(cells.shape[0]) if trace[-1][2][b, k].sum() > 0)
+    steps = []
+    for cell, move, bits, q in trace[-4:]:
+        c = int(cell[b, k])
+        steps.append({"cell": [c // H, c % H], "move": int(move[b, k]),
+                      "target_path": bits[b, k].tolist(),
+                      "values": [round(float(v), 3) if v > -1e30 else None for v in q[b, k]]})  # fmt: skip
+    return {"map": b, "agent": k, "last_steps": steps}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", required=True)
+    p.add_argument("--maps", default="heldout")
+    p.add_argument("--n-maps", type=int, default=20)
+    p.add_argument("--show-loop", action="store_true")
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    print(json.dumps(agreement(a.run, a.maps, a.n_maps, a.show_loop)))
+
+
+if __name__ == "__main__":
+    main()
