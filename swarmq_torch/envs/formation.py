@@ -13,6 +13,11 @@ The specs (``print(env.full_observation_spec)`` and friends)::
                  ("agents", "entered_roi")  Binary          [B, K, 1]   entered the ROI this step
                  ("agents", "team_bonus")   Unbounded       [B, K, 1]   end-of-episode bonus, 0 before
                  ("agents", "action_mask")  Binary          [B, K, 4]   legal moves (below)
+                 ("agents", "target_step")  Bounded [0, 1]  [B, K, 4]   target_path=True: moves along a
+                                                                        shortest path (path_to)
+                 ("agents", "last_move")    Bounded [0, 1]  [B, K, 4]   last_move=True: the last move
+                 ("agents", "assigned")     Categorical(K+1) [B, K]     path_to="assigned": the target
+                                                                        assigned, K once finished
                  "taken"                    Binary          [B, K]      targets taken
                  "state"                    Bounded [0, 1]  [B, 3K]     every agent's (x, y), then taken
                                                                         targets: a global state for
