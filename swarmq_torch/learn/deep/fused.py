@@ -59,10 +59,8 @@ def collect(run) -> dict:
     for _ in range(cfg.steps_per_batch):
         rec = dict(cur)
         rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
-        q, legal = (
-            _with_prior(run.prior, mlp_forward(run.online, run.shared, run.obs), run.obs),
-            _legal(run),
-        )
+        q = _with_prior(run.prior, mlp_forward(run.online, run.shared, run.obs), run.obs)
+        legal = _legal(run)
         greedy = (q if legal is None else _masked(q, legal)).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
         rand = _random_actions(run, B, K, legal)
