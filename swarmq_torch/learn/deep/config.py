@@ -154,8 +154,9 @@ class DQNConfig(RunConfig):
     of ``QValueModule`` and ``EGreedyModule``). Evaluation acts masked too. False: every action."""
     path_prior: float = checked(0.0, Float(0.0, 1e3))
     """xi, a fixed prior on the target path (``task.target_path``): the agents act by
-    ``argmax_a Q(o, a) + xi * target_step(o)[a]`` (greedy, and when exploring does not draw),
-    as heuristically accelerated Q-learning does (Bianchi et al. 2008); docs/dqn.md. 0: none."""
+    ``argmax_a Q(o, a) + xi * target_step(o)[a]`` (greedily, and when exploring whenever epsilon
+    draws no random action), as heuristically accelerated Q-learning does (Bianchi et al. 2008);
+    docs/dqn.md. 0: none."""
     path_prior_in: str = checked("acting", Choice(choices=("acting", "values")))
     """acting: the prior biases the choice of action only; Q is learned by the plain TD rule (HAQL)
     | values: the prior is part of the values, in the TD target and the loss too (the network

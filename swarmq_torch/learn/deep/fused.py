@@ -11,8 +11,9 @@ TensorDicts on the hot path.
 * **Learning** computes ``DQNLoss``'s double-DQN target and smooth-L1 (or L2) loss on plain tensors:
   the online network picks the next action, the target network (TorchRL's target parameters, updated by
   TorchRL's ``SoftUpdate``/``HardUpdate``) values it, ``r + gamma * (1 - terminated') * Q'``.
-* **The networks** (with ``path_prior``, their values plus the fixed prior where it applies) run as plain tensor operations on their own parameters
-  (:func:`~swarmq_torch.learn.deep.networks.mlp_forward`), with no parameter swapping.
+* **The networks** run as plain tensor operations on their own parameters
+  (:func:`~swarmq_torch.learn.deep.networks.mlp_forward`), with no parameter swapping; the path
+  prior (``path_prior``) is added in acting, and in the loss's values with ``path_prior_in="values"``.
 
 ``test_dqn.py::test_the_fused_loop_is_the_torchrl_loop`` trains both and compares the weights.
 """

@@ -59,8 +59,9 @@ def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth
 class PathPrior(torch.nn.Module):
     """``DQNConfig.path_prior``: ``q + beta * o[..., lo:lo + A]``, the action values ``q [*, K, A]``
     plus a fixed multiple of the observation's target path (``task.target_path``: 1 for each move a
-    shortest path takes). A skip connection of fixed weight from the planner feature to the values;
-    the network learns the rest. It has no parameters."""
+    shortest path takes). It has no parameters. With ``path_prior_in="acting"`` it biases the choice
+    of action only; with ``"values"`` it is also in the TD target and the loss (a skip connection of
+    fixed weight from the planner feature to the values, the network learning the rest)."""
 
     def __init__(self, beta: float, lo: int, n_actions: int):
         super().__init__()
@@ -84,8 +85,8 @@ def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_e
     """``(policy, explorer, egreedy)``: the greedy Q-value policy, the same with epsilon-greedy
     exploration, and the exploration module (call ``egreedy.step(frames)`` to anneal it);
     ``masked``: both choose among ``("agents", "action_mask")``'s legal actions only; ``prior``:
-    the values are the network's plus the path prior (in acting and in DQNLoss, which reads the
-    policy's values)."""
+    the values are the network's plus the path prior (DQNLoss reads the values of the policy it is
+    given, so the run gives it this policy only with ``path_prior_in="values"``)."""
     from torchrl.modules import EGreedyModule, QValueModule
 
     mask = MASK_KEY if masked else None

@@ -3,8 +3,8 @@
 ``phi`` is minus ``coef`` times a BFS distance: in the formation task (agents take any free target)
 the agent's distance to the nearest free target, or with ``task.path_to="assigned"`` to its
 assigned target (the assignment is part of the state), 0 once there is none (or it is
-unreachable); in the moving task (slots are fixed) the agent's distance to its own slot of the world's current stage, or with the guide
-(``move.guide="route"``) its lag from its guided slot (``MoveEnv.guide_lag``: L1, or the way inside
+unreachable); in the moving task (slots are fixed) the agent's distance to its own slot of the
+world's current stage, or with the guide (``move.guide="route"``) its lag from its guided slot (``MoveEnv.guide_lag``: L1, or the way inside
 the local view with ``move.guide_lag="way"``; the guide's
 reference is part of the state). Each is a function of the state, so the shaping keeps the optimal
 policies (Ng et al. 1999).
