@@ -1,9 +1,14 @@
-"""One table over seeds from ``scripts/map_suite.py --run`` folders (one folder per seed).
+"""Tables over seeds from ``scripts/map_suite.py --run`` folders (one seed per argument).
 
     python3 scripts/seed_table.py runs/suite-haq1-s0 runs/suite-haq1-s1 ... [--blocking]
+    python3 scripts/seed_table.py --rule dqn=runs/suite-dqn-s0,runs/suite-dqn-s1+runs/more-s1 \\
+        --rule dqn-shared=... --rule dqn-sie=...
 
-Per family: the success of every seed, their mean ± std (over seeds), and per seed the mean ratio of
-team steps to the lower bound over the maps it solved (docs/dqn.md).
+One seed may be spread over several folders joined by ``+`` (a family in two of them is refused).
+Without ``--rule``: per family, the success of every seed, their mean ± std (over seeds), and per
+seed the mean ratio of team steps to the lower bound over the maps it solved. With ``--rule``
+(``NAME=SEED,SEED,...``, repeated): per family, each rule's mean ± std and seed count, and Welch's
+test of every rule against ``dqn`` and ``dqn-shared`` where those rules are given (docs/dqn.md).
 """
 
 from __future__ import annotations
@@ -11,19 +16,28 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import warnings
 from pathlib import Path
 
 from swarmq_torch.sim.families import FAMILIES
+from swarmq_torch.sim.metrics import welch_t
+
+#: The rules every other rule is tested against, where given.
+BASELINES = ("dqn", "dqn-shared")
 
 
-def family_reports(folder: Path, blocking: bool) -> dict[str, dict]:
-    """``{family: report}`` of one suite folder (its ``<method>-<family>[-blocking].json``)."""
-    out = {}
-    for f in sorted(folder.glob("*.json")):
-        rep = json.loads(f.read_text())
-        if bool(rep.get("agent_blocking")) != blocking:
-            continue
-        out[str(rep["maps"])] = rep
+def family_reports(seed: str | Path, blocking: bool) -> dict[str, dict]:
+    """``{family: report}`` of one seed: its folders' ``<method>-<family>[-blocking].json``."""
+    out: dict[str, dict] = {}
+    for folder in str(seed).split("+"):
+        for f in sorted(Path(folder).glob("*.json")):
+            rep = json.loads(f.read_text())
+            if bool(rep.get("agent_blocking")) != blocking:
+                continue
+            name = str(rep["maps"])
+            if name in out:
+                raise SystemExit(f"seed {seed}: {name} is reported twice (in {f})")
+            out[name] = rep
     return out
 
 
@@ -32,27 +46,79 @@ def ratio(rep: dict) -> str:
     return f"{sum(r) / len(r):.2f}" if r else "-"
 
 
-def table(folders: list[Path], blocking: bool) -> str:
+def _ordered(names) -> list[str]:
+    order = {name: i for i, name in enumerate(FAMILIES)}
+    return sorted(names, key=lambda n: (order.get(n.split(":")[0], len(order)), n))
+
+
+def _successes(reps: list[dict], name: str) -> list[float]:
+    return [r[name]["success_rate"]["mean"] for r in reps if name in r]
+
+
+def _mean_sd(succ: list[float]) -> str:
+    sd = statistics.stdev(succ) if len(succ) > 1 else 0.0
+    return f"{statistics.mean(succ):.3f} ± {sd:.3f}"
+
+
+def table(folders: list, blocking: bool) -> str:
     reps = [family_reports(f, blocking) for f in folders]
     lines = ["| family | success per seed | mean ± std | team steps / bound on solved maps, per seed |",
              "|---|---|---|---|"]  # fmt: skip
-    order = {name: i for i, name in enumerate(FAMILIES)}
-    for name in sorted(reps[0], key=lambda n: (order.get(n.split(":")[0], len(order)), n)):
-        got = [r[name] for r in reps if name in r]
-        succ = [g["success_rate"]["mean"] for g in got]
-        sd = statistics.stdev(succ) if len(succ) > 1 else 0.0
-        lines.append(f"| {name} | {', '.join(f'{s:.2f}' for s in succ)} | "
-                     f"{statistics.mean(succ):.3f} ± {sd:.3f} | "
-                     f"{', '.join(ratio(g) for g in got)} |")  # fmt: skip
+    for name in _ordered(reps[0]):
+        succ = _successes(reps, name)
+        ratios = ", ".join(ratio(r[name]) for r in reps if name in r)
+        lines.append(f"| {name} | {', '.join(f'{s:.2f}' for s in succ)} | {_mean_sd(succ)} | "
+                     f"{ratios} |")  # fmt: skip
     return "\n".join(lines)
+
+
+def welch_p(a: list[float], b: list[float]) -> str:
+    """Welch's two-sided p as text: ``equal`` where both are constant and equal, ``-`` where a side
+    has under 2 seeds."""
+    if len(a) < 2 or len(b) < 2:
+        return "-"
+    if len(set(a)) == 1 and set(a) == set(b):
+        return "equal"
+    with warnings.catch_warnings():  # scipy warns when a side is (nearly) constant
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = welch_t(a, b)["p"]
+    return "-" if p is None else ("< 0.001" if p < 0.001 else f"{p:.3f}")
+
+
+def rule_table(rules: dict[str, list], blocking: bool) -> str:
+    """Per family: each rule's success (mean ± std over its seeds, n), then Welch's p of every other
+    rule against each baseline rule given."""
+    reps = {rule: [family_reports(s, blocking) for s in seeds] for rule, seeds in rules.items()}
+    bases = [b for b in BASELINES if b in rules]
+    tests = [(r, b) for b in bases for r in rules if r != b and not (r in bases and b == "dqn")]
+    head = [f"`{r}`" for r in rules] + [f"p, `{r}` vs `{b}`" for r, b in tests]
+    lines = ["| family | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    names = _ordered({n for rs in reps.values() for r in rs for n in r})
+    for name in names:
+        succ = {rule: _successes(rs, name) for rule, rs in reps.items()}
+        cells = [f"{_mean_sd(s)} ({len(s)})" if s else "n/a" for s in succ.values()]
+        cells += [welch_p(succ[r], succ[b]) for r, b in tests]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _rule(text: str) -> tuple[str, list[str]]:
+    name, sep, seeds = text.partition("=")
+    if not sep or not name or not seeds:
+        raise argparse.ArgumentTypeError(f"--rule: got {text!r}, expected NAME=SEED,SEED,...")
+    return name, seeds.split(",")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("folders", nargs="+", type=Path)
+    p.add_argument("folders", nargs="*", help="one seed each (FOLDER or FOLDER+FOLDER)")
+    p.add_argument("--rule", action="append", type=_rule, default=[],
+                   help="NAME=SEED,SEED,...: a method's seeds, for the comparison table")  # fmt: skip
     p.add_argument("--blocking", action="store_true", help="the agent-blocking reports")
     a = p.parse_args()
-    print(table(a.folders, a.blocking))
+    if bool(a.folders) == bool(a.rule):
+        p.error("give seed folders or --rule, one of the two")
+    print(rule_table(dict(a.rule), a.blocking) if a.rule else table(a.folders, a.blocking))
 
 
 if __name__ == "__main__":

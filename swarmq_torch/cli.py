@@ -69,7 +69,13 @@ def _add_common(p) -> None:
 
 
 def _add_family_options(p) -> None:
-    """Each family's own options, in a group of its own (``--help`` shows which apply to which)."""
+    """Each family's own options, in a group of its own (``--help`` shows which apply to which),
+    and ``--preset`` (each preset names its family)."""
+    p.add_argument(
+        "--preset",
+        help="a named set of config fields laid over --config, before --set ("
+        + presets.describe().replace("%", "%%") + "; docs/reproduction.md, docs/dqn.md)",
+    )  # fmt: skip
     for fam in registry.FAMILIES.values():
         names = ", ".join(m.name for m in registry.METHODS.values() if m.family is fam)
         g = p.add_argument_group(f"{fam.name} methods ({names})")
@@ -79,12 +85,6 @@ def _add_family_options(p) -> None:
             choices = getattr(checks.get(opt.field), "choices", None)
             g.add_argument(opt.flag, type=kind, dest=_dest(opt), choices=choices,
                            help=_help(fam.config, opt.field))  # fmt: skip
-        if fam.presets:
-            g.add_argument(
-                "--preset",
-                help="a named set of config fields laid over --config, before --set ("
-                + presets.describe().replace("%", "%%") + "; docs/reproduction.md)",
-            )  # fmt: skip
 
 
 def _dest(opt) -> str:
@@ -127,11 +127,7 @@ def build_config(args, base: dict | None = None, **fixed):
     d: dict = copy.deepcopy(base) if base else {}
     if getattr(args, "config", None):
         lay(flatten(load_config(args.config)).items())
-    preset = getattr(args, "preset", None)
-    if preset is not None and not fam.presets:
-        raise ValueError(f"preset: the presets hold tabular readings of the paper; {m.name} takes "
-                         "--config and --set")  # fmt: skip
-    presets.apply_preset(d, preset)
+    presets.apply_preset(d, getattr(args, "preset", None), fam.name, m.name)
     opts = {"seed": "seed", "device": "device", "threads": "threads", "agents": "task.world.agents",
             "train_task": "task.kind"}  # fmt: skip
     lay(
@@ -225,8 +221,13 @@ def cmd_evaluate(args) -> int:
             move = {"start": args.move_start, "waypoints": _points(args.waypoints, "waypoints")}
         elif args.move_start != "formed" or args.waypoints:
             raise ValueError("task: --move-start and --waypoints apply to --task move only")
+        retrain = None
+        if args.retrain_episodes is not None:
+            retrain = {"episodes": args.retrain_episodes, "seed": args.seed}
+        elif args.policy == "sql-sie":
+            retrain = {"seed": args.seed}
         rep = evaluate_policy(args.policy, args.maps, args.n_maps, bool(args.agent_blocking),
-                              task=args.task, route=route, move=move)  # fmt: skip
+                              task=args.task, route=route, move=move, retrain=retrain)  # fmt: skip
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed,
@@ -378,13 +379,14 @@ def make_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="greedy episodes of a trained run on maps: success, team "
                         "steps, sum of costs, gap")  # fmt: skip
     ev.add_argument("--run", help="run folder written by swarmq train")
-    ev.add_argument("--policy", choices=["planner", "target-path", "assigned-path", "shortest",
-                                         "leader", "sql-move", "guided"],
+    ev.add_argument("--policy", choices=["planner", "target-path", "assigned-path", "sql-sie",
+                                         "shortest", "leader", "sql-move", "guided"],
                     help="a policy that needs no run: planner (--task form: bottleneck "
                     "assignment + BFS paths in the env under the world's rules); target-path "
                     "(--task form: each agent along a shortest path to its nearest free target, "
                     "the task.target_path feature); assigned-path (--task form: the same to its "
-                    "assigned target, task.path_to=assigned); shortest, leader "
+                    "assigned target, task.path_to=assigned); sql-sie (--task form: SQL-SIE "
+                    "trained on each map first, 1 trial, --retrain-episodes); shortest, leader "
                     "(--task move: independent shortest paths; leader-follower); sql-move (--task "
                     "move: leader-follower on a route learned per map by K explorers with SIE "
                     "sharing; docs/moving.md); guided (--task move: every agent follows its slot "
@@ -405,7 +407,7 @@ def make_parser() -> argparse.ArgumentParser:
                     help="deep runs: act at random with this probability (0: greedy, the default); "
                     "breaks the deterministic loops of a greedy network (docs/dqn.md)")  # fmt: skip
     ev.add_argument("--seed", type=_int_ge(0), default=0,
-                    help="seed of those random actions, and of sql-move's explorers")  # fmt: skip
+                    help="seed of those random actions, of sql-move's explorers and of sql-sie's training")  # fmt: skip
     ev.add_argument("--action-mask", action="store_true",
                     help="deep runs: act only among the env's legal actions (no move into a wall), "
                     "whatever the run was trained with (DQNConfig.action_mask)")  # fmt: skip
@@ -413,6 +415,8 @@ def make_parser() -> argparse.ArgumentParser:
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
     ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "
                     "lower-left corners 'x,y;x,y' (each region the ROI's size)")  # fmt: skip
+    ev.add_argument("--retrain-episodes", type=_int_ge(1),
+                    help="--policy sql-sie: training episodes per map (default 4000)")  # fmt: skip
     ev.add_argument("--route-episodes", type=_int_ge(1),
                     help="sql-move: episodes of route learning per map (default 100)")  # fmt: skip
     ev.add_argument("--route-sharing", choices=["sie", "none"], default="sie",

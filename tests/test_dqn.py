@@ -636,3 +636,47 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
         (d / "dqn-shared-maze.json").write_text(json.dumps(rep))
     table = seeds.table([tmp_path / "suite-s0", tmp_path / "suite-s1"], blocking=False)
     assert table.splitlines()[-1] == "| maze | 1.00, 0.75 | 0.875 ± 0.177 | 2.60, 1.20 |"
+    # One seed over two folders; a family reported twice in one seed is refused.
+    (tmp_path / "more").mkdir()
+    rep["maps"] = "rooms"
+    (tmp_path / "more" / "dqn-shared-rooms.json").write_text(json.dumps(rep))
+    joined = seeds.family_reports(f"{tmp_path / 'suite-s1'}+{tmp_path / 'more'}", blocking=False)
+    assert sorted(joined) == ["maze", "rooms"]
+    with pytest.raises(SystemExit, match="maze is reported twice"):
+        seeds.family_reports(f"{tmp_path / 'suite-s1'}+{tmp_path / 'suite-s1'}", blocking=False)
+    s0, s1 = str(tmp_path / "suite-s0"), str(tmp_path / "suite-s1")
+    rules = seeds.rule_table({"dqn": [s1, s1], "dqn-shared": [s0, s1], "dqn-sie": [s0, s0]}, False)
+    head, _, maze = rules.splitlines()
+    assert (
+        head.count("p, ") == 3 and "`dqn-sie` vs `dqn`" in head and "`dqn` vs `dqn-shared`" in head
+    )
+    assert maze == (
+        "| maze | 0.750 ± 0.000 (2) | 0.875 ± 0.177 (2) | 1.000 ± 0.000 (2) | < 0.001 "
+        "| 0.500 | 0.500 |"
+    )
+    assert (
+        seeds.welch_p([1.0, 1.0], [1.0, 1.0]) == "equal" and seeds.welch_p([1.0], [0.5, 1]) == "-"
+    )
+
+
+def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
+    """``--preset suite`` builds the config of the long ``--set`` command the 5-seed table of
+    docs/dqn.md was trained with, field for field (threads aside: a machine setting)."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from swarmq_torch.cli import build_config, make_parser
+
+    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
+    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
+                     r"--out runs/haq1-maze-s\$s)`", doc).group(1)  # fmt: skip
+    argv = shlex.split(line.replace("$s", "3"))[3:]
+    recipe = build_config(make_parser().parse_args(argv)).to_dict()
+    argv = ["train", "--method", "dqn-shared", "--seed", "3", "--preset", "suite", "--threads",
+            "1", "--out", "x"]  # fmt: skip
+    preset = build_config(make_parser().parse_args(argv)).to_dict()
+    assert preset == recipe
+    assert preset != DQNConfig(seed=3, threads=1).to_dict()
+    argv[-2:-2] = ["--set", "path_prior=0.3"]
+    assert build_config(make_parser().parse_args(argv)).path_prior == 0.3

@@ -31,7 +31,14 @@ from swarmq_torch.sim.families import (
 from swarmq_torch.sim.maps import load_maps
 from swarmq_torch.sim.optimum import exact_optimum
 from swarmq_torch.sim.task import TaskConfig
-from swarmq_torch.sim.world import World, bfs, parse_ascii, validate_world
+from swarmq_torch.sim.world import (
+    World,
+    WorldConfig,
+    bfs,
+    make_world,
+    parse_ascii,
+    validate_world,
+)
 
 
 def test_split_seeds_are_disjoint_and_inside_their_ranges():
@@ -52,6 +59,7 @@ def test_every_family_draws_solvable_maps_the_same_every_time(name):
         validate_world(w)  # every start and target reachable
         assert w.lower_bound() > 0 and w.meta["family"] == name and w.meta["index"] == i
         assert w == family_map(name, "heldout", i)
+        assert make_world(WorldConfig.from_dict(w.to_config())) == w  # what sql-sie retrains on
     assert ws[0] != family_map(name, "validation", 0)
     lay = FAMILIES[name].layout
     assert (ws[0].width, ws[0].height, ws[0].n_agents) == (lay.width, lay.height, lay.agents)
@@ -331,3 +339,23 @@ def test_the_target_path_follower_solves_mazes_within_the_bound_bracket(policy):
 
     with pytest.raises(ValueError, match="target_path"):
         PathFollower().bind(FormationEnv(family_map("maze", "validation", 0)))
+
+
+def test_sql_sie_retrained_on_each_map_learns_there_and_reports_its_seconds(tmp_path):
+    """``--policy sql-sie``: SQL-SIE trained on the map itself (1 trial) before its greedy
+    episode; more episodes reach the bound, every map reports its training seconds, and the
+    option is refused where it does not apply."""
+    (tmp_path / "m.txt").write_text("......T\n..#..T.\nA.#....\nA......\n")
+    maps = str(tmp_path / "m.txt")
+    short, long = (evaluate_policy("sql-sie", maps, retrain={"episodes": e, "seed": 3},
+                                   max_steps=60) for e in (1, 300))  # fmt: skip
+    row = long["per_map"][0]
+    assert row["team_steps"] == row["lower_bound"] == 8.0 and row["success_rate"] == 1.0
+    assert short["per_map"][0]["team_steps"] > 8.0 and row["train_s"] > 0
+    assert long["retrain"] == {"method": "sql-sie", "episodes": 300, "seed": 3}
+    assert long["train_s"]["n"] == 1
+    for kw, match in (({"policy": "planner", "retrain": {"episodes": 5}}, "retrain: applies to"),
+                      ({"policy": "sql-sie", "retrain": {"episodes": 0}}, "retrain.episodes"),
+                      ({"policy": "sql-sie", "retrain": {}, "task": "move"}, "retrain")):  # fmt: skip
+        with pytest.raises(ConfigError, match=match):
+            evaluate_policy(maps=maps, max_steps=60, **kw)

@@ -217,10 +217,12 @@ def test_objective_is_zero_at_the_paper_and_relative_otherwise():
 def test_every_preset_resolves_to_its_documented_fields_and_cites_each():
     from swarmq_torch.study.presets import PRESETS, apply_preset
 
-    assert "paper-closest" in PRESETS
+    from swarmq_torch.learn.registry import FAMILIES
+
+    assert "paper-closest" in PRESETS and "suite" in PRESETS
     for p in PRESETS.values():
         assert set(p.fields) == set(p.cites) and all(p.cites.values())
-        cfg = TrainConfig.from_dict(apply_preset({}, p.name))
+        cfg = FAMILIES[p.family].config.from_dict(apply_preset({}, p.name, p.family))
         flat = cfg.to_dict()
         for k, v in p.fields.items():
             d = flat
@@ -271,7 +273,19 @@ def test_the_help_lists_the_presets(capsys):
 
     with pytest.raises(SystemExit):
         make_parser().parse_args(["train", "--help"])
-    assert "paper-closest" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "paper-closest (tabular)" in out and "suite (deep)" in out
+
+
+def test_a_preset_of_another_family_is_refused_naming_both():
+    from swarmq_torch.cli import build_config, make_parser
+
+    for method, preset, other in (("dqn-sie", "paper-closest", "suite"),
+                                  ("sql-sie", "suite", "paper-closest")):  # fmt: skip
+        args = make_parser().parse_args(["train", "--method", method, "--preset", preset,
+                                         "--out", "x"])  # fmt: skip
+        with pytest.raises(ConfigError, match=f"--preset: '{preset}' is a preset of .*{other}"):
+            build_config(args)
 
 
 # --------------------------------------------------------------------------- the study, small

@@ -53,8 +53,6 @@ class Family:
     checkpoint_field: str
     #: Its own command-line options (``swarmq train --help`` groups them by family).
     options: tuple[Option, ...] = ()
-    #: Whether ``--preset`` (named sets of tabular fields, study/presets.py) applies.
-    presets: bool = False
     #: The map set ``swarmq evaluate`` uses when none is named.
     default_maps: str = "train"
     #: ``"module:attr"``: ``(config) -> {file name: text}``, files the run folder gets at the start
@@ -118,7 +116,6 @@ TABULAR = Family(
         Option("--episodes", "episodes"),
         Option("--backend", "backend", "str"),
     ),
-    presets=True,
 )
 DEEP = Family(
     name="deep",

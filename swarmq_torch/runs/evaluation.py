@@ -88,15 +88,16 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
 def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = None,
                     agent_blocking: bool = False, max_steps: int = 1000,
                     task: str = "form", route: dict | None = None,
-                    move: dict | None = None) -> dict:  # fmt: skip
+                    move: dict | None = None, retrain: dict | None = None) -> dict:  # fmt: skip
     """``swarmq evaluate --policy NAME``: one episode of a policy that needs no training on every
     map of ``maps``, each shape in its own env, under the paper's step limit (1000). ``task``
     ``form`` (the planner; maps default ``paper``: a family ``NAME[:SPLIT]``, ``paper`` or a PATH)
     or ``move`` (``shortest``, ``leader`` or ``sql-move``, which learns a route on every map first,
     with ``route`` the fields of its ``RouteConfig``; maps default ``move-50-16``, a moving-task set
     or a family, :mod:`swarmq_torch.sim.moving`; ``move``: the fields of its ``MoveConfig``, e.g.
-    ``{"start": "base", "waypoints": [[20, 30]]}``). ``wall_s``: the seconds it took, learning
-    included."""
+    ``{"start": "base", "waypoints": [[20, 30]]}``). ``sql-sie`` (form) is SQL-SIE trained on
+    every map first, ``retrain`` its ``{"episodes": E, "seed": S}`` (default 4000 and 0; every map's
+    training seconds are its ``train_s``). ``wall_s``: the seconds it took, learning included."""
     import time
 
     t0 = time.perf_counter()
@@ -111,7 +112,9 @@ def evaluate_policy(policy: str, maps: str | None = None, n_maps: int | None = N
     for name, v in (("route", route), ("move", move)):
         if v is not None and task != "move":
             raise _err(name, "applies to --task move only")
-    extra = {"route": route, "move": move} if task == "move" else {}
+    if retrain is not None and task != "form":
+        raise _err("retrain", "applies to --task form only")
+    extra = {"route": route, "move": move} if task == "move" else {"retrain": retrain}
     worlds, rows, spec, metrics, info = run(policy, maps, n_maps, bool(agent_blocking), max_steps,
                                             **extra)  # fmt: skip
     per_map = [{"map": i, "seed": int(w.seed), **r} for i, (w, r) in enumerate(zip(worlds, rows))]
@@ -143,7 +146,14 @@ def unsolvable_under_blocking(worlds) -> list[int]:
             if w is not None and sealed_targets(w.obstacles, w.starts, w.targets).any()]  # fmt: skip
 
 
-def _form_policy(policy, maps, n_maps, blocking, max_steps):
+#: The learned baselines of the form task: the tabular method retrained on every map (one trial)
+#: before its greedy episode there (``swarmq evaluate --policy sql-sie``).
+RETRAINED = ("sql-sie",)
+#: Episodes of that training per map when none are given (the README's main job per trial).
+RETRAIN_EPISODES = 4000
+
+
+def _form_policy(policy, maps, n_maps, blocking, max_steps, retrain=None):
     from swarmq_torch.envs.planner import POLICIES
     from swarmq_torch.envs.rollout import greedy_episodes
     from swarmq_torch.sim.dynamics import sql_rewards
@@ -151,21 +161,56 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps):
     from swarmq_torch.sim.metrics import EVAL_METRICS
     from swarmq_torch.sim.task import TaskConfig
 
-    if policy not in POLICIES:
+    if policy not in POLICIES and policy not in RETRAINED:
         raise _err("policy", f"{policy!r} is no policy of the form task; policies: "
-                             f"{', '.join(POLICIES)}")  # fmt: skip
+                             f"{', '.join((*POLICIES, *RETRAINED))}")  # fmt: skip
+    if retrain is not None and policy not in RETRAINED:
+        raise _err("retrain", f"applies to {', '.join(RETRAINED)} only, not to {policy}")
     spec = maps or "paper"
     # The path followers read the env's target path, the planner its own BFS fields.
     task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell",
-                      **POLICIES[policy].task)  # fmt: skip
+                      **getattr(POLICIES.get(policy), "task", {}))  # fmt: skip
     task = task.resolved(sql_rewards(), "free")
     worlds = task.map_set(spec, n_maps)
+    if policy in RETRAINED:
+        info = {"retrain": {"method": policy, **(retrain or {})}}
+        info["retrain"].setdefault("episodes", RETRAIN_EPISODES)
+        info["retrain"].setdefault("seed", 0)
+        rows = [_retrained_row(w, task, **info["retrain"]) for w in worlds]
+        return worlds, rows, spec, (*EVAL_METRICS, "train_s"), info
     rows: list[dict] = [{}] * len(worlds)
     for _shape, idx in group_by_shape(worlds).items():
         part = [worlds[i] for i in idx]
         for i, r in zip(idx, greedy_episodes(POLICIES[policy](), part, task)):
             rows[i] = r
     return worlds, rows, spec, EVAL_METRICS, {}
+
+
+def _retrained_row(world, task, method: str, episodes: int, seed: int) -> dict:
+    """The metrics of ``method`` trained on ``world`` alone (1 trial of ``episodes``, under
+    ``task``'s step limit and blocking rule), then one greedy episode there; ``train_s``: the
+    seconds of that training."""
+    import time
+
+    from swarmq_torch.learn import registry
+    from swarmq_torch.runs.lifecycle import train
+    from swarmq_torch.sim.metrics import map_row
+
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise _err("retrain.episodes", f"must be an integer >= 1, got {episodes!r}")
+    fam = registry.method(method, "policy").family
+    cfg = fam.config.from_dict({
+        "method": method, "trials": 1, "episodes": episodes, "seed": seed, "eval_episodes": 1,
+        "task": {"world": world.to_config(), "max_steps": task.max_steps,
+                 "agent_blocking": task.agent_blocking},
+    })  # fmt: skip
+    t0 = time.perf_counter()
+    ev = train(cfg).evaluation
+    row = map_row(world, float(ev["success"].double().mean()),
+                  float(ev["on_targets"].double().mean()) / world.n_agents,
+                  float(ev["team_steps"].double().mean()),
+                  float(ev["agent_steps"].double().mean()))  # fmt: skip
+    return {**row, "train_s": round(time.perf_counter() - t0, 3)}
 
 
 def _move_policy(policy, maps, n_maps, blocking, max_steps, route=None, move=None):

@@ -269,6 +269,16 @@ class World:
             "seed": self.seed,
         }
 
+    def to_config(self) -> dict:
+        """The :class:`WorldConfig` fields (a dict) that build this world again: its grid inline, its
+        starts, targets, base and ROI explicit (``make_world`` of it equals ``self``)."""
+        return {
+            "width": self.width, "height": self.height, "agents": self.n_agents,
+            "formation": "explicit", "targets": self.targets.tolist(),
+            "starts": self.starts.tolist(), "base": list(self.base), "roi": list(self.roi),
+            "ascii_map": self.to_dict()["obstacles"], "seed": int(self.seed),
+        }  # fmt: skip
+
     @classmethod
     def from_dict(cls, d: dict) -> World:
         """A world from :meth:`to_dict`'s form, every entry checked first (integers that are

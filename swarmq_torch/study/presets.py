@@ -1,7 +1,9 @@
 """Presets: named sets of config fields (dotted keys), laid over the defaults before ``--set``.
 
-Each field of a preset says where the paper allows it (its sentence) or that the paper leaves it
-unstated. The defaults themselves stay the plain reading (docs/methods.md).
+A preset belongs to one family of methods (learn/registry.py). Each field of a tabular preset says
+where the paper allows it (its sentence) or that the paper leaves it unstated; each field of a deep
+preset says which measurement chose it (docs/dqn.md). The defaults themselves stay the plain reading
+(docs/methods.md), and the deep defaults stay the config the regression pins hold.
 """
 
 from __future__ import annotations
@@ -18,8 +20,11 @@ class Preset:
     summary: str
     #: ``{dotted field: value}``
     fields: dict
-    #: ``{dotted field: the paper's sentence that allows the value, or "unstated"}``
+    #: ``{dotted field: why}``: the paper's sentence that allows the value, or "unstated" (tabular);
+    #: the measurement that chose it (deep).
     cites: dict
+    #: The family (``registry.FAMILIES``) whose methods take it.
+    family: str = "tabular"
 
 
 PRESETS: dict[str, Preset] = {}
@@ -33,17 +38,23 @@ def register(p: Preset) -> Preset:
     return p
 
 
-def apply_preset(d: dict, name: str | None) -> dict:
-    """``d`` (a config dict) with preset ``name`` laid over it (in place; returned)."""
+def apply_preset(d: dict, name: str | None, family: str = "tabular", method: str = "") -> dict:
+    """``d`` (a config dict of ``family``) with preset ``name`` laid over it (in place; returned).
+    A preset of another family is refused, naming ``--preset`` and the method."""
     if name is None:
         return d
     if name not in PRESETS:
         raise err("--preset", f"got {name!r}, allowed values are {', '.join(map(repr, PRESETS))}")
-    return apply_overrides(d, copy.deepcopy(PRESETS[name].fields))
+    p = PRESETS[name]
+    if p.family != family:
+        ours = [q.name for q in PRESETS.values() if q.family == family]
+        raise err("--preset", f"{name!r} is a preset of the {p.family} methods; {method or family} "
+                  f"takes {', '.join(map(repr, ours)) or 'none'}")  # fmt: skip
+    return apply_overrides(d, copy.deepcopy(p.fields))
 
 
 def describe() -> str:
-    return "; ".join(f"{p.name}: {p.summary}" for p in PRESETS.values())
+    return "; ".join(f"{p.name} ({p.family}): {p.summary}" for p in PRESETS.values())
 
 
 #: Found by ``swarmq reproduce sensitivity`` (docs/reproduction.md, "Fidelity sweeps"): the finalist
@@ -62,5 +73,46 @@ register(
             "all targets occupied ... The number of actions of the last agent to finish the goal is "
             "considered as mission completion time for team' (a failed episode has no such time)",
         },
+    )
+)
+
+
+#: The recipe of docs/dqn.md ("The assigned target path and the path prior"): chosen on validation
+#: maps only (seed 0 pilots), then measured on 100 held-out maps per family over 5 seeds.
+_SUITE_WHY = "docs/dqn.md, 'The assigned target path and the path prior': "
+register(
+    Preset(
+        "suite",
+        "the deep recipe that solves the map suite zero-shot: the target path to the assigned "
+        "target, the last move, the action mask, path_prior=1.0, trained on mazes, 200 000 frames",
+        {
+            "frames": 200000,
+            "task.target_path": True,
+            "task.last_move": True,
+            "task.path_to": "assigned",
+            "path_prior": 1.0,
+            "action_mask": True,
+            "eps_frames": 100000,
+            "task.maps.families": "maze",
+            "task.max_steps": 600,
+            "eval_maps": 20,
+        },
+        {
+            "frames": _SUITE_WHY + "the 5-seed table is at 200 000 frames (2-4 minutes here)",
+            "task.target_path": _SUITE_WHY + "a planner feature (a shortest path's moves); the "
+            "action-mask recipe without it solved no maze or rooms map over 5 seeds",
+            "task.last_move": _SUITE_WHY + "in every pilot's observation",
+            "task.path_to": _SUITE_WHY + "the assigned target lifts mazes from 0.05 to 0.30-0.50",
+            "path_prior": _SUITE_WHY + "HAQL xi 0.1 / 0.3 / 1.0 gave validation means 0.72 / 0.89 "
+            "/ 0.99",
+            "action_mask": _SUITE_WHY + "no move into a wall; alone it lifted the default "
+            "network's held-out success to 0.98",
+            "eps_frames": _SUITE_WHY + "epsilon reaches its floor at half the frames",
+            "task.maps.families": _SUITE_WHY + "with the prior, mazes beat the mixture on "
+            "validation (0.65 against 0.20 in the values form); HAQL was piloted on mazes only",
+            "task.max_steps": _SUITE_WHY + "maze bounds average 249 team steps; 600 leaves room",
+            "eval_maps": _SUITE_WHY + "the run's own held-out check, 20 maps",
+        },
+        family="deep",
     )
 )
