@@ -680,3 +680,22 @@ def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
     assert preset != DQNConfig(seed=3, threads=1).to_dict()
     argv[-2:-2] = ["--set", "path_prior=0.3"]
     assert build_config(make_parser().parse_args(argv)).path_prior == 0.3
+
+
+def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
+    """``scripts/curves.py``: per rule, the success of the episodes ending in each frame bin, mean
+    and std over seeds, over the bins every seed reached; and its figure."""
+    _, curves = load_script("curves")
+    rows = {"a": [(10, 0), (15, 1), (30, 1)], "b": [(12, 0), (25, 0)]}
+    for name, eps in rows.items():
+        (tmp_path / name).mkdir()
+        lines = ["episode,frames,world,team_steps,success,on_targets"]
+        lines += [f"{i},{f},0,5,{s},1" for i, (f, s) in enumerate(eps)]
+        (tmp_path / name / "episodes.csv").write_text("\n".join(lines) + "\n")
+    got = curves.rule_curves({"r": [str(tmp_path / "a"), str(tmp_path / "b")]}, width=20)
+    assert list(got["r"]) == [20, 40]
+    assert got["r"][20] == pytest.approx((0.25, 0.3535534, 2))
+    assert got["r"][40] == (0.5, pytest.approx(0.7071068), 2)
+    assert curves.table(got).splitlines()[2] == "| 20 | 0.25 ± 0.35 |"
+    curves.draw(got, tmp_path / "c.png", "t")
+    assert (tmp_path / "c.png").stat().st_size > 0

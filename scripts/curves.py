@@ -1,0 +1,103 @@
+"""Learning curves of deep runs grouped by rule: training success per frame bin, mean ± std over
+the rule's seeds (from each run's ``episodes.csv``).
+
+    python3 scripts/curves.py --rule dqn=runs/a-s0,runs/a-s1 --rule dqn-sie=runs/b-s0,runs/b-s1 \\
+        --bin 20000 --out docs/figures/curves.png
+
+Prints a Markdown table (success per bin, per rule) and, with ``--out``, draws the figure.
+An episode counts in the bin of the frame count at which it ended.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+from pathlib import Path
+
+
+def binned_success(run: str | Path, width: int) -> dict[int, float]:
+    """``{bin end frame: success rate of the episodes that ended in that bin}`` of one run."""
+    sums: dict[int, list[int]] = {}
+    with open(Path(run) / "episodes.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            end = -(-int(row["frames"]) // width) * width
+            sums.setdefault(end, []).append(int(row["success"]))
+    return {b: sum(v) / len(v) for b, v in sorted(sums.items())}
+
+
+def rule_curves(rules: dict[str, list[str]], width: int) -> dict[str, dict[int, tuple]]:
+    """``{rule: {bin: (mean, std, n seeds)}}`` over the bins every seed of the rule reached."""
+    out = {}
+    for rule, runs in rules.items():
+        per = [binned_success(r, width) for r in runs]
+        bins = sorted(set.intersection(*(set(p) for p in per)))
+        out[rule] = {}
+        for b in bins:
+            v = [p[b] for p in per]
+            out[rule][b] = (statistics.mean(v), statistics.stdev(v) if len(v) > 1 else 0.0, len(v))
+    return out
+
+
+def table(curves: dict[str, dict[int, tuple]], every: int = 1) -> str:
+    bins = sorted({b for c in curves.values() for b in c})[::every]
+    lines = ["| frames | " + " | ".join(f"`{r}`" for r in curves) + " |",
+             "|---|" + "---|" * len(curves)]  # fmt: skip
+    for b in bins:
+        cells = [f"{c[b][0]:.2f} ± {c[b][1]:.2f}" if b in c else "-" for c in curves.values()]
+        lines.append(f"| {b:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def draw(curves: dict[str, dict[int, tuple]], out: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for rule, c in curves.items():
+        x = list(c)
+        m = [c[b][0] for b in x]
+        s = [c[b][1] for b in x]
+        n = max(v[2] for v in c.values())
+        ax.plot(x, m, label=f"{rule} ({n} seeds)")
+        ax.fill_between(x, [a - d for a, d in zip(m, s)], [a + d for a, d in zip(m, s)], alpha=0.2)
+    ax.set_xlabel("frames (world steps)")
+    ax.set_ylabel("training success (episodes ending in the bin)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _rule(text: str) -> tuple[str, list[str]]:
+    name, sep, runs = text.partition("=")
+    if not sep or not name or not runs:
+        raise argparse.ArgumentTypeError(f"--rule: got {text!r}, expected NAME=RUN,RUN,...")
+    return name, runs.split(",")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rule", action="append", type=_rule, required=True,
+                   help="NAME=RUN,RUN,...: a rule's run folders (one per seed)")  # fmt: skip
+    p.add_argument("--bin", type=int, default=20_000, help="frames per bin")
+    p.add_argument("--every", type=int, default=1, help="print every N-th bin")
+    p.add_argument("--title", default="training success over frames")
+    p.add_argument("--out", type=Path, help="PNG to draw")
+    a = p.parse_args()
+    if a.bin < 1 or a.every < 1:
+        p.error("--bin and --every must be >= 1")
+    curves = rule_curves(dict(a.rule), a.bin)
+    print(table(curves, a.every))
+    if a.out:
+        draw(curves, a.out, a.title)
+        print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
