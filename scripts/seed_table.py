@@ -7,8 +7,9 @@
 One seed may be spread over several folders joined by ``+`` (a family in two of them is refused).
 Without ``--rule``: per family, the success of every seed, their mean ± std (over seeds), and per
 seed the mean ratio of team steps to the lower bound over the maps it solved. With ``--rule``
-(``NAME=SEED,SEED,...``, repeated): per family, each rule's mean ± std and seed count, and Welch's
-test of every rule against ``dqn`` and ``dqn-shared`` where those rules are given (docs/dqn.md).
+(``NAME=SEED,SEED,...``, repeated): per family, each rule's success (or, with ``--metric ratio``,
+its team steps / bound on the maps it solved) as mean ± std and seed count, and Welch's test of
+every rule against ``dqn`` and ``dqn-shared`` where those rules are given (docs/dqn.md).
 """
 
 from __future__ import annotations
@@ -55,6 +56,17 @@ def _successes(reps: list[dict], name: str) -> list[float]:
     return [r[name]["success_rate"]["mean"] for r in reps if name in r]
 
 
+def _ratios(reps: list[dict], name: str) -> list[float]:
+    """Per seed, the mean ratio of team steps to the bound over the maps it solved (seeds that
+    solved none are left out)."""
+    return [float(ratio(r[name])) for r in reps if name in r and ratio(r[name]) != "-"]
+
+
+#: What ``rule_table`` compares: ``{--metric: (per-seed values, what the table's cells are)}``.
+METRICS = {"success": (_successes, "success"),
+           "ratio": (_ratios, "team steps / bound on solved maps")}  # fmt: skip
+
+
 def _mean_sd(succ: list[float]) -> str:
     sd = statistics.stdev(succ) if len(succ) > 1 else 0.0
     return f"{statistics.mean(succ):.3f} ± {sd:.3f}"
@@ -85,9 +97,10 @@ def welch_p(a: list[float], b: list[float]) -> str:
     return "-" if p is None else ("< 0.001" if p < 0.001 else f"{p:.3f}")
 
 
-def rule_table(rules: dict[str, list], blocking: bool) -> str:
-    """Per family: each rule's success (mean ± std over its seeds, n), then Welch's p of every other
-    rule against each baseline rule given."""
+def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success") -> str:
+    """Per family: each rule's ``metric`` (``METRICS``: mean ± std over its seeds, n), then Welch's
+    p of every other rule against each baseline rule given."""
+    values = METRICS[metric][0]
     reps = {rule: [family_reports(s, blocking) for s in seeds] for rule, seeds in rules.items()}
     bases = [b for b in BASELINES if b in rules]
     tests = [(r, b) for b in bases for r in rules if r != b and not (r in bases and b == "dqn")]
@@ -95,7 +108,7 @@ def rule_table(rules: dict[str, list], blocking: bool) -> str:
     lines = ["| family | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
     names = _ordered({n for rs in reps.values() for r in rs for n in r})
     for name in names:
-        succ = {rule: _successes(rs, name) for rule, rs in reps.items()}
+        succ = {rule: values(rs, name) for rule, rs in reps.items()}
         cells = [f"{_mean_sd(s)} ({len(s)})" if s else "n/a" for s in succ.values()]
         cells += [welch_p(succ[r], succ[b]) for r, b in tests]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -115,10 +128,15 @@ def main() -> None:
     p.add_argument("--rule", action="append", type=_rule, default=[],
                    help="NAME=SEED,SEED,...: a method's seeds, for the comparison table")  # fmt: skip
     p.add_argument("--blocking", action="store_true", help="the agent-blocking reports")
+    p.add_argument("--metric", choices=list(METRICS), default="success",
+                   help="with --rule: what the rules are compared on")  # fmt: skip
     a = p.parse_args()
     if bool(a.folders) == bool(a.rule):
         p.error("give seed folders or --rule, one of the two")
-    print(rule_table(dict(a.rule), a.blocking) if a.rule else table(a.folders, a.blocking))
+    if a.rule:
+        print(rule_table(dict(a.rule), a.blocking, a.metric))
+    else:
+        print(table(a.folders, a.blocking))
 
 
 if __name__ == "__main__":

@@ -657,6 +657,8 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
     assert (
         seeds.welch_p([1.0, 1.0], [1.0, 1.0]) == "equal" and seeds.welch_p([1.0], [0.5, 1]) == "-"
     )
+    by_ratio = seeds.rule_table({"dqn": [s0, s1], "dqn-sie": [s1, s1]}, False, metric="ratio")
+    assert by_ratio.splitlines()[-1] == "| maze | 1.900 ± 0.990 (2) | 1.200 ± 0.000 (2) | 0.500 |"
 
 
 def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():

@@ -215,9 +215,8 @@ def test_objective_is_zero_at_the_paper_and_relative_otherwise():
 
 
 def test_every_preset_resolves_to_its_documented_fields_and_cites_each():
-    from swarmq_torch.study.presets import PRESETS, apply_preset
-
     from swarmq_torch.learn.registry import FAMILIES
+    from swarmq_torch.study.presets import PRESETS, apply_preset
 
     assert "paper-closest" in PRESETS and "suite" in PRESETS
     for p in PRESETS.values():
