@@ -359,3 +359,13 @@ def test_sql_sie_retrained_on_each_map_learns_there_and_reports_its_seconds(tmp_
                       ({"policy": "sql-sie", "retrain": {}, "task": "move"}, "retrain")):  # fmt: skip
         with pytest.raises(ConfigError, match=match):
             evaluate_policy(maps=maps, max_steps=60, **kw)
+    from swarmq_torch.cli import main
+
+    out = tmp_path / "sie.json"
+    assert main(["evaluate", "--policy", "sql-sie", "--maps", maps, "--retrain-episodes", "20",
+                 "--seed", "1", "--out", str(out)]) == 0  # fmt: skip
+    assert json.loads(out.read_text())["retrain"] == {
+        "method": "sql-sie",
+        "episodes": 20,
+        "seed": 1,
+    }
