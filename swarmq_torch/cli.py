@@ -407,7 +407,8 @@ def make_parser() -> argparse.ArgumentParser:
                     help="deep runs: act at random with this probability (0: greedy, the default); "
                     "breaks the deterministic loops of a greedy network (docs/dqn.md)")  # fmt: skip
     ev.add_argument("--seed", type=_int_ge(0), default=0,
-                    help="seed of those random actions, of sql-move's explorers and of sql-sie's training")  # fmt: skip
+                    help="seed of those random actions, of sql-move's explorers and of sql-sie's "
+                    "training")  # fmt: skip
     ev.add_argument("--action-mask", action="store_true",
                     help="deep runs: act only among the env's legal actions (no move into a wall), "
                     "whatever the run was trained with (DQNConfig.action_mask)")  # fmt: skip

@@ -356,6 +356,7 @@ def test_sql_sie_retrained_on_each_map_learns_there_and_reports_its_seconds(tmp_
     assert long["train_s"]["n"] == 1
     for kw, match in (({"policy": "planner", "retrain": {"episodes": 5}}, "retrain: applies to"),
                       ({"policy": "sql-sie", "retrain": {"episodes": 0}}, "retrain.episodes"),
+                      ({"policy": "sql-sie", "retrain": {"epsiodes": 5}}, "retrain: unknown field"),
                       ({"policy": "sql-sie", "retrain": {}, "task": "move"}, "retrain")):  # fmt: skip
         with pytest.raises(ConfigError, match=match):
             evaluate_policy(maps=maps, max_steps=60, **kw)

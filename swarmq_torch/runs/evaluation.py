@@ -173,6 +173,9 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps, retrain=None):
     task = task.resolved(sql_rewards(), "free")
     worlds = task.map_set(spec, n_maps)
     if policy in RETRAINED:
+        unknown = sorted(set(retrain or {}) - {"episodes", "seed"})
+        if unknown:
+            raise _err("retrain", f"unknown field {unknown[0]!r}; fields: episodes, seed")
         info = {"retrain": {"method": policy, **(retrain or {})}}
         info["retrain"].setdefault("episodes", RETRAIN_EPISODES)
         info["retrain"].setdefault("seed", 0)
