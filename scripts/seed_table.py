@@ -9,7 +9,8 @@ Without ``--rule``: per family, the success of every seed, their mean ± std (ov
 seed the mean ratio of team steps to the lower bound over the maps it solved. With ``--rule``
 (``NAME=SEED,SEED,...``, repeated): per family, each rule's success (or, with ``--metric ratio``,
 its team steps / bound on the maps it solved) as mean ± std and seed count, and Welch's test of
-every rule against ``dqn`` and ``dqn-shared`` where those rules are given (docs/dqn.md).
+every rule against ``dqn`` and ``dqn-shared`` where those rules are given (docs/dqn.md); a last row
+does the same for each seed's mean over the families that every seed of every rule has.
 """
 
 from __future__ import annotations
@@ -112,6 +113,14 @@ def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success") 
         cells = [f"{_mean_sd(s)} ({len(s)})" if s else "n/a" for s in succ.values()]
         cells += [welch_p(succ[r], succ[b]) for r, b in tests]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    common = [n for n in names if all(len(values(rs, n)) == len(rs) for rs in reps.values())]
+    if len(common) > 1:
+        # Per seed, the mean over the families every seed of every rule has.
+        avg = {rule: [statistics.mean(values([r], n)[0] for n in common) for r in rs]
+               for rule, rs in reps.items()}  # fmt: skip
+        cells = [f"{_mean_sd(s)} ({len(s)})" for s in avg.values()]
+        cells += [welch_p(avg[r], avg[b]) for r, b in tests]
+        lines.append(f"| mean of {len(common)} families | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -659,6 +659,12 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
     )
     by_ratio = seeds.rule_table({"dqn": [s0, s1], "dqn-sie": [s1, s1]}, False, metric="ratio")
     assert by_ratio.splitlines()[-1] == "| maze | 1.900 ± 0.990 (2) | 1.200 ± 0.000 (2) | 0.500 |"
+    # Over two families, a last row: each seed's mean over the families every seed has.
+    more = tmp_path / "more"
+    two = seeds.rule_table({"dqn": [f"{s1}+{more}"] * 2, "dqn-shared": [f"{s0}+{more}", f"{s1}+{more}"]},
+                           False)  # fmt: skip
+    assert two.splitlines()[-1] == "| mean of 2 families | 0.750 ± 0.000 (2) | 0.812 ± 0.088 (2) | 0.500 |"
+    assert "mean of" not in rules
 
 
 def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
