@@ -7,8 +7,9 @@
 One seed may be spread over several folders joined by ``+`` (a family in two of them is refused).
 Without ``--rule``: per family, the success of every seed, their mean ± std (over seeds), and per
 seed the mean ratio of team steps to the lower bound over the maps it solved. With ``--rule``
-(``NAME=SEED,SEED,...``, repeated): per family, each rule's success (or, with ``--metric ratio``,
-its team steps / bound on the maps it solved) as mean ± std and seed count, and Welch's test of
+(``NAME=SEED,SEED,...``, repeated): per family, each rule's success (with ``--metric solvable``,
+over the maps agent blocking leaves solvable; with ``--metric ratio``, its team steps / bound on the
+maps it solved) as mean ± std and seed count, and Welch's test of
 every rule against ``dqn`` and ``dqn-shared`` where those rules are given (docs/dqn.md); a last row
 does the same for each seed's mean over the families that every seed of every rule has.
 """
@@ -63,8 +64,23 @@ def _ratios(reps: list[dict], name: str) -> list[float]:
     return [float(ratio(r[name])) for r in reps if name in r and ratio(r[name]) != "-"]
 
 
+def _solvable(reps: list[dict], name: str) -> list[float]:
+    """Per seed, the success rate over the maps the rules leave solvable (with agent blocking, the
+    report's ``success_rate_solvable``; without, every map); seeds with no solvable map are left out."""
+    out = []
+    for r in reps:
+        rep = r.get(name)
+        if rep is None:
+            continue
+        s = rep["success_rate_solvable"] if "success_rate_solvable" in rep else rep["success_rate"]
+        if s and s.get("n", 1):  # None or n = 0: every map of the seed's set is unsolvable
+            out.append(s["mean"])
+    return out
+
+
 #: What ``rule_table`` compares: ``{--metric: (per-seed values, what the table's cells are)}``.
 METRICS = {"success": (_successes, "success"),
+           "solvable": (_solvable, "success on the maps solvable under the world's rules"),
            "ratio": (_ratios, "team steps / bound on solved maps")}  # fmt: skip
 
 

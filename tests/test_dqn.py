@@ -663,8 +663,22 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
     more = tmp_path / "more"
     two = seeds.rule_table({"dqn": [f"{s1}+{more}"] * 2, "dqn-shared": [f"{s0}+{more}", f"{s1}+{more}"]},
                            False)  # fmt: skip
-    assert two.splitlines()[-1] == "| mean of 2 families | 0.750 ± 0.000 (2) | 0.812 ± 0.088 (2) | 0.500 |"
+    assert (
+        two.splitlines()[-1]
+        == "| mean of 2 families | 0.750 ± 0.000 (2) | 0.812 ± 0.088 (2) | 0.500 |"
+    )
     assert "mean of" not in rules
+    # With blocking, --metric solvable scores the maps the rules leave solvable only.
+    blk = {"maps": "random-20", "agent_blocking": True, "success_rate": {"mean": 0.25, "n": 4},
+           "success_rate_solvable": {"mean": 0.5, "n": 2}, "per_map": rows}  # fmt: skip
+    (tmp_path / "suite-s0" / "dqn-random-20-blocking.json").write_text(json.dumps(blk))
+    (tmp_path / "more" / "dqn-random-20-blocking.json").write_text(
+        json.dumps({**blk, "success_rate_solvable": None})
+    )
+    solv = seeds.rule_table({"dqn": [s0, s0, str(more)]}, True, metric="solvable")
+    assert solv.splitlines()[-1] == "| random-20 | 0.500 ± 0.000 (2) |"
+    plain = seeds.rule_table({"dqn": [s0, s0, str(more)]}, True)
+    assert plain.splitlines()[-1] == "| random-20 | 0.250 ± 0.000 (3) |"
 
 
 def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
