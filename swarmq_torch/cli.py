@@ -165,17 +165,22 @@ def cmd_train(args) -> int:
     out = Path(args.out)
     if args.resume and args.force:
         raise ValueError("--resume and --force: give one (continue the run, or start it over)")
+    if args.resume and args.branch_from:
+        raise ValueError("--resume and --branch-from: give one (continue the run in --out, or "
+                         "the run in --branch-from into --out)")  # fmt: skip
     base = None
-    if args.resume:
-        if not out.is_dir():
-            raise FileNotFoundError(f"resume: no run folder {out}")
-        with RunFolder(out) as folder:  # refuse a folder another run holds before reading it
+    parent = Path(args.branch_from) if args.branch_from else (out if args.resume else None)
+    if parent is not None:
+        what = "branch_from" if args.branch_from else "resume"
+        if not parent.is_dir():
+            raise FileNotFoundError(f"{what}: no run folder {parent}")
+        with RunFolder(parent) as folder:  # refuse a folder another run holds before reading it
             base = resume_point(folder)[2].to_dict()
     cfg = build_config(args, base)
     _note_renames()
     try:
         res = train(cfg, out=out, resume=args.resume, force=args.force, progress=not args.quiet,
-                    logger=args.logger)  # fmt: skip
+                    logger=args.logger, branch_from=args.branch_from)  # fmt: skip
     except RunInterrupted as e:
         if e.checkpoint is not None:
             msg = (f"interrupted: checkpoint saved in {e.checkpoint} ({e.unit} {e.done}); "
@@ -365,6 +370,10 @@ def make_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true",
                    help=f"continue the run in --out from its checkpoint (only these may change: "
                    f"{resume_free})")  # fmt: skip
+    t.add_argument("--branch-from", metavar="RUN",
+                   help="continue the run in folder RUN from its checkpoint into the new folder "
+                   "--out, leaving RUN as it is (the same fields as --resume may change; the "
+                   "branch names RUN in its run.json)")  # fmt: skip
     t.add_argument(
         "--force",
         action="store_true",

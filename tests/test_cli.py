@@ -319,6 +319,26 @@ def test_cli_resume_may_extend_episodes(finished_run, capsys):
     assert len((finished_run / "episodes.csv").read_text().splitlines()) == 1 + 2 * 30
 
 
+def test_cli_branch_from_continues_a_run_into_a_new_folder(finished_run, tmp_path, capsys):
+    before = {p.name: p.read_bytes() for p in finished_run.iterdir() if p.name != ".lock"}
+    branch = tmp_path / "branch"
+    rc, _, err = run_main(capsys, "train", "--branch-from", finished_run, "--quiet",
+                          "--episodes", "30", "--out", branch)  # fmt: skip
+    assert rc == 0, err
+    assert {p.name: p.read_bytes() for p in finished_run.iterdir() if p.name != ".lock"} == before
+    rc, _, err = run_main(capsys, "train", "--branch-from", finished_run, "--quiet",
+                          "--set", "alpha=0.5", "--out", tmp_path / "other")  # fmt: skip
+    assert rc == 2 and "branch_from: these fields differ" in err and "alpha (" in err
+    # the same continuation as a resume in place, episode for episode
+    rc, _, err = run_main(
+        capsys, "train", "--resume", "--quiet", "--episodes", "30", "--out", finished_run
+    )
+    assert rc == 0, err
+    assert (branch / "episodes.csv").read_text() == (finished_run / "episodes.csv").read_text()
+    info = json.loads((branch / "run.json").read_text())
+    assert info["branched_from"]["run_id"] == json.loads(before["run.json"])["run_id"]
+
+
 def test_cli_refuses_a_non_empty_folder_and_force_starts_over(finished_run, capsys):
     rc, _, err = run_main(capsys, "train", "--method", "sql", *SMALL_RUN, "--out", finished_run)
     assert rc == 2 and "not empty: it holds a finished run" in err and "--force" in err
@@ -369,6 +389,11 @@ def test_cli_refuses_a_non_empty_folder_and_force_starts_over(finished_run, caps
         ),
         (["train", "--resume", "--force", "--out", "OUT"], "--resume and --force"),
         (["train", "--resume", "--out", "OUT"], "resume: no run folder"),
+        (
+            ["train", "--resume", "--branch-from", "OUT", "--out", "OUT"],
+            "--resume and --branch-from",
+        ),
+        (["train", "--branch-from", "OUT", "--out", "DIR"], "branch_from: no run folder"),
         (["world", "--out", "DIR"], "is a folder"),
         (["render", "--run", "OUT", "--out", "x.gif"], "no such folder"),
     ],

@@ -303,6 +303,50 @@ def test_resume_is_exact(tmp_path, method):
     assert whole.summary()["heldout"]["team_steps"] == resumed.summary()["heldout"]["team_steps"]
 
 
+def test_a_branch_continues_its_parent_exactly_and_leaves_it_as_it_is(tmp_path):
+    cfg = tiny(eval_maps=2, learning_starts=64)
+    whole = train(cfg, out=tmp_path / "whole")
+    part = tmp_path / "part"
+    train(cfg, out=part, stop_after=3 * BATCH)
+    before = {p.name: p.read_bytes() for p in part.iterdir() if p.name != ".lock"}
+    # a branch may stop short and be resumed in its own folder, like any run
+    train(cfg, out=tmp_path / "branch", branch_from=part, stop_after=4 * BATCH)
+    branched = train(cfg, out=tmp_path / "branch", resume=True)
+    a, b = _weights(whole), _weights(branched)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "whole" / "episodes.csv").read_text() == (
+        tmp_path / "branch" / "episodes.csv"
+    ).read_text()
+    assert {p.name: p.read_bytes() for p in part.iterdir() if p.name != ".lock"} == before
+    info = json.loads((tmp_path / "branch" / "run.json").read_text())
+    parent = json.loads((part / "run.json").read_text())
+    assert info["status"] == "finished" and info["run_id"] != parent["run_id"]
+    assert info["branched_from"] == {"run_id": parent["run_id"], "folder": str(part),
+                                     "frames_done": 3 * BATCH}  # fmt: skip
+
+
+def test_a_branch_is_refused_where_a_resume_would_be(tmp_path):
+    cfg = tiny(eval_maps=0, learning_starts=64)
+    part = tmp_path / "part"
+    train(cfg, out=part, stop_after=3 * BATCH)
+    with pytest.raises(ConfigError, match="^branch_from: these fields differ.*lr"):
+        train(cfg.replace(lr=1e-3), out=tmp_path / "b1", branch_from=part)
+    with pytest.raises(ConfigError, match="^frames: 128 is below the 192 frames"):
+        train(cfg.replace(frames=128), out=tmp_path / "b2", branch_from=part)
+    with pytest.raises(ConfigError, match="^branch_from: .*own folder"):
+        train(cfg, out=part, branch_from=part)
+    with pytest.raises(ConfigError, match="^branch_from: resume and branch_from"):
+        train(cfg, out=tmp_path / "b3", branch_from=part, resume=True)
+    with pytest.raises(FileNotFoundError, match="branch_from: no run folder"):
+        train(cfg, out=tmp_path / "b4", branch_from=tmp_path / "nowhere")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="^out: .* is not empty"):
+        train(cfg, out=tmp_path / "full", branch_from=part)
+    assert (tmp_path / "full" / "notes.txt").read_text() == "mine"
+    assert not any((tmp_path / d / "checkpoint.pt").exists() for d in ("b1", "b2", "b3", "b4"))
+
+
 def test_run_folder_is_never_overwritten(tmp_path):
     cfg = tiny(frames=256, eval_maps=1, learning_starts=128)
     train(cfg, out=tmp_path)

@@ -84,9 +84,9 @@ class StopSignals:
             signal.signal(sig, old)
 
 
-def check_resume(family: registry.Family, cfg, saved, done: int) -> None:
-    """Refuse to resume under a config that changes what is learned, naming every changed field, or
-    that is smaller than what the run has done."""
+def check_resume(family: registry.Family, cfg, saved, done: int, what: str = "resume") -> None:
+    """Refuse to resume (``what``: or to branch) under a config that changes what is learned,
+    naming every changed field, or that is smaller than what the run has done."""
     a, b = saved.to_dict(), cfg.to_dict()
     changed = [f for f in changed_fields(a, b) if f.split(".")[0] not in family.resume_free]
     if changed:
@@ -98,38 +98,59 @@ def check_resume(family: registry.Family, cfg, saved, done: int) -> None:
 
         parts = [f"{f} ({val(a, f)!r} in the run, {val(b, f)!r} now)" for f in changed]
         raise _err(
-            "resume",
-            "these fields differ from the run being resumed: " + "; ".join(parts)
-            + f". Only {', '.join(family.resume_free)} may change on resume",
+            what,
+            "these fields differ from the run being continued: " + "; ".join(parts)
+            + f". Only {', '.join(family.resume_free)} may change on {what}",
         )  # fmt: skip
     size = getattr(cfg, family.size_field)
     if size < done:
         raise _err(family.size_field, f"{size} is below the {done} {family.unit} the run being "
-                                      "resumed has done")  # fmt: skip
+                                      "continued has done")  # fmt: skip
 
 
 def train(cfg, out=None, resume: bool = False, force: bool = False, progress: bool = False,
-          logger: str | None = None, stop_after: int | None = None):  # fmt: skip
+          logger: str | None = None, stop_after: int | None = None, branch_from=None):  # fmt: skip
     """Train ``cfg`` (any registered method's config). With ``out`` the run folder is locked, claimed
     and filled: a non-empty folder is refused unless ``resume`` (continue its run, under a config that
     differs only in the family's resume-free fields) or ``force`` (start over). ``stop_after`` stops,
     with a checkpoint, once the run has done that many units (episodes per world, or frames): as a
     signal would. SIGINT or SIGTERM writes a checkpoint at the next consistent point and raises
     :class:`RunInterrupted`. ``logger`` (``csv``, ``tensorboard`` or ``wandb``, offline) logs through
-    TorchRL's loggers under ``out/logs``. Returns the family's result."""
+    TorchRL's loggers under ``out/logs``. ``branch_from`` (a run folder) continues that run from its
+    checkpoint into the new folder ``out``, as ``resume`` would in its own folder, and leaves it as
+    it is: the branch gets its own ``run_id`` and names its parent in ``run.json``
+    (``branched_from``), so one run's checkpoint can seed several continuations (longer runs, other
+    resume-free fields) without copying folders by hand. Returns the family's result."""
     cfg = cfg.checked()
     family = registry.family_of(cfg)
     if resume and force:
         raise _err("resume", "resume and force: give one (continue the run, or start it over)")
     if resume and out is None:
         raise _err("resume", "needs the run folder (out) to resume from")
+    if branch_from is not None:
+        _check_branch(branch_from, out, resume)
     if logger is not None and logger not in LOGGERS:
         raise _err("logger", f"got {logger!r}, allowed values are {', '.join(map(repr, LOGGERS))}")
     if logger is not None and out is None:
         raise _err("logger", "needs a run folder (out) to write its logs in")
     folder = RunFolder(out) if out is not None else None
     with folder or contextlib.nullcontext(), StopSignals() as stop:
-        return _Session(cfg, family, folder, stop, logger).run(resume, force, progress, stop_after)
+        session = _Session(cfg, family, folder, stop, logger)
+        session.branch_from = None if branch_from is None else Path(branch_from)
+        return session.run(resume, force, progress, stop_after)
+
+
+def _check_branch(branch_from, out, resume: bool) -> None:
+    if resume:
+        raise _err("branch_from", "resume and branch_from: give one (continue the run in its own "
+                                  "folder, or into a new one)")  # fmt: skip
+    if out is None:
+        raise _err("branch_from", "needs a new run folder (out) to continue the run into")
+    src = Path(branch_from)
+    if not src.is_dir():
+        raise FileNotFoundError(f"branch_from: no run folder {src}")
+    if Path(out).exists() and src.resolve() == Path(out).resolve():
+        raise _err("branch_from", f"{src} is the run's own folder: resume continues it there")
 
 
 class _Session:
@@ -141,6 +162,8 @@ class _Session:
         self.log: RunLogger | None = None
         self.run_id: str | None = None
         self.saved_at: int | None = None
+        self.branch_from: Path | None = None
+        self.info: dict = {}  # what run.json carries beside the progress (``branched_from``)
 
     def run(self, resume, force, progress, stop_after):
         t0 = time.perf_counter()
@@ -197,15 +220,21 @@ class _Session:
         cfg, family, folder = self.cfg, self.family, self.folder
         ck = None
         if resume:
-            ck, self.run_id, saved = resume_point(folder)
-            if registry.family_of(saved) is not family:
-                raise _err("method", f"the run in {folder.path} is a {saved.method} run, a "
-                                     f"{registry.family_of(saved).name} method; got {cfg.method}")  # fmt: skip
-            done = _saved_done(ck, saved, family)
-            check_resume(family, cfg, saved, done)
+            ck, self.run_id, _done = self._continued(folder)
+            info = folder.run_info() or {}
+            self.info = {k: info[k] for k in ("branched_from",) if k in info}  # kept on resume
+        elif self.branch_from is not None:
+            ck, parent = self._parent()
         trainer = family.load("trainer")(cfg)
         self.trainer = trainer
-        if ck is not None:
+        if ck is not None and not resume:  # a branch: the parent's state in a new folder
+            trainer.load_state_dict(ck.payload, ck.config, ck.where)
+            self.run_id = folder.start(cfg, force)
+            self.info = {"branched_from": parent}
+            for name, text in family.files_at_start(cfg).items():
+                atomic_write_text(folder.path / name, text)
+            self._save()
+        elif ck is not None:
             check_start_files(folder, ck.config)
             trainer.load_state_dict(ck.payload, ck.config, ck.where)
             folder.write_info(self.run_id, "running", cfg, **self._done_info(trainer))
@@ -225,6 +254,30 @@ class _Session:
             self._flush_logs(trainer)
         return trainer
 
+    def _continued(self, folder: RunFolder, what: str = "resume"):
+        """``(checkpoint or None, run_id, units done)`` of the run in ``folder``, refused (naming
+        ``what``) unless this session's config may continue it (the same family, only resume-free
+        fields changed)."""
+        ck, run_id, saved = resume_point(folder)
+        family = self.family
+        if registry.family_of(saved) is not family:
+            raise _err("method", f"the run in {folder.path} is a {saved.method} run, a "
+                                 f"{registry.family_of(saved).name} method; got {self.cfg.method}")  # fmt: skip
+        done = _saved_done(ck, saved, family)
+        check_resume(family, self.cfg, saved, done, what)
+        return ck, run_id, done
+
+    def _parent(self):
+        """``(checkpoint, parent)`` of the run ``branch_from`` holds, checked as a resume is (its
+        folder locked while it is read, so no run writes it meanwhile)."""
+        with RunFolder(self.branch_from) as src:
+            ck, run_id, done = self._continued(src, "branch_from")
+            if ck is None:
+                raise _err("branch_from", f"{src.path} has no checkpoint to continue from "
+                                          f"({src.describe()})")  # fmt: skip
+            check_start_files(src, ck.config)
+        return ck, {"run_id": run_id, "folder": str(src.path), f"{self.family.unit}_done": done}
+
     def _start(self, trainer) -> None:
         self.trainer = trainer
         try:
@@ -236,7 +289,7 @@ class _Session:
     # ------------------------------------------------------------------ checkpoints and logs
     def _done_info(self, trainer=None) -> dict:
         t = trainer or self.trainer
-        return {f"{t.unit}_done": t.done()}
+        return {**self.info, f"{t.unit}_done": t.done()}
 
     def _ck_path(self) -> Path | None:
         return None if self.folder is None else self.folder.path / "checkpoint.pt"
