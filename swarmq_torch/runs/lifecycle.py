@@ -88,6 +88,7 @@ def check_resume(family: registry.Family, cfg, saved, done: int, what: str = "re
     """Refuse to resume (``what``: or to branch) under a config that changes what is learned,
     naming every changed field, or that is smaller than what the run has done."""
     a, b = saved.to_dict(), cfg.to_dict()
+    being = "resumed" if what == "resume" else "continued"
     changed = [f for f in changed_fields(a, b) if f.split(".")[0] not in family.resume_free]
     if changed:
 
@@ -99,13 +100,13 @@ def check_resume(family: registry.Family, cfg, saved, done: int, what: str = "re
         parts = [f"{f} ({val(a, f)!r} in the run, {val(b, f)!r} now)" for f in changed]
         raise _err(
             what,
-            "these fields differ from the run being continued: " + "; ".join(parts)
+            f"these fields differ from the run being {being}: " + "; ".join(parts)
             + f". Only {', '.join(family.resume_free)} may change on {what}",
         )  # fmt: skip
     size = getattr(cfg, family.size_field)
     if size < done:
         raise _err(family.size_field, f"{size} is below the {done} {family.unit} the run being "
-                                      "continued has done")  # fmt: skip
+                                      f"{being} has done")  # fmt: skip
 
 
 def train(cfg, out=None, resume: bool = False, force: bool = False, progress: bool = False,
