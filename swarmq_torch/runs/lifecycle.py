@@ -136,8 +136,7 @@ def train(cfg, out=None, resume: bool = False, force: bool = False, progress: bo
         raise _err("logger", "needs a run folder (out) to write its logs in")
     folder = RunFolder(out) if out is not None else None
     with folder or contextlib.nullcontext(), StopSignals() as stop:
-        session = _Session(cfg, family, folder, stop, logger)
-        session.branch_from = None if branch_from is None else Path(branch_from)
+        session = _Session(cfg, family, folder, stop, logger, branch_from)
         return session.run(resume, force, progress, stop_after)
 
 
@@ -157,13 +156,14 @@ def _check_branch(branch_from, out, resume: bool) -> None:
 class _Session:
     """One call of :func:`train`."""
 
-    def __init__(self, cfg, family, folder: RunFolder | None, stop: StopSignals, logger):
+    def __init__(self, cfg, family, folder: RunFolder | None, stop: StopSignals, logger,
+                 branch_from=None):  # fmt: skip
         self.cfg, self.family, self.folder, self.stop = cfg, family, folder, stop
         self.logger_kind = logger
         self.log: RunLogger | None = None
         self.run_id: str | None = None
         self.saved_at: int | None = None
-        self.branch_from: Path | None = None
+        self.branch_from = None if branch_from is None else Path(branch_from)
         self.info: dict = {}  # what run.json carries beside the progress (``branched_from``)
 
     def run(self, resume, force, progress, stop_after):
