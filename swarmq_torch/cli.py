@@ -165,16 +165,21 @@ def cmd_train(args) -> int:
     out = Path(args.out)
     if args.resume and args.force:
         raise ValueError("--resume and --force: give one (continue the run, or start it over)")
-    if args.resume and args.branch_from:
+    if args.resume and args.branch_from is not None:
         raise ValueError("--resume and --branch-from: give one (continue the run in --out, or "
                          "the run in --branch-from into --out)")  # fmt: skip
     base = None
-    parent = Path(args.branch_from) if args.branch_from else (out if args.resume else None)
+    if args.branch_from is not None and args.branch_from.strip() == "":
+        raise ValueError("--branch-from: expected the path of a run folder, got ''")
+    branch = args.branch_from is not None
+    parent = Path(args.branch_from) if branch else (out if args.resume else None)
     if parent is not None:
-        what = "branch_from" if args.branch_from else "resume"
+        what = "branch_from" if branch else "resume"
         if not parent.is_dir():
             raise FileNotFoundError(f"{what}: no run folder {parent}")
-        with RunFolder(parent) as folder:  # refuse a folder another run holds before reading it
+        with RunFolder(
+            parent, "branch_from" if branch else "out"
+        ) as folder:  # refuse a folder another run holds before reading it
             base = resume_point(folder)[2].to_dict()
     cfg = build_config(args, base)
     _note_renames()

@@ -394,6 +394,7 @@ def test_cli_refuses_a_non_empty_folder_and_force_starts_over(finished_run, caps
             "--resume and --branch-from",
         ),
         (["train", "--branch-from", "OUT", "--out", "DIR"], "branch_from: no run folder"),
+        (["train", "--branch-from", "", "--out", "OUT"], "--branch-from: expected the path"),
         (["world", "--out", "DIR"], "is a folder"),
         (["render", "--run", "OUT", "--out", "x.gif"], "no such folder"),
     ],

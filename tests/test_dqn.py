@@ -339,12 +339,21 @@ def test_a_branch_is_refused_where_a_resume_would_be(tmp_path):
         train(cfg, out=tmp_path / "b3", branch_from=part, resume=True)
     with pytest.raises(FileNotFoundError, match="branch_from: no run folder"):
         train(cfg, out=tmp_path / "b4", branch_from=tmp_path / "nowhere")
+    for bad in ("", " ", 3):
+        with pytest.raises(ConfigError, match="^branch_from: expected the path of a run folder"):
+            train(cfg, out=tmp_path / "b5", branch_from=bad)
+    from swarmq_torch.runs.folder import RunFolder
+
+    with RunFolder(part), pytest.raises(ConfigError, match="^branch_from: .* is in use"):
+        train(cfg, out=tmp_path / "b6", branch_from=part)
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match="^out: .* is not empty"):
         train(cfg, out=tmp_path / "full", branch_from=part)
     assert (tmp_path / "full" / "notes.txt").read_text() == "mine"
-    assert not any((tmp_path / d / "checkpoint.pt").exists() for d in ("b1", "b2", "b3", "b4"))
+    assert not any(
+        (tmp_path / d / "checkpoint.pt").exists() for d in ("b1", "b2", "b3", "b4", "b5", "b6")
+    )
 
 
 def test_run_folder_is_never_overwritten(tmp_path):

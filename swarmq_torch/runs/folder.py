@@ -48,9 +48,11 @@ LOCK_FILE = ".lock"
 class RunFolder:
     """A run folder, locked for the lifetime of this object (use it as a context manager)."""
 
-    def __init__(self, path):
+    def __init__(self, path, option: str = "out"):
+        # ``option``: the field errors name (``out``, or ``branch_from`` for a branch's parent)
+        self.option = option
         if not isinstance(path, (str, Path)) or str(path).strip() == "":
-            raise _err("out", f"expected the path of a folder, got {path!r}")
+            raise _err(option, f"expected the path of a folder, got {path!r}")
         self.path = Path(path)
         self._fd: int | None = None
 
@@ -67,18 +69,18 @@ class RunFolder:
 
         p = self.path
         if p.is_symlink() or (p.exists() and not p.is_dir()):
-            raise _err("out", f"{p} is not a folder")
+            raise _err(self.option, f"{p} is not a folder")
         try:
             p.mkdir(parents=True, exist_ok=True)
             fd = os.open(p, os.O_RDONLY | os.O_DIRECTORY)
         except (FileExistsError, NotADirectoryError):
             raise _err(
-                "out", f"cannot create the folder {p}: a part of its path is a file"
+                self.option, f"cannot create the folder {p}: a part of its path is a file"
             ) from None
         except PermissionError:
-            raise _err("out", f"cannot write to {p} (permission denied)") from None
+            raise _err(self.option, f"cannot write to {p} (permission denied)") from None
         except OSError as e:
-            raise _err("out", f"cannot use {p} as a run folder ({e.strerror or e})") from None
+            raise _err(self.option, f"cannot use {p} as a run folder ({e.strerror or e})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
@@ -86,7 +88,8 @@ class RunFolder:
             if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 holder = _read(p / LOCK_FILE) or "?"
                 raise _err(
-                    "out", f"{p} is in use by another swarmq run (pid {holder}); wait for it to end"
+                    self.option,
+                    f"{p} is in use by another swarmq run (pid {holder}); wait for it to end",
                 ) from None
             raise
         self._fd = fd
@@ -95,7 +98,7 @@ class RunFolder:
         except (OSError, ValueError) as e:
             self.unlock()
             raise _err(
-                "out", f"cannot write to {p} ({getattr(e, 'strerror', None) or e})"
+                self.option, f"cannot write to {p} ({getattr(e, 'strerror', None) or e})"
             ) from None
         self.remove_temporaries()
 

@@ -146,6 +146,8 @@ def _check_branch(branch_from, out, resume: bool) -> None:
                                   "folder, or into a new one)")  # fmt: skip
     if out is None:
         raise _err("branch_from", "needs a new run folder (out) to continue the run into")
+    if not isinstance(branch_from, (str, Path)) or str(branch_from).strip() == "":
+        raise _err("branch_from", f"expected the path of a run folder, got {branch_from!r}")
     src = Path(branch_from)
     if not src.is_dir():
         raise FileNotFoundError(f"branch_from: no run folder {src}")
@@ -271,7 +273,7 @@ class _Session:
     def _parent(self):
         """``(checkpoint, parent)`` of the run ``branch_from`` holds, checked as a resume is (its
         folder locked while it is read, so no run writes it meanwhile)."""
-        with RunFolder(self.branch_from) as src:
+        with RunFolder(self.branch_from, "branch_from") as src:
             ck, run_id, done = self._continued(src, "branch_from")
             if ck is None:
                 raise _err("branch_from", f"{src.path} has no checkpoint to continue from "
