@@ -314,6 +314,18 @@ def test_the_target_path_is_a_task_option_and_not_for_the_moving_task():
         FormationEnv(make_world(small()), target_path=1)
 
 
+def test_a_state_handed_out_does_not_change_as_the_env_steps():
+    """``get_state`` copies: on the CPU a tensor's ``.cpu()`` is itself, which the next steps and
+    resets change in place; the state restored later is the one handed out."""
+    env = FormationEnv(make_world(small()), batch_size=2, max_steps=20, seed=0)
+    env.reset()
+    st = env.get_state()
+    before = {k: v.clone() for k, v in st["episode"].items()}
+    env.advance(torch.zeros(2, env.n_agents, dtype=torch.int64))
+    env.reset_worlds(torch.tensor([True, False]))
+    assert all(torch.equal(st["episode"][k], v) for k, v in before.items())
+
+
 def _bottleneck_by_search(cost) -> int:
     """The bottleneck of a perfect assignment by trying every permutation (small K only)."""
     import itertools

@@ -78,6 +78,12 @@ from swarmq_torch.sim.task import PATH_TARGETS
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
 RENDER_MODES = ("ansi", "rgb_array", "human")
+
+
+def snapshot(t: torch.Tensor) -> torch.Tensor:
+    """A CPU copy of a state tensor: on the CPU ``.cpu()`` is the tensor itself, which the env's
+    next steps change in place, so a state handed out (``get_state``) would change with them."""
+    return t.detach().to("cpu", copy=True)
 #: Pixel colours of ``render("rgb_array")``.
 COLOURS = {
     "free": (255, 255, 255),
@@ -265,14 +271,14 @@ class FormationEnv(EnvBase):
         """The env's whole state: the worlds' episode state, which worlds are over, and the
         generator of map draws and random actions (what a checkpoint holds to continue exactly)."""
         d = {
-            "episode": {k: v.detach().cpu() for k, v in self.st.state_dict().items()},
-            "over": self.over.detach().cpu(),
+            "episode": {k: snapshot(v) for k, v in self.st.state_dict().items()},
+            "over": snapshot(self.over),
             "rng": self.rng.get_state(),
         }
         if self.last_move:
-            d["last"] = self.last.detach().cpu()
+            d["last"] = snapshot(self.last)
         if self.assigning:
-            d["assigned"] = self.assigned.detach().cpu()
+            d["assigned"] = snapshot(self.assigned)
         return d
 
     def set_state(self, d: dict) -> None:

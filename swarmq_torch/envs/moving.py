@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torchrl.data import Unbounded
 
-from swarmq_torch.envs.formation import TASK_ENVS, FormationEnv
+from swarmq_torch.envs.formation import TASK_ENVS, FormationEnv, snapshot
 from swarmq_torch.sim import dynamics
 from swarmq_torch.sim import move_guide as guide
 from swarmq_torch.sim.moving import (
@@ -160,7 +160,7 @@ class MoveEnv(FormationEnv):
     def get_state(self) -> dict:
         return {
             **super().get_state(),
-            **{k: v.detach().cpu() for k, v in self._own_state().items()},
+            **{k: snapshot(v) for k, v in self._own_state().items()},
         }
 
     def set_state(self, d: dict) -> None:
