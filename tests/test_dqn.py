@@ -282,11 +282,13 @@ def test_sie_shares_and_dqn_does_not():
 
 
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move",
-                                    "assigned"])  # fmt: skip
+                                    "assigned", "walled"])  # fmt: skip
 def test_resume_is_exact(tmp_path, method):
     extra = {"last-move": {"task": {"last_move": True}},
-             "assigned": {"task": {"target_path": True, "path_to": "assigned"}}}.get(method, {})  # fmt: skip
-    method = "dqn-shared" if method in ("last-move", "assigned") else method
+             "assigned": {"task": {"target_path": True, "path_to": "assigned"}},
+             "walled": {"task": {"target_path": True, "path_to": "assigned",
+                                 "path_walls": "finished", "agent_blocking": True}}}.get(method, {})  # fmt: skip
+    method = "dqn-shared" if method in ("last-move", "assigned", "walled") else method
     cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64,
                **extra)  # fmt: skip
     whole = train(cfg, out=tmp_path / "whole")
@@ -488,16 +490,20 @@ def test_the_fused_loop_is_the_torchrl_loop(method):
     assert ha == hb
 
 
-@pytest.mark.parametrize("path_to,prior,where", [("nearest", 0.0, "acting"),
-                                                 ("assigned", 0.0, "acting"),
-                                                 ("assigned", 0.5, "acting"),
-                                                 ("assigned", 0.5, "values")])  # fmt: skip
-def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop(path_to, prior, where):
-    """The compact replay rebuilds the target path (to the nearest or the assigned target), the
-    last move and the shaping from the stored state, as the env built them; the path prior enters
-    the fused loop's values as it enters DQNLoss's."""
+@pytest.mark.parametrize("path_to,prior,where,walls", [("nearest", 0.0, "acting", "none"),
+                                                       ("assigned", 0.0, "acting", "none"),
+                                                       ("assigned", 0.5, "acting", "none"),
+                                                       ("assigned", 0.5, "values", "none"),
+                                                       ("assigned", 0.3, "acting", "finished")])  # fmt: skip
+def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop(path_to, prior, where, walls):
+    """The compact replay rebuilds the target path (to the nearest or the assigned target, round
+    the finished agents with ``path_walls``, under blocking), the last move and the shaping from
+    the stored state, as the env built them; the path prior enters the fused loop's values as it
+    enters DQNLoss's."""
+    task = {"target_path": True, "last_move": True, "path_to": path_to, "path_walls": walls,
+            "agent_blocking": walls == "finished"}  # fmt: skip
     kw = dict(frames=1024, learning_starts=128, eval_maps=2, action_mask=True, path_prior=prior,
-              path_prior_in=where, task={"target_path": True, "last_move": True, "path_to": path_to})  # fmt: skip
+              path_prior_in=where, task=task)  # fmt: skip
     a, b = train(tiny(loop="torchrl", **kw)), train(tiny(loop="fused", **kw))
     wa, wb = _weights(a), _weights(b)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)

@@ -251,8 +251,9 @@ def test_the_fused_local_view_is_the_torch_reference():
 
 
 # --------------------------------------------------------------------------- the target path
-def _bfs(world, goal) -> dict:
-    """Steps from every free cell to ``goal`` in plain Python (4-neighbour moves)."""
+def _bfs(world, goal, walls=()) -> dict:
+    """Steps from every free cell to ``goal`` in plain Python (4-neighbour moves), the cells
+    ``walls`` blocked too."""
     from collections import deque
 
     W, H = world.width, world.height
@@ -260,7 +261,8 @@ def _bfs(world, goal) -> dict:
     while todo:
         x, y = todo.popleft()
         for nx, ny in ((x, y + 1), (x, y - 1), (x - 1, y), (x + 1, y)):
-            if 0 <= nx < W and 0 <= ny < H and not world.obstacles[nx, ny] and (nx, ny) not in dist:
+            blocked = world.obstacles[nx, ny] if 0 <= nx < W and 0 <= ny < H else True
+            if not blocked and (nx, ny) not in walls and (nx, ny) not in dist:
                 dist[(nx, ny)] = dist[(x, y)] + 1
                 todo.append((nx, ny))
     return dist
@@ -312,6 +314,12 @@ def test_the_target_path_is_a_task_option_and_not_for_the_moving_task():
     assert e.value.field == "task.target_path"
     with pytest.raises(ValueError, match="target_path"):
         FormationEnv(make_world(small()), target_path=1)
+    with pytest.raises(ConfigError) as e:
+        TaskConfig.from_dict({"kind": "move", "path_walls": "finished"})
+    assert e.value.field == "task.path_walls"
+    with pytest.raises(ConfigError) as e:
+        TaskConfig.from_dict({"path_walls": "agents"})
+    assert e.value.field == "task.path_walls"
 
 
 def test_a_state_handed_out_does_not_change_as_the_env_steps():
@@ -389,6 +397,58 @@ def test_the_assigned_target_path_follows_a_bottleneck_assignment_kept_in_the_st
         env.set_state({**st, "assigned": st["assigned"] + K + 1})
     with pytest.raises(ValueError, match="path_to"):
         FormationEnv(world, path_to="farthest")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_walled_target_path_goes_round_the_finished_agents(seed):
+    """``path_walls="finished"``: the target path and its distance (``("agents",
+    "path_distance")``) are those of a BFS (plain Python here) with the finished agents' cells as
+    walls, to each agent's assigned target; they are in the state, so the observation rebuilt from
+    it is the env's, and a state without them is refused. The plain path differs on some step
+    (the walls matter), and a bad value is refused naming the field."""
+    world = make_world(small(seed=seed, obstacle_density=0.15))
+    kw = dict(batch_size=2, target_path=True, path_to="assigned", agent_blocking=True,
+              max_steps=60, seed=seed)  # fmt: skip
+    env = FormationEnv(world, path_walls="finished", **kw)
+    plain = FormationEnv(world, **kw)
+    check_env_specs(env)
+    td, tp = env.reset(), plain.reset()
+    K, H, S = env.n_agents, world.height, env.tables.n_states
+    g = torch.Generator().manual_seed(seed)
+    differed = False
+    for _ in range(30):
+        for b in range(2):
+            walls = {(int(env.pos[b, k]) // H, int(env.pos[b, k]) % H)
+                     for k in range(K) if env.finished[b, k]}  # fmt: skip
+            for k in range(K):
+                if env.finished[b, k]:
+                    continue
+                j, s = int(env.assigned[b, k]), int(env.pos[b, k])
+                field = _bfs(world, tuple(map(int, world.targets[j])), walls)
+                here = field.get((s // H, s % H), float("inf"))
+                assert td["agents", "path_distance"][b, k] == (S if here == float("inf") else here)
+                for act in range(4):
+                    n = int(env.tables.next_state[0, s, act])
+                    nearer = field.get((n // H, n % H), float("inf")) < here
+                    assert td["agents", "target_step"][b, k, act].item() == float(nearer)
+        differed |= not torch.equal(td["agents", "target_step"], tp["agents", "target_step"])
+        rebuilt = env.observe_state(env.map_idx, env.obs_state())
+        assert torch.equal(rebuilt["observation"], td["agents", "observation"])
+        act = td["agents", "target_step"].argmax(-1)
+        act = torch.where(
+            torch.rand(2, K, generator=g) < 0.2, torch.randint(0, 4, (2, K), generator=g), act
+        )
+        td = env.step(td.set(("agents", "action"), act))["next"]
+        tp = plain.step(tp.set(("agents", "action"), act))["next"]
+    assert differed
+    st = env.get_state()
+    env.reset_worlds(torch.tensor([True, True]))
+    env.set_state(st)
+    assert torch.equal(env.observe(), td["agents", "observation"])
+    with pytest.raises(ValueError, match="'path'"):
+        env.target_steps(env.map_idx, {k: v for k, v in env.obs_state().items() if k != "path"})
+    with pytest.raises(ValueError, match="path_walls"):
+        FormationEnv(world, path_walls="agents")
 
 
 def test_path_to_is_a_task_option_and_not_for_the_moving_task():

@@ -325,9 +325,9 @@ def test_a_run_written_before_families_existed_reads_back():
     assert seeds == [w.seed for w in mixed.task.train_pool()]
 
 
-@pytest.mark.parametrize("policy", ["target-path", "assigned-path"])
+@pytest.mark.parametrize("policy", ["target-path", "assigned-path", "walled-path"])
 def test_the_target_path_follower_solves_mazes_within_the_bound_bracket(policy):
-    """``--policy target-path`` / ``assigned-path`` (each agent along its target path) is a
+    """``--policy target-path`` / ``assigned-path`` / ``walled-path`` (each agent along its target path) is a
     feasible policy: it solves these maps, never below the lower bound, and refuses an env without
     the feature."""
     rep = evaluate_policy(policy, "maze:validation", 2)

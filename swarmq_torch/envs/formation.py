@@ -18,6 +18,9 @@ The specs (``print(env.full_observation_spec)`` and friends)::
                  ("agents", "last_move")    Bounded [0, 1]  [B, K, 4]   last_move=True: the last move
                  ("agents", "assigned")     Categorical(K+1) [B, K]     path_to="assigned": the target
                                                                         assigned, K once finished
+                 ("agents", "path_distance") Categorical(S+1) [B, K]    path_walls="finished": BFS
+                                                                        distance round the finished
+                                                                        agents (S: none)
                  "taken"                    Binary          [B, K]      targets taken
                  "state"                    Bounded [0, 1]  [B, 3K]     every agent's (x, y), then taken
                                                                         targets: a global state for
@@ -69,12 +72,12 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unboun
 from torchrl.envs import EnvBase
 
 from swarmq_torch.sim import dynamics
-from swarmq_torch.sim.bounds import assign_free_targets, path_distance
+from swarmq_torch.sim.bounds import assign_free_targets, bfs_fields, path_distance
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
 from swarmq_torch.sim.maps import distance_fields
 from swarmq_torch.sim.observations import Observer
-from swarmq_torch.sim.task import PATH_TARGETS
+from swarmq_torch.sim.task import PATH_TARGETS, PATH_WALLS
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
 RENDER_MODES = ("ansi", "rgb_array", "human")
@@ -84,6 +87,8 @@ def snapshot(t: torch.Tensor) -> torch.Tensor:
     """A CPU copy of a state tensor: on the CPU ``.cpu()`` is the tensor itself, which the env's
     next steps change in place, so a state handed out (``get_state``) would change with them."""
     return t.detach().to("cpu", copy=True)
+
+
 #: Pixel colours of ``render("rgb_array")``.
 COLOURS = {
     "free": (255, 255, 255),
@@ -150,6 +155,7 @@ class FormationEnv(EnvBase):
         target_path: bool = False,
         last_move: bool = False,
         path_to: str = "nearest",
+        path_walls: str = "none",
     ):
         if world is None:
             world = WorldConfig()
@@ -165,6 +171,9 @@ class FormationEnv(EnvBase):
         if path_to not in PATH_TARGETS:
             raise ValueError(f"path_to: got {path_to!r}, allowed values are "
                              f"{', '.join(map(repr, PATH_TARGETS))}")  # fmt: skip
+        if path_walls not in PATH_WALLS:
+            raise ValueError(f"path_walls: got {path_walls!r}, allowed values are "
+                             f"{', '.join(map(repr, PATH_WALLS))}")  # fmt: skip
         self.categorical_actions, self.agent_flags = categorical_actions, agent_flags
         if len(worlds) not in (1, B) and not resample_maps:
             raise ValueError(
@@ -194,11 +203,16 @@ class FormationEnv(EnvBase):
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self.target_path, self.last_move = target_path, last_move
         self.path_to, self.assigning = path_to, path_to == "assigned"
+        self.path_walls, self.walled = path_walls, path_walls == "finished"
         self._fields: torch.Tensor | None = None
         self._static_masks()
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
         self.st = self._episode_layer(map_idx)
+        #: [B, K, S] path_walls="finished": each world's distance fields to its targets with its
+        #: finished agents as walls (recomputed as agents finish; derived, never saved)
+        self._walled: torch.Tensor | None = None
+        self._refresh_walls(torch.ones(B, dtype=torch.bool))
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
         #: [B, K] each agent's move of the last step, N_ACTIONS at an episode's start (last_move)
         self.last = torch.full((B, K), N_ACTIONS, dtype=torch.int64, device=self.device)
@@ -264,6 +278,7 @@ class FormationEnv(EnvBase):
             target_path=task.target_path,
             last_move=task.last_move,
             path_to=task.path_to,
+            path_walls=task.path_walls,
             **kw,
         )
 
@@ -319,6 +334,7 @@ class FormationEnv(EnvBase):
         self.st = EpisodeState.from_state_dict(ep).to(self.device)
         self.over = over.to(self.device)
         self.rng.set_state(rng)
+        self._refresh_walls(torch.ones(self.batch_size[0], dtype=torch.bool))
 
     def _static_masks(self) -> None:
         """``[M, S]`` obstacle and base masks of the maps, on the env's device."""
@@ -338,6 +354,8 @@ class FormationEnv(EnvBase):
         self._static_masks()
         if self._fields is not None:
             self._fields = self._fields.to(dev)
+        if self._walled is not None:
+            self._walled = self._walled.to(dev)
         self.st = self.st.to(dev)
         self.over = self.over.to(dev)
         self.last = self.last.to(dev)
@@ -367,6 +385,8 @@ class FormationEnv(EnvBase):
                 agents[name] = unit()
         if self.assigning:
             agents["assigned"] = Categorical(n=K + 1, shape=(K,), dtype=torch.int64)
+        if self.walled:
+            agents["path_distance"] = Categorical(n=S + 1, shape=(K,), dtype=torch.int64)
         if self.agent_flags:
             # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
             # the env has one reset key, "_reset", that transforms infer.
@@ -535,14 +555,16 @@ class FormationEnv(EnvBase):
         a = self._check_action(action)
         running = ~self.over
         st = self.st
-        taken = st.taken.clone() if self.assigning else None
+        taken = st.taken.clone() if self.assigning or self.walled else None
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
         if self.last_move:  # only a run that observes it pays for it
             self.last = torch.where(running[:, None], a, self.last)
-        if self.assigning:  # a taken target makes the assignment stale
-            self._assign((st.taken != taken).any(1))
+        if taken is not None:  # a taken target makes the walls and the assignment stale
+            stale = (st.taken != taken).any(1)
+            self._refresh_walls(stale)
+            self._assign(stale)
         self.over = self.over | end
         bonus = episode_bonus(self.scheme, st, end, success)
         self.trajectory.append(self.pos.clone())
@@ -572,12 +594,61 @@ class FormationEnv(EnvBase):
     def target_steps(self, map_idx: torch.Tensor, state: dict) -> torch.Tensor:
         """``[N, K, A]`` float: 1 for each move that takes the agent one step nearer (by BFS) to
         the target it is led to (``path_to``), a shortest path's directions (all 0 once there is
-        none, or it is unreachable)."""
+        none, or it is unreachable). With ``path_walls="finished"`` the state holds them (``path``,
+        computed with that state's walls)."""
+        if self.walled:
+            if "path" not in state:
+                raise ValueError("state: path_walls='finished' needs the state's own 'path' "
+                                 "(obs_state's), its walls are not in the cells alone")  # fmt: skip
+            bit = torch.arange(N_ACTIONS, device=state["path"].device)
+            return ((state["path"].long()[..., None] >> bit) & 1).float()
         pos = state["pos"].long()
         nxt = self.tables.next_state[map_idx[:, None], pos]  # [N, K, A]; a wall keeps the cell
         here = self.path_distance(map_idx, pos, state)
         there = self.path_distance(map_idx, nxt, state)
         return (there < here[..., None]).float()
+
+    def _refresh_walls(self, worlds: torch.Tensor) -> None:
+        """Recompute the walled distance fields (``path_walls="finished"``) of the worlds
+        ``worlds`` ``[B]`` bool: BFS from each target with the obstacles and the cells of the
+        world's finished agents as walls (the static fields where none is finished)."""
+        if not self.walled:
+            return
+        if self._walled is None:
+            B, K, S = self.batch_size[0], self.n_agents, self.tables.n_states
+            self._walled = torch.empty(B, K, S, dtype=torch.int32, device=self.device)
+        idx = torch.nonzero(worlds.cpu()).flatten()
+        if idx.numel() == 0:
+            return
+        m, fin = self.map_idx.cpu()[idx], self.finished.cpu()[idx]
+        self._walled[idx] = self.target_distances().cpu()[m].to(self.device)
+        busy = fin.any(1)
+        if not bool(busy.any()):
+            return
+        idx, m, fin = idx[busy], m[busy], fin[busy]
+        W, H = self.tables.width, self.tables.height
+        walls = self.obstacle_mask.cpu()[m].clone()  # [n, S]
+        rows = torch.arange(idx.numel())[:, None].expand_as(fin)
+        walls[rows[fin], self.pos.cpu()[idx][fin].long()] = True
+        tg = self.tables.targets.cpu()[m].long()  # [n, K]
+        src = torch.stack([tg // H, tg % H], -1).numpy()
+        f = bfs_fields(walls.reshape(-1, W, H).numpy(), src)
+        self._walled[idx] = torch.from_numpy(f).to(self.device)
+
+    def _walled_path(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(path [B, K] uint8, path_d [B, K] int32)`` of the current state on the walled fields:
+        the target path's moves as bits (move ``a`` at bit ``a``) and the distance to the target
+        the agent is led to (``S``: none, or unreachable)."""
+        B, S = self.batch_size[0], self.tables.n_states
+        world = torch.arange(B, device=self.device)
+        pos = self.pos.long()
+        nxt = self.tables.next_state[self.map_idx[:, None], pos]  # [B, K, A]
+        led = self.assigned if self.assigning else None
+        here = path_distance(self._walled, world, pos, self.taken, led)
+        there = path_distance(self._walled, world, nxt, self.taken, led)
+        bit = 1 << torch.arange(N_ACTIONS, device=self.device)
+        path = ((there < here[..., None]).long() * bit).sum(-1).to(torch.uint8)
+        return path, torch.where(torch.isinf(here), S, here).to(torch.int32)
 
     def _assign(self, worlds: torch.Tensor) -> None:
         """Recompute the assignment (``path_to="assigned"``) of the worlds ``worlds`` ``[B]`` bool
@@ -591,9 +662,8 @@ class FormationEnv(EnvBase):
         pos, fin, taken, m = (t.cpu() for t in (self.pos, self.finished, self.taken, self.map_idx))
         new = self.assigned.cpu().clone()  # a new tensor: observations handed out keep theirs
         for b in stale:
-            new[b] = assign_free_targets(
-                D[int(m[b])].cpu(), pos[b].long(), fin[b], taken[b], none=K
-            )
+            field = self._walled[b] if self.walled else D[int(m[b])]
+            new[b] = assign_free_targets(field.cpu(), pos[b].long(), fin[b], taken[b], none=K)
         self.assigned = new.to(self.device)
 
     def obs_state(self) -> dict[str, torch.Tensor]:
@@ -604,6 +674,8 @@ class FormationEnv(EnvBase):
             state["last"] = self.last
         if self.assigning:
             state["assigned"] = self.assigned
+        if self.walled:
+            state["path"], state["path_d"] = self._walled_path()
         return state
 
     def obs_state_spec(self) -> dict[str, tuple[tuple, torch.dtype, int | None]]:
@@ -617,6 +689,9 @@ class FormationEnv(EnvBase):
             spec["last"] = ((K,), torch.uint8, N_ACTIONS)
         if self.assigning:
             spec["assigned"] = ((K,), torch.uint8, K)
+        if self.walled:
+            spec["path"] = ((K,), torch.uint8, 2**N_ACTIONS - 1)
+            spec["path_d"] = ((K,), torch.int32, self.tables.n_states)
         return spec
 
     def observe_state(self, map_idx: torch.Tensor, state: dict) -> dict:
@@ -633,6 +708,8 @@ class FormationEnv(EnvBase):
             d["observation"] = torch.cat([d["observation"], d["last_move"]], -1)
         if self.assigning:
             d["assigned"] = state["assigned"].long()
+        if self.walled:
+            d["path_distance"] = state["path_d"].long()
         return d
 
     def observation(self) -> dict:
@@ -653,6 +730,7 @@ class FormationEnv(EnvBase):
         self.over = self.over & ~mask
         if self.last_move:
             self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
+        self._refresh_walls(mask)
         self._assign(mask)
         self.trajectory = [self.pos.clone()]
 

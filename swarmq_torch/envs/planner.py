@@ -144,4 +144,13 @@ class BoundPlanner:
 
 
 #: Policies ``swarmq evaluate --policy`` runs without a trained run on the phase-1 task, by name.
-POLICIES = {p.name: p for p in (Planner, PathFollower, AssignedPathFollower)}
+class WalledPathFollower(PathFollower):
+    """``walled-path``: the assigned-path follower with the finished agents as walls
+    (``task.path_walls="finished"``): under agent blocking its path goes round the agents on their
+    targets, and it has no rule for the agents still moving (no waiting, no standoff breaking)."""
+
+    name = "walled-path"
+    task = {"target_path": True, "path_to": "assigned", "path_walls": "finished"}
+
+
+POLICIES = {p.name: p for p in (Planner, PathFollower, AssignedPathFollower, WalledPathFollower)}

@@ -52,6 +52,8 @@ from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 TASK_KINDS = ("form", "move")
 #: Which target ``task.target_path`` and the shaping lead an agent to (``TaskConfig.path_to``).
 PATH_TARGETS = ("nearest", "assigned")
+#: What the target path's BFS treats as walls besides the obstacles (``TaskConfig.path_walls``).
+PATH_WALLS = ("none", "finished")
 #: Named map sets of ``swarmq evaluate --maps`` (besides a PATH of map files).
 MAP_SETS = ("heldout", "train", "paper")
 
@@ -102,6 +104,12 @@ class TaskConfig(ConfigBase):
     nearest (its nearest free target) | assigned (its target in the bottleneck assignment of the
     unfinished agents to the free targets on BFS distances, the planner's rule, recomputed whenever
     a target is taken; part of the env state, ``("agents", "assigned")``; docs/dqn.md)."""
+    path_walls: str = checked("none", Choice(choices=PATH_WALLS))
+    """kind=form: what the BFS of the target path, the shaping and the assignment (``path_to``)
+    treats as walls besides the obstacles: none | finished (the agents on their targets, which
+    never move again: with ``agent_blocking`` they block for good, so the path goes round them, as
+    the planner's does). With finished the path's moves and distance are part of the env state,
+    computed as the agents finish (docs/dqn.md)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -117,6 +125,8 @@ class TaskConfig(ConfigBase):
             raise _err("last_move", "is for kind=form (the moving task's env keeps no last move)")
         if self.kind == "move" and self.path_to != "nearest":
             raise _err("path_to", "is for kind=form (the moving task leads each agent to its slot)")
+        if self.kind == "move" and self.path_walls != "none":
+            raise _err("path_walls", "is for kind=form (the moving task has its own guide)")
         if self.kind == "move" and self.roi_border == "wall":
             raise _err("roi_border", "kind=move: the formation leaves the ROI; wall cannot hold")
         if self.maps is not None and self.maps.families:

@@ -3,7 +3,8 @@
 ``phi`` is minus ``coef`` times a BFS distance: in the formation task (agents take any free target)
 the agent's distance to the nearest free target, or with ``task.path_to="assigned"`` to its
 assigned target (the assignment is part of the state), 0 once there is none (or it is
-unreachable); in the moving task (slots are fixed) the agent's distance to its own slot of the
+unreachable); with ``task.path_walls="finished"`` the distance round the finished agents, which the
+state holds (``path_d``); in the moving task (slots are fixed) the agent's distance to its own slot of the
 world's current stage, or with the guide (``move.guide="route"``) its lag from its guided slot (``MoveEnv.guide_lag``: L1, or the way inside
 the local view with ``move.guide_lag="way"``; the guide's
 reference is part of the state). Each is a function of the state, so the shaping keeps the optimal
@@ -36,6 +37,9 @@ class Shaping:
         task, ``ref`` with its guide; ``[N, ...]``) on maps ``m`` ``[N]``."""
         if self.guide is not None:
             return -self.coef * self.guide(m, state).float()
+        if "path_d" in state:  # path_walls: the distance of the state's own walls
+            d = state["path_d"].long()
+            return -self.coef * torch.where(d >= self.d.shape[-1], 0, d).float()
         cells = state["pos"].long()
         if self.own:
             k = torch.arange(cells.shape[1], device=cells.device)
@@ -61,6 +65,8 @@ class Shaping:
                 d["ref"] = t["guide"][:, 0]
             if self.assigned:
                 d["assigned"] = t["agents", "assigned"]
+            if ("agents", "path_distance") in t.keys(True):
+                d["path_d"] = t["agents", "path_distance"]
             return d
 
         return self.bonus_of(td["map_index"][:, 0], state(td), state(td["next"]),
