@@ -314,12 +314,6 @@ def test_the_target_path_is_a_task_option_and_not_for_the_moving_task():
     assert e.value.field == "task.target_path"
     with pytest.raises(ValueError, match="target_path"):
         FormationEnv(make_world(small()), target_path=1)
-    with pytest.raises(ConfigError) as e:
-        TaskConfig.from_dict({"kind": "move", "path_walls": "finished"})
-    assert e.value.field == "task.path_walls"
-    with pytest.raises(ConfigError) as e:
-        TaskConfig.from_dict({"path_walls": "agents"})
-    assert e.value.field == "task.path_walls"
 
 
 def test_a_state_handed_out_does_not_change_as_the_env_steps():
@@ -451,17 +445,17 @@ def test_the_walled_target_path_goes_round_the_finished_agents(seed):
         FormationEnv(world, path_walls="agents")
 
 
-def test_path_to_is_a_task_option_and_not_for_the_moving_task():
+@pytest.mark.parametrize("field,good,bad,attr", [("path_to", "assigned", "farthest", "assigning"),
+                                                  ("path_walls", "finished", "agents", "walled")])  # fmt: skip
+def test_a_path_option_is_a_task_option_and_not_for_the_moving_task(field, good, bad, attr):
     from swarmq_torch.config import ConfigError
 
-    t = TaskConfig.from_dict({"world": dict(SMALL), "target_path": True, "path_to": "assigned"})
-    assert FormationEnv.from_config(t).assigning
-    with pytest.raises(ConfigError) as e:
-        TaskConfig.from_dict({"kind": "move", "path_to": "assigned"})
-    assert e.value.field == "task.path_to"
-    with pytest.raises(ConfigError) as e:
-        TaskConfig.from_dict({"path_to": "farthest"})
-    assert e.value.field == "task.path_to"
+    t = TaskConfig.from_dict({"world": dict(SMALL), "target_path": True, field: good})
+    assert getattr(FormationEnv.from_config(t), attr)
+    for d in ({"kind": "move", field: good}, {field: bad}):
+        with pytest.raises(ConfigError) as e:
+            TaskConfig.from_dict(d)
+        assert e.value.field == f"task.{field}"
 
 
 def test_the_last_move_is_the_move_of_the_last_step_and_nothing_at_a_start():
