@@ -174,6 +174,7 @@ def test_both_bfs_forms_equal_a_plain_queue_bfs(W, H, density, seed):
     kernel = bounds._compiled()
     if kernel is not None:
         assert np.array_equal(layered, kernel(obst[None].copy(), srcs))
+    assert np.array_equal(layered, bounds.bfs_fields(obst[None], srcs, often=True))
 
 
 # --------------------------------------------------------------------------- the planner

@@ -632,7 +632,7 @@ class FormationEnv(EnvBase):
         walls[rows[fin], self.pos.cpu()[idx][fin].long()] = True
         tg = self.tables.targets.cpu()[m].long()  # [n, K]
         src = torch.stack([tg // H, tg % H], -1).numpy()
-        f = bfs_fields(walls.reshape(-1, W, H).numpy(), src)
+        f = bfs_fields(walls.reshape(-1, W, H).numpy(), src, often=True)
         self._walled[idx] = torch.from_numpy(f).to(self.device)
 
     def _walled_path(self) -> tuple[torch.Tensor, torch.Tensor]:

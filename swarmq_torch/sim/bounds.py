@@ -22,15 +22,17 @@ def bfs(obstacles: np.ndarray, src: tuple[int, int]) -> np.ndarray:
     return d.reshape(W, H)
 
 
-def bfs_fields(obst: np.ndarray, src: np.ndarray) -> np.ndarray:
+def bfs_fields(obst: np.ndarray, src: np.ndarray, often: bool = False) -> np.ndarray:
     """``[M, K, S]`` int32 BFS distance from source ``src[m, k]`` to every cell ``s = x * H + y`` of
     map ``m`` (``obst`` ``[M, W, H]`` bool, ``src`` ``[M, K, 2]``), ``S`` (more than any path) where
     unreachable. A source is at distance 0 and expanded even on an obstacle (callers check). The
-    graph is undirected, so a field from a target is every cell's distance to that target."""
+    graph is undirected, so a field from a target is every cell's distance to that target.
+    ``often``: a caller that calls many times (the walled target path) takes the compiled kernel
+    at any size, its compilation paid once (the same distances, tested)."""
     obst = np.ascontiguousarray(obst, dtype=np.bool_)
     src = np.ascontiguousarray(src, dtype=np.int64)
     M, W, H = obst.shape
-    if M * src.shape[1] * W * H > COMPILED_ABOVE:
+    if often or M * src.shape[1] * W * H > COMPILED_ABOVE:
         kernel = _compiled()
         if kernel is not None:
             return kernel(obst, src)
