@@ -763,6 +763,27 @@ def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
     assert build_config(make_parser().parse_args(argv)).path_prior == 0.3
 
 
+def test_the_blocking_preset_is_the_walled_recipe_docs_dqn_md_measured():
+    """``--preset suite-blocking`` is the long command of the walled-path study in docs/dqn.md
+    (``runs/walls1-blk-maze-s$s``), field for field but the run's own held-out check (the study
+    evaluated its folders separately, ``eval_maps=0``)."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from swarmq_torch.cli import build_config, make_parser
+
+    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
+    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
+                     r"--out runs/walls1-blk-maze-s\$s)`", doc).group(1)  # fmt: skip
+    argv = shlex.split(line.replace("$s", "2"))[3:]
+    recipe = build_config(make_parser().parse_args(argv)).to_dict()
+    argv = ["train", "--method", "dqn-shared", "--seed", "2", "--preset", "suite-blocking",
+            "--threads", "1", "--set", "eval_maps=0", "--out", "x"]  # fmt: skip
+    assert build_config(make_parser().parse_args(argv)).to_dict() == recipe
+    assert recipe["task"]["path_walls"] == "finished" and recipe["task"]["agent_blocking"]
+
+
 def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
     """``scripts/curves.py``: per rule, the success of the episodes ending in each frame bin, mean
     and std over seeds, over the bins every seed reached; and its figure."""

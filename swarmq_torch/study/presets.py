@@ -116,3 +116,26 @@ register(
         family="deep",
     )
 )
+
+#: The same recipe for worlds where agents block each other (docs/dqn.md, "The walled target path"):
+#: the path goes round the finished agents; chosen on validation maps over 5 seeds.
+_WALLS_WHY = "docs/dqn.md, 'The walled target path': "
+_suite = PRESETS["suite"]
+register(
+    Preset(
+        "suite-blocking",
+        "the suite recipe with agent blocking: the target path round the finished agents "
+        "(task.path_walls=finished), path_prior=1.0, trained on mazes, 200 000 frames",
+        {**_suite.fields, "task.agent_blocking": True, "task.path_walls": "finished"},
+        {
+            **_suite.cites,
+            "task.agent_blocking": _WALLS_WHY + "POGEMA's rule: a move onto another agent fails",
+            "task.path_walls": _WALLS_WHY + "on random maps 59 of 70 stuck agents had a path "
+            "through a finished agent; validation mean over 6 families 0.855 against 0.649 for "
+            "the plain path (xi = 1.0 against 0.754 at xi = 0.3)",
+            "path_prior": _WALLS_WHY + "xi = 1.0 beat xi = 0.3 on validation (0.855 against "
+            "0.754, p = 0.003)",
+        },
+        family="deep",
+    )
+)
