@@ -57,7 +57,7 @@ def main() -> None:
                     help="evaluate without agent blocking, with it, or both")  # fmt: skip
     ap.add_argument("--run", help="a trained run to evaluate on every family (task form)")
     ap.add_argument("--policy", help="task form: the baseline to run instead of the planner "
-                    "(target-path, assigned-path, walled-path)")  # fmt: skip
+                    "(target-path, assigned-path, walled-path, planner-path)")  # fmt: skip
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args()
     out = Path(args.out)

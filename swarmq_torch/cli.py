@@ -394,14 +394,15 @@ def make_parser() -> argparse.ArgumentParser:
                         "steps, sum of costs, gap")  # fmt: skip
     ev.add_argument("--run", help="run folder written by swarmq train")
     ev.add_argument("--policy", choices=["planner", "target-path", "assigned-path", "walled-path",
-                                         "sql-sie",
+                                         "planner-path", "sql-sie",
                                          "shortest", "leader", "sql-move", "guided"],
                     help="a policy that needs no run: planner (--task form: bottleneck "
                     "assignment + BFS paths in the env under the world's rules); target-path "
                     "(--task form: each agent along a shortest path to its nearest free target, "
                     "the task.target_path feature); assigned-path (--task form: the same to its "
                     "assigned target, task.path_to=assigned); walled-path (--task form: the same round the "
-                    "finished agents, task.path_walls=finished); sql-sie (--task form: SQL-SIE "
+                    "finished agents, task.path_walls=finished); planner-path (--task form: the same on the "
+                    "planner's distances, task.path_walls=planner); sql-sie (--task form: SQL-SIE "
                     "trained on each map first, 1 trial, --retrain-episodes); shortest, leader "
                     "(--task move: independent shortest paths; leader-follower); sql-move (--task "
                     "move: leader-follower on a route learned per map by K explorers with SIE "

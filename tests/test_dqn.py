@@ -494,14 +494,15 @@ def test_the_fused_loop_is_the_torchrl_loop(method):
                                                        ("assigned", 0.0, "acting", "none"),
                                                        ("assigned", 0.5, "acting", "none"),
                                                        ("assigned", 0.5, "values", "none"),
-                                                       ("assigned", 0.3, "acting", "finished")])  # fmt: skip
+                                                       ("assigned", 0.3, "acting", "finished"),
+                                                       ("assigned", 1.0, "acting", "planner")])  # fmt: skip
 def test_with_the_target_path_the_fused_loop_is_the_torchrl_loop(path_to, prior, where, walls):
     """The compact replay rebuilds the target path (to the nearest or the assigned target, round
     the finished agents with ``path_walls``, under blocking), the last move and the shaping from
     the stored state, as the env built them; the path prior enters the fused loop's values as it
     enters DQNLoss's."""
     task = {"target_path": True, "last_move": True, "path_to": path_to, "path_walls": walls,
-            "agent_blocking": walls == "finished"}  # fmt: skip
+            "agent_blocking": walls != "none"}  # fmt: skip
     kw = dict(frames=1024, learning_starts=128, eval_maps=2, action_mask=True, path_prior=prior,
               path_prior_in=where, task=task)  # fmt: skip
     a, b = train(tiny(loop="torchrl", **kw)), train(tiny(loop="fused", **kw))

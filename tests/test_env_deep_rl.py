@@ -393,17 +393,19 @@ def test_the_assigned_target_path_follows_a_bottleneck_assignment_kept_in_the_st
         FormationEnv(world, path_to="farthest")
 
 
+@pytest.mark.parametrize("walls", ["finished", "planner"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_walled_target_path_goes_round_the_finished_agents(seed):
+def test_the_walled_target_path_goes_round_the_finished_agents(seed, walls):
     """``path_walls="finished"``: the target path and its distance (``("agents",
     "path_distance")``) are those of a BFS (plain Python here) with the finished agents' cells as
-    walls, to each agent's assigned target; they are in the state, so the observation rebuilt from
-    it is the env's, and a state without them is refused. The plain path differs on some step
-    (the walls matter), and a bad value is refused naming the field."""
+    walls, to each agent's assigned target; ``"planner"``: also round the other free targets,
+    where a path can (the distance without that where none can). They are in the state, so the
+    observation rebuilt from it is the env's, and a state without them is refused. The plain path
+    differs on some step (the walls matter), and a bad value is refused naming the field."""
     world = make_world(small(seed=seed, obstacle_density=0.15))
     kw = dict(batch_size=2, target_path=True, path_to="assigned", agent_blocking=True,
               max_steps=60, seed=seed)  # fmt: skip
-    env = FormationEnv(world, path_walls="finished", **kw)
+    env = FormationEnv(world, path_walls=walls, **kw)
     plain = FormationEnv(world, **kw)
     check_env_specs(env)
     td, tp = env.reset(), plain.reset()
@@ -412,13 +414,18 @@ def test_the_walled_target_path_goes_round_the_finished_agents(seed):
     differed = False
     for _ in range(30):
         for b in range(2):
-            walls = {(int(env.pos[b, k]) // H, int(env.pos[b, k]) % H)
+            cells = {(int(env.pos[b, k]) // H, int(env.pos[b, k]) % H)
                      for k in range(K) if env.finished[b, k]}  # fmt: skip
             for k in range(K):
                 if env.finished[b, k]:
                     continue
                 j, s = int(env.assigned[b, k]), int(env.pos[b, k])
-                field = _bfs(world, tuple(map(int, world.targets[j])), walls)
+                field = _bfs(world, tuple(map(int, world.targets[j])), cells)
+                if walls == "planner":
+                    others = {tuple(map(int, world.targets[i])) for i in range(K)
+                              if i != j and not env.taken[b, i]}  # fmt: skip
+                    field = {**field, **_bfs(world, tuple(map(int, world.targets[j])),
+                                             cells | others)}  # fmt: skip
                 here = field.get((s // H, s % H), float("inf"))
                 assert td["agents", "path_distance"][b, k] == (S if here == float("inf") else here)
                 for act in range(4):

@@ -326,7 +326,7 @@ def test_a_run_written_before_families_existed_reads_back():
     assert seeds == [w.seed for w in mixed.task.train_pool()]
 
 
-@pytest.mark.parametrize("policy", ["target-path", "assigned-path", "walled-path"])
+@pytest.mark.parametrize("policy", ["target-path", "assigned-path", "walled-path", "planner-path"])
 def test_the_target_path_follower_solves_mazes_within_the_bound_bracket(policy):
     """``--policy target-path`` / ``assigned-path`` / ``walled-path`` (each agent along its target path) is a
     feasible policy: it solves these maps, never below the lower bound, and refuses an env without

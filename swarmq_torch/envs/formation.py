@@ -72,7 +72,7 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unboun
 from torchrl.envs import EnvBase
 
 from swarmq_torch.sim import dynamics
-from swarmq_torch.sim.bounds import assign_free_targets, bfs_fields, path_distance
+from swarmq_torch.sim.bounds import assign_free_targets, path_distance, walled_fields
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
 from swarmq_torch.sim.maps import distance_fields
@@ -203,7 +203,7 @@ class FormationEnv(EnvBase):
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self.target_path, self.last_move = target_path, last_move
         self.path_to, self.assigning = path_to, path_to == "assigned"
-        self.path_walls, self.walled = path_walls, path_walls == "finished"
+        self.path_walls, self.walled = path_walls, path_walls != "none"
         self._fields: torch.Tensor | None = None
         self._static_masks()
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
@@ -609,31 +609,26 @@ class FormationEnv(EnvBase):
         return (there < here[..., None]).float()
 
     def _refresh_walls(self, worlds: torch.Tensor) -> None:
-        """Recompute the walled distance fields (``path_walls="finished"``) of the worlds
-        ``worlds`` ``[B]`` bool: BFS from each target with the obstacles and the cells of the
-        world's finished agents as walls (the static fields where none is finished)."""
+        """Recompute the walled distance fields (``path_walls``) of the worlds ``worlds`` ``[B]``
+        bool: BFS from each target with the obstacles and the cells of the world's finished
+        agents as walls (the static fields where none is finished), and with ``"planner"`` round
+        the other free targets where a path can (:func:`~swarmq_torch.sim.bounds.walled_fields`)."""
         if not self.walled:
             return
         if self._walled is None:
             B, K, S = self.batch_size[0], self.n_agents, self.tables.n_states
             self._walled = torch.empty(B, K, S, dtype=torch.int32, device=self.device)
-        idx = torch.nonzero(worlds.cpu()).flatten()
-        if idx.numel() == 0:
-            return
-        m, fin = self.map_idx.cpu()[idx], self.finished.cpu()[idx]
-        self._walled[idx] = self.target_distances().cpu()[m].to(self.device)
-        busy = fin.any(1)
-        if not bool(busy.any()):
-            return
-        idx, m, fin = idx[busy], m[busy], fin[busy]
-        W, H = self.tables.width, self.tables.height
-        walls = self.obstacle_mask.cpu()[m].clone()  # [n, S]
-        rows = torch.arange(idx.numel())[:, None].expand_as(fin)
-        walls[rows[fin], self.pos.cpu()[idx][fin].long()] = True
-        tg = self.tables.targets.cpu()[m].long()  # [n, K]
-        src = torch.stack([tg // H, tg % H], -1).numpy()
-        f = bfs_fields(walls.reshape(-1, W, H).numpy(), src, often=True)
-        self._walled[idx] = torch.from_numpy(f).to(self.device)
+        avoid = self.path_walls == "planner"
+        m, fin, taken = (t.cpu() for t in (self.map_idx, self.finished, self.taken))
+        pos = self.pos.cpu()
+        for b in torch.nonzero(worlds.cpu()).flatten().tolist():
+            if not avoid and not bool(fin[b].any()):
+                self._walled[b] = self.target_distances()[int(m[b])]
+                continue
+            w = self.worlds[int(m[b])]
+            f = walled_fields(w.obstacles, w.targets, pos[b][fin[b]].numpy(),
+                              taken[b].numpy() if avoid else None, often=True)  # fmt: skip
+            self._walled[b] = torch.from_numpy(f).to(self.device)
 
     def _walled_path(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(path [B, K] uint8, path_d [B, K] int32)`` of the current state on the walled fields:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from swarmq_torch.sim import paths
-from swarmq_torch.sim.bounds import assign_free_targets, bfs_fields
+from swarmq_torch.sim.bounds import assign_free_targets, walled_fields
 
 
 class PathFollower:
@@ -107,18 +107,8 @@ class BoundPlanner:
         path over one would take it), and, with ``agent_blocking``, the finished agents; where no
         such path exists, the plain BFS distance."""
         w = self.env.worlds[m]
-        base = w.obstacles.copy()
-        if self.env.tables.agent_blocking:
-            cells = pos[fin].numpy()
-            base[cells // w.height, cells % w.height] = True
-        K = w.targets.shape[0]
-        free = ~taken.numpy()
-        jj, ii = np.nonzero(free[None, :] & ~np.eye(K, dtype=bool))  # field j avoids free target i
-        obst = np.repeat(base[None], K, 0)
-        obst[jj, w.targets[ii, 0], w.targets[ii, 1]] = True
-        avoid = bfs_fields(obst, w.targets[:, None, :])[:, 0]  # [K, S]
-        plain = bfs_fields(base[None], w.targets[None])[0]
-        return torch.from_numpy(np.where(avoid >= w.n_states, plain, avoid))
+        walls = pos[fin].numpy() if self.env.tables.agent_blocking else np.zeros(0, np.int64)
+        return torch.from_numpy(walled_fields(w.obstacles, w.targets, walls, taken.numpy()))
 
     def _assignment(self, field, pos, fin, taken) -> torch.Tensor:
         """``[K]`` the target of every unfinished agent (0 for finished ones): the bottleneck
@@ -153,4 +143,14 @@ class WalledPathFollower(PathFollower):
     task = {"target_path": True, "path_to": "assigned", "path_walls": "finished"}
 
 
-POLICIES = {p.name: p for p in (Planner, PathFollower, AssignedPathFollower, WalledPathFollower)}
+class PlannerPathFollower(PathFollower):
+    """``planner-path``: the follower of the planner's distances (``task.path_walls="planner"``:
+    round the finished agents and, where a path can, the other free targets), the planner without
+    its rule for the agents still moving."""
+
+    name = "planner-path"
+    task = {"target_path": True, "path_to": "assigned", "path_walls": "planner"}
+
+
+POLICIES = {p.name: p for p in (Planner, PathFollower, AssignedPathFollower, WalledPathFollower,
+                                PlannerPathFollower)}  # fmt: skip

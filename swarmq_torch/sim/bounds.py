@@ -39,6 +39,27 @@ def bfs_fields(obst: np.ndarray, src: np.ndarray, often: bool = False) -> np.nda
     return _bfs_layers(obst, src)
 
 
+def walled_fields(obst: np.ndarray, targets: np.ndarray, walls: np.ndarray,
+                  taken: np.ndarray | None = None, often: bool = False) -> np.ndarray:  # fmt: skip
+    """``[K, S]`` int32 BFS distance to each target ``targets`` ``[K, 2]`` of one map (``obst``
+    ``[W, H]`` bool) with the cells ``walls`` (flat indices ``x * H + y``) blocked too; given
+    ``taken`` ``[K]``, each field also avoids the other free targets (a path over one would take
+    it) where such a path exists, and is the distance without that where none does (the planner's
+    rule). ``S`` where unreachable; ``often`` as in :func:`bfs_fields`."""
+    W, H = obst.shape
+    base = np.array(obst, dtype=np.bool_)
+    base.reshape(-1)[np.asarray(walls, dtype=np.int64)] = True
+    plain = bfs_fields(base[None], targets[None], often)[0]
+    if taken is None:
+        return plain
+    K = targets.shape[0]
+    jj, ii = np.nonzero(~np.asarray(taken)[None, :] & ~np.eye(K, dtype=bool))  # j avoids free i
+    grids = np.repeat(base[None], K, 0)
+    grids[jj, targets[ii, 0], targets[ii, 1]] = True
+    avoid = bfs_fields(grids, targets[:, None, :], often)[:, 0]
+    return np.where(avoid >= W * H, plain, avoid)
+
+
 def _bfs_layers(obst: np.ndarray, src: np.ndarray) -> np.ndarray:
     """:func:`bfs_fields` by frontier layers on whole arrays (the reference; no compiler)."""
     M, W, H = obst.shape

@@ -53,7 +53,7 @@ TASK_KINDS = ("form", "move")
 #: Which target ``task.target_path`` and the shaping lead an agent to (``TaskConfig.path_to``).
 PATH_TARGETS = ("nearest", "assigned")
 #: What the target path's BFS treats as walls besides the obstacles (``TaskConfig.path_walls``).
-PATH_WALLS = ("none", "finished")
+PATH_WALLS = ("none", "finished", "planner")
 #: Named map sets of ``swarmq evaluate --maps`` (besides a PATH of map files).
 MAP_SETS = ("heldout", "train", "paper")
 
@@ -107,9 +107,10 @@ class TaskConfig(ConfigBase):
     path_walls: str = checked("none", Choice(choices=PATH_WALLS))
     """kind=form: what the BFS of the target path, the shaping and the assignment (``path_to``)
     treats as walls besides the obstacles: none | finished (the agents on their targets, which
-    never move again: with ``agent_blocking`` they block for good, so the path goes round them, as
-    the planner's does). With finished the path's moves and distance are part of the env state,
-    computed as the agents finish (docs/dqn.md)."""
+    never move again: with ``agent_blocking`` they block for good, so the path goes round them)
+    | planner (the planner's distances: the finished agents, and the other free targets where a
+    path can avoid them, since a path over one takes it). Except with none, the path's moves and
+    distance are part of the env state, computed as targets are taken (docs/dqn.md)."""
 
     def __post_init__(self) -> None:
         validate_fields(self)
