@@ -18,9 +18,9 @@ The specs (``print(env.full_observation_spec)`` and friends)::
                  ("agents", "last_move")    Bounded [0, 1]  [B, K, 4]   last_move=True: the last move
                  ("agents", "assigned")     Categorical(K+1) [B, K]     path_to="assigned": the target
                                                                         assigned, K once finished
-                 ("agents", "path_distance") Categorical(S+1) [B, K]    path_walls="finished": BFS
-                                                                        distance round the finished
-                                                                        agents (S: none)
+                 ("agents", "path_distance") Categorical(S+1) [B, K]    path_walls other than "none":
+                                                                        the path's BFS distance round
+                                                                        its walls (S: none)
                  "taken"                    Binary          [B, K]      targets taken
                  "state"                    Bounded [0, 1]  [B, 3K]     every agent's (x, y), then taken
                                                                         targets: a global state for
@@ -209,8 +209,8 @@ class FormationEnv(EnvBase):
         map_idx = torch.arange(B) if len(worlds) == B else torch.zeros(B, dtype=torch.int64)
         self._make_spec()
         self.st = self._episode_layer(map_idx)
-        #: [B, K, S] path_walls="finished": each world's distance fields to its targets with its
-        #: finished agents as walls (recomputed as agents finish; derived, never saved)
+        #: [B, K, S] path_walls other than "none": each world's distance fields to its targets
+        #: round its walls (recomputed as targets are taken; derived, never saved)
         self._walled: torch.Tensor | None = None
         self._refresh_walls(torch.ones(B, dtype=torch.bool))
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
