@@ -598,8 +598,8 @@ class FormationEnv(EnvBase):
         computed with that state's walls)."""
         if self.walled:
             if "path" not in state:
-                raise ValueError("state: path_walls='finished' needs the state's own 'path' "
-                                 "(obs_state's), its walls are not in the cells alone")  # fmt: skip
+                raise ValueError(f"state: path_walls={self.path_walls!r} needs the state's own "
+                                 "'path' (obs_state's), its walls are not in the cells alone")  # fmt: skip
             bit = torch.arange(N_ACTIONS, device=state["path"].device)
             return ((state["path"].long()[..., None] >> bit) & 1).float()
         pos = state["pos"].long()
