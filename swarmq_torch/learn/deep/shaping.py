@@ -3,7 +3,7 @@
 ``phi`` is minus ``coef`` times a BFS distance: in the formation task (agents take any free target)
 the agent's distance to the nearest free target, or with ``task.path_to="assigned"`` to its
 assigned target (the assignment is part of the state), 0 once there is none (or it is
-unreachable); with ``task.path_walls="finished"`` the distance round the finished agents, which the
+unreachable); with ``task.path_walls`` (finished, planner) the distance round those walls, which the
 state holds (``path_d``); in the moving task (slots are fixed) the agent's distance to its own slot of the
 world's current stage, or with the guide (``move.guide="route"``) its lag from its guided slot (``MoveEnv.guide_lag``: L1, or the way inside
 the local view with ``move.guide_lag="way"``; the guide's
