@@ -342,6 +342,26 @@ def test_the_target_path_follower_solves_mazes_within_the_bound_bracket(policy):
         PathFollower().bind(FormationEnv(family_map("maze", "validation", 0)))
 
 
+@pytest.mark.parametrize("policy", ["planner", "walled-path"])
+def test_a_policy_without_a_network_does_not_depend_on_the_observation(policy):
+    """``evaluate --policy`` builds its env with the small ``coords`` observation (``POLICY_OBS``),
+    not the one-hot cell: the policies read the state only, so every row is the same."""
+    import dataclasses
+
+    from swarmq_torch.envs.planner import POLICIES
+    from swarmq_torch.runs.evaluation import POLICY_OBS
+
+    assert POLICY_OBS == "coords"
+    worlds = [family_map("rooms", "validation", i) for i in range(2)]
+    task = _task(True, 400)
+    task = dataclasses.replace(task, **POLICIES[policy].task)
+    rows = {o: greedy_episodes(POLICIES[policy](), worlds, dataclasses.replace(task, obs=o))
+            for o in ("cell", "coords", "local")}  # fmt: skip
+    assert rows["cell"] == rows["coords"] == rows["local"]
+    assert evaluate_policy(policy, "rooms:validation", 2, agent_blocking=True,
+                           max_steps=400)["per_map"][0]["team_steps"] == rows["cell"][0]["team_steps"]  # fmt: skip
+
+
 def test_sql_sie_retrained_on_each_map_learns_there_and_reports_its_seconds(tmp_path):
     """``--policy sql-sie``: SQL-SIE trained on the map itself (1 trial) before its greedy
     episode; more episodes reach the bound, every map reports its training seconds, and the

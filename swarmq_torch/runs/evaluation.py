@@ -151,6 +151,8 @@ def unsolvable_under_blocking(worlds) -> list[int]:
 RETRAINED = ("sql-sie",)
 #: Episodes of that training per map when none are given (the README's main job per trial).
 RETRAIN_EPISODES = 4000
+#: The observation of the env a policy without a network runs in (it reads the state only).
+POLICY_OBS = "coords"
 
 
 def _form_policy(policy, maps, n_maps, blocking, max_steps, retrain=None):
@@ -167,8 +169,10 @@ def _form_policy(policy, maps, n_maps, blocking, max_steps, retrain=None):
     if retrain is not None and policy not in RETRAINED:
         raise _err("retrain", f"applies to {', '.join(RETRAINED)} only, not to {policy}")
     spec = maps or "paper"
-    # The path followers read the env's target path, the planner its own BFS fields.
-    task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs="cell",
+    # The path followers read the env's target path, the planner its own BFS fields: none reads
+    # the observation, so the env builds the smallest one (the one-hot cell was most of a step's
+    # time on 100 x 100 maps).
+    task = TaskConfig(max_steps=max_steps, agent_blocking=blocking, obs=POLICY_OBS,
                       **getattr(POLICIES.get(policy), "task", {}))  # fmt: skip
     task = task.resolved(sql_rewards(), "free")
     worlds = task.map_set(spec, n_maps)
