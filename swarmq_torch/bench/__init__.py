@@ -346,7 +346,7 @@ def run_bench(
     if only in (None, "dqn") and not smoke:
         for th in thread_opts:
             for m in ("dqn-shared", "dqn"):
-                for kind in ("present", "torchrl", "fused"):
+                for kind in ("present", "torchrl", "fused", "sparse"):
                     r = _sub({"kind": "dqn", "method": m, "loop": kind, "threads": th})
                     dqn_rows.append(r)
                     print(f"{m:10s} {kind:8s} threads={th}: {r['frames_per_s']:8,.0f} frames/s, "
@@ -502,7 +502,8 @@ def _dqn_md(rows: list[dict], large: dict | None, collection: list[dict]) -> lis
              "worlds, 4 updates of 64 world transitions per 256 frames), 40 iterations after 5 of "
              "warm-up, each loop in its own process; `present` is the plain TorchRL loop with the "
              "torch observation (the loop before the fused path), `torchrl` the same with the fused "
-             "local view, `fused` the fast path (the default). All three are the same run, bit for bit.",
+             "local view, `fused` the fast path (the default). These three are the same run, bit for bit; "
+             "`sparse` is `fused` with `first_layer=sparse` (the same maths in another rounding).",
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
     base = {(x["method"], x["threads"]): x for x in rows if x["kind"] == "present"}
     for x in rows:

@@ -1,10 +1,12 @@
 """``swarmq bench --only dqn``: the deep loop's cost, phase by phase, in one run.
 
-Three loops of the same config are measured side by side, each in its own process (so its peak RSS
+Four loops of the same config are measured side by side, each in its own process (so its peak RSS
 is its own): ``present``, the plain TorchRL loop with the torch observation (the loop as it was before
 the fused path; the baseline of the ratio), ``torchrl``, the plain TorchRL loop with the fused local
 view, and ``fused``, the fast path (the default). All three are the same run, bit for bit
 (``test_dqn.py::test_the_fused_loop_is_the_torchrl_loop``), so a ratio compares the same work.
+A fourth, ``sparse``, is the fused loop with ``first_layer="sparse"``: the same work in another
+rounding (another run, same maths).
 
 Phases: the env's step (``env_step``, the observation excluded), the env's observation
 (``observation``), the policy (the value network and the exploration), replay writes and samples (a
@@ -25,6 +27,7 @@ LOOPS = {
     "present": {"loop": "torchrl", "fast_obs": False},
     "torchrl": {"loop": "torchrl", "fast_obs": True},
     "fused": {"loop": "fused", "fast_obs": True},
+    "sparse": {"loop": "fused", "fast_obs": True, "cfg": {"first_layer": "sparse"}},
 }
 
 
@@ -76,7 +79,7 @@ def measure_loop(method: str, kind: str, threads: int, warmup: int = 5, iteratio
 
     spec = LOOPS[kind]
     Observer.fast = spec["fast_obs"]
-    cfg = deep_config(method, spec["loop"], threads, overrides)
+    cfg = deep_config(method, spec["loop"], threads, {**spec.get("cfg", {}), **(overrides or {})})
     run = DeepRun(cfg)
     clock = _Clock()
     collecting = [False]

@@ -200,6 +200,11 @@ class DQNConfig(RunConfig):
     """fused: the fast path (tensors, compact replay; the same run bit for bit, tested) | torchrl:
     the plain loop of TorchRL's parts (Collector, TensorDictReplayBuffer, DQNLoss) it is measured
     against (docs/benchmarks.md)."""
+    first_layer: str = checked("dense", Choice(choices=("dense", "sparse")))
+    """dense: the value network's first layer as one matrix product (the torchrl loop's run, bit
+    for bit) | sparse: on each input's nonzero entries only (the local view is about 95 % zeros):
+    the same maths in another float32 rounding, so another run, reproducible on any CPU; the fused
+    loop on CPU only (docs/benchmarks.md, "The sparse first layer")."""
     collector: str = checked(
         "single", Choice(choices=("single", "multi-sync", "multi-async", "ray"))
     )
@@ -238,6 +243,13 @@ class DQNConfig(RunConfig):
         if self.loop == "torchrl" and self.spec.fused_only:
             raise _err("loop", f"method {self.method!r} shares in the TD loss, which the fused "
                                "loop computes (loop='fused'); TorchRL's DQNLoss has no form of it")  # fmt: skip
+        if self.first_layer == "sparse":
+            if self.loop != "fused":
+                raise _err("first_layer", "the sparse first layer runs in the fused loop "
+                                          "(loop='fused'); TorchRL's MultiAgentMLP is dense")  # fmt: skip
+            if not self.device.startswith("cpu"):
+                raise _err("first_layer", f"the sparse first layer is a CPU kernel; on "
+                                          f"device={self.device!r} use first_layer='dense'")  # fmt: skip
         if self.prioritized:
             _check_prioritized()
             if self.loop == "fused":

@@ -60,7 +60,9 @@ def collect(run) -> dict:
     for _ in range(cfg.steps_per_batch):
         rec = dict(cur)
         rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
-        q = _with_prior(run.prior, mlp_forward(run.online, run.shared, run.obs), run.obs)
+        q = _with_prior(
+            run.prior, mlp_forward(run.online, run.shared, run.obs, run.sparse), run.obs
+        )
         legal = _legal(run)
         greedy = (q if legal is None else _masked(q, legal)).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
@@ -150,13 +152,11 @@ def _values(run, layers, obs: torch.Tensor, every: bool) -> torch.Tensor:
     """``obs [N, K, F]`` -> ``[N, K, M, A]``: each agent's own network on its observation
     (``M = 1``), or ``every`` network on every agent's observation (``M = K``, network ``m`` at
     ``[:, :, m]``)."""
+    q = mlp_forward(layers, run.shared, obs, run.sparse, every)
     if not every:
-        return _with_prior(run.value_prior, mlp_forward(layers, run.shared, obs), obs)[
-            :, :, None, :
-        ]
-    N, K, F_ = obs.shape
-    x = obs[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_)
-    return _with_prior(run.value_prior, mlp_forward(layers, run.shared, x), x).reshape(N, K, K, -1)
+        return _with_prior(run.value_prior, q, obs)[:, :, None, :]
+    N, K = obs.shape[:2]
+    return _with_prior(run.value_prior, q.reshape(N, K, K, -1), obs[:, :, None, :])
 
 
 def _with_prior(prior, q: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
+from swarmq_torch.learn.deep.sparse_input import sparse_first_layer
 from swarmq_torch.learn.seam import agent_max
 from swarmq_torch.sim.world import N_ACTIONS
 
@@ -176,19 +177,32 @@ def _suffix(flat: dict, end: str) -> torch.Tensor:
     return flat[key]
 
 
-def mlp_forward(layers, shared: bool, x: torch.Tensor) -> torch.Tensor:
+def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
+                every: bool = False) -> torch.Tensor:  # fmt: skip
     """``MultiAgentMLP``'s forward (ReLU between layers) as plain tensor operations, bit for bit:
     one ``linear`` per layer when the agents share the network, one batched ``matmul`` over the
     agent dim (``[N, K, F]`` against ``[K, F, O]``) when each agent has its own (what the module's
     ``vmap`` computes). No parameter swapping, so it is cheaper to call (tested equal, gradients
-    included)."""
-    h = x
-    last = len(layers) - 1
-    for i, (w, b) in enumerate(layers):
-        if shared:
-            h = torch.nn.functional.linear(h, w, b)
-        else:
-            h = torch.matmul(h.transpose(-3, -2), w.transpose(-1, -2)).transpose(-3, -2) + b
-        if i < last:
-            h = torch.relu(h)
+    included).
+
+    ``every``: ``x [N, K, F]`` through every agent's network -> ``[N * K, K, A]`` (network ``m`` on
+    agent ``k``'s row at ``[n * K + k, m]``). ``sparse``: the first layer on the nonzero inputs only
+    (:mod:`~swarmq_torch.learn.deep.sparse_input`, ``DQNConfig.first_layer``): the same maths,
+    another rounding."""
+    w, b = layers[0]
+    if sparse:
+        h = sparse_first_layer(x, w, b, shared, every)
+    else:
+        if every:
+            N, K, F_ = x.shape
+            x = x[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_)
+        h = _linear(x, w, b, shared)
+    for w, b in layers[1:]:
+        h = _linear(torch.relu(h), w, b, shared)
     return h
+
+
+def _linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared: bool) -> torch.Tensor:
+    if shared:
+        return torch.nn.functional.linear(h, w, b)
+    return torch.matmul(h.transpose(-3, -2), w.transpose(-1, -2)).transpose(-3, -2) + b
