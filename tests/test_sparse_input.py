@@ -58,6 +58,19 @@ def test_the_kernel_is_its_torch_specification_bit_for_bit(shared, every, densit
     assert torch.equal(wg.grad, ref.transpose(-1, -2))
 
 
+@needs_numba
+def test_a_zero_input_is_skipped_not_multiplied():
+    """An input that is 0 contributes nothing, whatever its weight (the dense product gives nan
+    for 0 * inf): kernel and specification agree on it."""
+    x = _inputs(4, 1, 20, 0.2).reshape(4, 20)
+    x[:, 5] = 0.0
+    w, _ = _layer(True, 1, 20, 8)
+    w[:, 5] = float("inf")
+    out = sparse_input._SparseLinear.apply(x, w[None], False)
+    assert torch.isfinite(out).all()
+    assert torch.equal(out, sparse_input.reference_forward(x, w[None].transpose(-1, -2), False))
+
+
 @pytest.mark.parametrize("shared,every", CASES)
 def test_the_sparse_layer_is_the_dense_layer_up_to_rounding(shared, every):
     """Same values and weight and bias gradients as the dense product (float32 rounding apart),

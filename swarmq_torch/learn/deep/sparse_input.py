@@ -7,9 +7,8 @@ rows are summed, for the forward pass and for the weight gradient; the input nev
 (it is an observation).
 
 The sum is the same maths as the dense product, not the same float32 rounding: it runs over the
-inputs in increasing order, one product and one addition at a time (no fused multiply-add), and
-skipping a zero input leaves it unchanged (``acc + 0 * w == acc`` for finite ``w``). So the numba
-kernel equals :func:`reference_forward` / :func:`reference_weight_grad`, plain torch in that order,
+nonzero inputs in increasing order, one product and one addition at a time (no fused
+multiply-add). So the numba kernel equals :func:`reference_forward` / :func:`reference_weight_grad`, plain torch in that order,
 bit for bit (tested), and a run is the same on every CPU with either; it is not the dense loop's run.
 
 Shapes (``U`` units, ``F`` inputs, ``G`` networks: 1 when the agents share one, else ``K``):
@@ -121,7 +120,8 @@ def reference_forward(x: torch.Tensor, wt: torch.Tensor, every: bool) -> torch.T
     nets = _nets(R, wt.shape[0], every)
     acc = torch.zeros(*nets.shape, wt.shape[2], dtype=wt.dtype)
     for f in range(F):
-        acc = acc + x[:, f, None, None] * wt[nets, f]
+        v = x[:, f, None, None]
+        acc = torch.where(v != 0, acc + v * wt[nets, f], acc)  # a zero input is skipped
     return acc
 
 
@@ -132,7 +132,8 @@ def reference_weight_grad(x: torch.Tensor, dy: torch.Tensor, wt_shape, every: bo
     for r in range(x.shape[0]):
         for j in range(nets.shape[1]):
             g = int(nets[r, j])
-            gwt[g] = gwt[g] + x[r, :, None] * dy[r, j, None, :]
+            v = x[r, :, None]
+            gwt[g] = torch.where(v != 0, gwt[g] + v * dy[r, j, None, :], gwt[g])
     return gwt
 
 
