@@ -2,7 +2,7 @@
 the rule's seeds (from each run's ``episodes.csv``).
 
     python3 scripts/curves.py --rule dqn=runs/a-s0,runs/a-s1 --rule dqn-sie=runs/b-s0,runs/b-s1 \\
-        --bin 20000 --out docs/figures/curves.png
+        --bin 20000 --out docs/figures/curves.png   # --ranges: mean (min-max) over seeds
 
 Prints a Markdown table (success per bin, per rule) and, with ``--out``, draws the figure.
 An episode counts in the bin of the frame count at which it ended.
@@ -27,7 +27,8 @@ def binned_success(run: str | Path, width: int) -> dict[int, float]:
 
 
 def rule_curves(rules: dict[str, list[str]], width: int) -> dict[str, dict[int, tuple]]:
-    """``{rule: {bin: (mean, std, n seeds)}}`` over the bins every seed of the rule reached."""
+    """``{rule: {bin: (mean, std, n seeds, min, max)}}`` over the bins every seed of the rule
+    reached."""
     out = {}
     for rule, runs in rules.items():
         per = [binned_success(r, width) for r in runs]
@@ -35,18 +36,59 @@ def rule_curves(rules: dict[str, list[str]], width: int) -> dict[str, dict[int, 
         out[rule] = {}
         for b in bins:
             v = [p[b] for p in per]
-            out[rule][b] = (statistics.mean(v), statistics.stdev(v) if len(v) > 1 else 0.0, len(v))
+            sd = statistics.stdev(v) if len(v) > 1 else 0.0
+            out[rule][b] = (statistics.mean(v), sd, len(v), min(v), max(v))
     return out
 
 
-def table(curves: dict[str, dict[int, tuple]], every: int = 1) -> str:
+def table(curves: dict[str, dict[int, tuple]], every: int = 1, ranges: bool = False) -> str:
+    """Markdown: per bin, each rule's mean ± std, or with ``ranges`` its mean (min-max) over seeds
+    to 3 decimals."""
     bins = sorted({b for c in curves.values() for b in c})[::every]
     lines = ["| frames | " + " | ".join(f"`{r}`" for r in curves) + " |",
              "|---|" + "---|" * len(curves)]  # fmt: skip
     for b in bins:
-        cells = [f"{c[b][0]:.2f} ± {c[b][1]:.2f}" if b in c else "-" for c in curves.values()]
+        cells = [("-" if b not in c else f"{c[b][0]:.3f} ({c[b][3]:.3f}-{c[b][4]:.3f})" if ranges
+                  else f"{c[b][0]:.2f} ± {c[b][1]:.2f}") for c in curves.values()]  # fmt: skip
         lines.append(f"| {b:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+#: ``summary.json`` readings of ``--summary``: (label, path of keys).
+SUMMARY = (("held-out success", ("heldout", "success_rate", "mean")),
+           ("held-out team steps", ("heldout", "team_steps", "mean")),
+           ("training s", ("wall_seconds_this_session",)), ("learner s", ("learn_seconds",)))  # fmt: skip
+
+
+def summary_table(rules: dict[str, list[str]]) -> str:
+    """Markdown: each rule's per-seed values of :data:`SUMMARY` from its runs' ``summary.json``,
+    their mean, and Welch's p against the first rule (needs scipy)."""
+    import json
+
+    from scipy.stats import ttest_ind
+
+    vals = {}
+    for rule, runs in rules.items():
+        sums = [json.loads((Path(r) / "summary.json").read_text()) for r in runs]
+        for label, keys in SUMMARY:
+            vals[rule, label] = [_dig(x, keys) for x in sums]
+    first = next(iter(rules))
+    lines = ["| reading | rule | per seed | mean | Welch p against `" + first + "` |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for label, _ in SUMMARY:
+        for rule in rules:
+            v, ref = vals[rule, label], vals[first, label]
+            p = "-" if rule == first or min(len(v), len(ref)) < 2 else (
+                f"{ttest_ind(ref, v, equal_var=False).pvalue:.3f}")  # fmt: skip
+            per = ", ".join(f"{x:.3f}" if x < 10 else f"{x:.0f}" for x in v)
+            lines.append(f"| {label} | `{rule}` | {per} | {statistics.mean(v):.3f} | {p} |")
+    return "\n".join(lines)
+
+
+def _dig(d: dict, keys: tuple) -> float:
+    for k in keys:
+        d = d[k]
+    return float(d)
 
 
 def draw(curves: dict[str, dict[int, tuple]], out: Path, title: str) -> None:
@@ -87,13 +129,19 @@ def main() -> None:
                    help="NAME=RUN,RUN,...: a rule's run folders (one per seed)")  # fmt: skip
     p.add_argument("--bin", type=int, default=20_000, help="frames per bin")
     p.add_argument("--every", type=int, default=1, help="print every N-th bin")
+    p.add_argument("--ranges", action="store_true", help="mean (min-max) over seeds, not ± std")
+    p.add_argument("--summary", action="store_true",
+                   help="also: held-out success, team steps and seconds from each summary.json")  # fmt: skip
     p.add_argument("--title", default="training success over frames")
     p.add_argument("--out", type=Path, help="PNG to draw")
     a = p.parse_args()
     if a.bin < 1 or a.every < 1:
         p.error("--bin and --every must be >= 1")
     curves = rule_curves(dict(a.rule), a.bin)
-    print(table(curves, a.every))
+    print(table(curves, a.every, a.ranges))
+    if a.summary:
+        print()
+        print(summary_table(dict(a.rule)))
     if a.out:
         draw(curves, a.out, a.title)
         print(f"wrote {a.out}")

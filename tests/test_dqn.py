@@ -797,8 +797,18 @@ def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
         (tmp_path / name / "episodes.csv").write_text("\n".join(lines) + "\n")
     got = curves.rule_curves({"r": [str(tmp_path / "a"), str(tmp_path / "b")]}, width=20)
     assert list(got["r"]) == [20, 40]
-    assert got["r"][20] == pytest.approx((0.25, 0.3535534, 2))
-    assert got["r"][40] == (0.5, pytest.approx(0.7071068), 2)
+    assert got["r"][20] == pytest.approx((0.25, 0.3535534, 2, 0.0, 0.5))
+    assert got["r"][40] == (0.5, pytest.approx(0.7071068), 2, 0.0, 1.0)
     assert curves.table(got).splitlines()[2] == "| 20 | 0.25 ± 0.35 |"
+    assert curves.table(got, ranges=True).splitlines()[3] == "| 40 | 0.500 (0.000-1.000) |"
     curves.draw(got, tmp_path / "c.png", "t")
     assert (tmp_path / "c.png").stat().st_size > 0
+    for name, (succ, secs) in {"a": (0.5, 100.0), "b": (1.0, 300.0)}.items():
+        summary = {"heldout": {"success_rate": {"mean": succ}, "team_steps": {"mean": secs / 4}},
+                   "wall_seconds_this_session": secs, "learn_seconds": secs / 2}  # fmt: skip
+        (tmp_path / name / "summary.json").write_text(json.dumps(summary))
+    rows = curves.summary_table({"x": [str(tmp_path / "a"), str(tmp_path / "b")],
+                                 "y": [str(tmp_path / "b"), str(tmp_path / "a")]}).splitlines()  # fmt: skip
+    assert rows[2] == "| held-out success | `x` | 0.500, 1.000 | 0.750 | - |"
+    assert rows[3] == "| held-out success | `y` | 1.000, 0.500 | 0.750 | 1.000 |"
+    assert rows[6] == "| training s | `x` | 100, 300 | 200.000 | - |"
