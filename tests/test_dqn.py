@@ -282,13 +282,13 @@ def test_sie_shares_and_dqn_does_not():
 
 
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move",
-                                    "assigned", "walled"])  # fmt: skip
+                                    "assigned", "walled", "sparse"])  # fmt: skip
 def test_resume_is_exact(tmp_path, method):
-    extra = {"last-move": {"task": {"last_move": True}},
+    extra = {"last-move": {"task": {"last_move": True}}, "sparse": {"first_layer": "sparse"},
              "assigned": {"task": {"target_path": True, "path_to": "assigned"}},
              "walled": {"task": {"target_path": True, "path_to": "assigned",
                                  "path_walls": "finished", "agent_blocking": True}}}.get(method, {})  # fmt: skip
-    method = "dqn-shared" if method in ("last-move", "assigned", "walled") else method
+    method = "dqn-shared" if method in ("last-move", "assigned", "walled", "sparse") else method
     cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64,
                **extra)  # fmt: skip
     whole = train(cfg, out=tmp_path / "whole")

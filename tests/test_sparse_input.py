@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_dqn import BATCH, _weights, tiny
+from test_dqn import _weights, tiny
 
 from swarmq_torch.config import ConfigError
 from swarmq_torch.learn.deep import sparse_input
 from swarmq_torch.learn.deep.networks import mlp_forward
+from swarmq_torch.runs.lifecycle import train
 
 needs_numba = pytest.mark.skipif(not sparse_input.AVAILABLE, reason="needs numba ([fast] extra)")
 
@@ -121,25 +122,13 @@ def test_a_sparse_run_is_its_own_run_reproducibly(method):
     """Same seed, same weights; another rounding than the dense run (the weights differ), the
     same episodes while acting is all random (epsilon 1: the rounding cannot flip an action)."""
     kw = dict(method=method, eval_maps=0, eps0=1.0, eps_min=1.0)
-    ra, rd = train_(tiny(first_layer="sparse", **kw)), train_(tiny(**kw))
+    ra, rd = train(tiny(first_layer="sparse", **kw)), train(tiny(**kw))
     a, d = _weights(ra), _weights(rd)
-    b = _weights(train_(tiny(first_layer="sparse", **kw)))
+    b = _weights(train(tiny(first_layer="sparse", **kw)))
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert ra.run.counters.episodes == rd.run.counters.episodes
     assert any(not torch.equal(a[k], d[k]) for k in a)
     assert all(torch.allclose(a[k], d[k], rtol=1e-3, atol=1e-4) for k in a)
-
-
-def test_a_sparse_run_resumes_exactly(tmp_path):
-    cfg = tiny(first_layer="sparse", eval_maps=2, learning_starts=64)
-    whole = train_(cfg, out=tmp_path / "whole")
-    train_(cfg, out=tmp_path / "part", stop_after=3 * BATCH)
-    resumed = train_(cfg, out=tmp_path / "part", resume=True)
-    a, b = _weights(whole), _weights(resumed)
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    assert (tmp_path / "whole" / "episodes.csv").read_text() == (
-        tmp_path / "part" / "episodes.csv"
-    ).read_text()
 
 
 def test_the_bench_measures_the_sparse_loop():
@@ -149,9 +138,3 @@ def test_the_bench_measures_the_sparse_loop():
                      overrides={"task.maps.n_train": 2})  # fmt: skip
     assert r["kind"] == "sparse" and r["frames"] == 256 and r["frames_per_s"] > 0
     assert r["phases"]["loss_update"]["seconds"] > 0
-
-
-def train_(cfg, **kw):
-    from swarmq_torch.runs.lifecycle import train
-
-    return train(cfg, **kw)
