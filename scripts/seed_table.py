@@ -114,13 +114,16 @@ def welch_p(a: list[float], b: list[float]) -> str:
     return "-" if p is None else ("< 0.001" if p < 0.001 else f"{p:.3f}")
 
 
-def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success") -> str:
+def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success",
+               against: tuple[str, ...] = BASELINES) -> str:  # fmt: skip
     """Per family: each rule's ``metric`` (``METRICS``: mean ± std over its seeds, n), then Welch's
-    p of every other rule against each baseline rule given."""
+    p of every other rule against each baseline rule given (``against``, in order; two baselines
+    are tested once, the earlier against the later)."""
     values = METRICS[metric][0]
     reps = {rule: [family_reports(s, blocking) for s in seeds] for rule, seeds in rules.items()}
-    bases = [b for b in BASELINES if b in rules]
-    tests = [(r, b) for b in bases for r in rules if r != b and not (r in bases and b == "dqn")]
+    bases = [b for b in against if b in rules]
+    later = lambda r, b: r in bases and bases.index(r) > bases.index(b)  # noqa: E731
+    tests = [(r, b) for b in bases for r in rules if r != b and not later(r, b)]
     head = [f"`{r}`" for r in rules] + [f"p, `{r}` vs `{b}`" for r, b in tests]
     lines = ["| family | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
     names = _ordered({n for rs in reps.values() for r in rs for n in r})
@@ -155,11 +158,17 @@ def main() -> None:
     p.add_argument("--blocking", action="store_true", help="the agent-blocking reports")
     p.add_argument("--metric", choices=list(METRICS), default="success",
                    help="with --rule: what the rules are compared on")  # fmt: skip
+    p.add_argument("--against", action="append", metavar="RULE",
+                   help="with --rule: a rule every other is tested against (repeatable; default: "
+                   + " and ".join(BASELINES) + ")")  # fmt: skip
     a = p.parse_args()
     if bool(a.folders) == bool(a.rule):
         p.error("give seed folders or --rule, one of the two")
     if a.rule:
-        print(rule_table(dict(a.rule), a.blocking, a.metric))
+        missing = [r for r in a.against or () if r not in dict(a.rule)]
+        if missing:
+            p.error(f"--against: {', '.join(missing)} is not a --rule")
+        print(rule_table(dict(a.rule), a.blocking, a.metric, tuple(a.against or BASELINES)))
     else:
         print(table(a.folders, a.blocking))
 

@@ -717,6 +717,10 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
     assert (
         seeds.welch_p([1.0, 1.0], [1.0, 1.0]) == "equal" and seeds.welch_p([1.0], [0.5, 1]) == "-"
     )
+    custom = seeds.rule_table({"dqn-shared": [s0, s1], "dqn-sie": [s0, s0], "se": [s1, s1]}, False,
+                              against=("dqn-shared", "dqn-sie")).splitlines()[0]  # fmt: skip
+    assert custom.count("p, ") == 3 and "`se` vs `dqn-sie`" in custom
+    assert "`dqn-shared` vs `dqn-sie`" in custom and "`dqn-sie` vs `dqn-shared`" not in custom
     by_ratio = seeds.rule_table({"dqn": [s0, s1], "dqn-sie": [s1, s1]}, False, metric="ratio")
     assert by_ratio.splitlines()[-1] == "| maze | 1.900 ± 0.990 (2) | 1.200 ± 0.000 (2) | 0.500 |"
     # Over two families, a last row: each seed's mean over the families every seed has.
