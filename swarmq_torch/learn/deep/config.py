@@ -202,9 +202,10 @@ class DQNConfig(RunConfig):
     against (docs/benchmarks.md)."""
     first_layer: str = checked("dense", Choice(choices=("dense", "sparse")))
     """dense: the value network's first layer as one matrix product (the torchrl loop's run, bit
-    for bit) | sparse: on each input's nonzero entries only (the local view is about 95 % zeros):
+    for bit) | sparse: on each input's nonzero entries only (the local view is 90-95 % zeros):
     the same maths in another float32 rounding, so another run, reproducible on any CPU; the fused
-    loop on CPU only (docs/benchmarks.md, "The sparse first layer")."""
+    loop on CPU only, in training (evaluation runs the dense module on the same weights;
+    docs/benchmarks.md, "The sparse first layer")."""
     collector: str = checked(
         "single", Choice(choices=("single", "multi-sync", "multi-async", "ray"))
     )

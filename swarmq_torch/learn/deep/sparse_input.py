@@ -1,6 +1,6 @@
 """The first layer of the value network on its nonzero inputs only (``DQNConfig.first_layer="sparse"``).
 
-The local view is counts and 0/1 flags, and about 5-10 % of its 405 entries are nonzero (obstacles
+The local view is counts and 0/1 flags, and 5-10 % of its 405 entries are nonzero (obstacles
 and the border make most of them), yet the first layer's product is most of an update's arithmetic
 (docs/benchmarks.md). Here each input row's nonzero entries are found once and only their weight
 rows are summed, for the forward pass and for the weight gradient; the input never needs a gradient
@@ -8,8 +8,10 @@ rows are summed, for the forward pass and for the weight gradient; the input nev
 
 The sum is the same maths as the dense product, not the same float32 rounding: it runs over the
 nonzero inputs in increasing order, one product and one addition at a time (no fused
-multiply-add). So the numba kernel equals :func:`reference_forward` / :func:`reference_weight_grad`, plain torch in that order,
-bit for bit (tested), and a run is the same on every CPU with either; it is not the dense loop's run.
+multiply-add). So the numba kernel equals :func:`reference_forward` and
+:func:`reference_weight_grad`, plain torch in that order, bit for bit (tested), and a run is the
+same on every CPU with either; it is not the dense loop's run. Training only: evaluation and
+``swarmq evaluate`` run the trained weights through TorchRL's dense module.
 
 Shapes (``U`` units, ``F`` inputs, ``G`` networks: 1 when the agents share one, else ``K``):
 
