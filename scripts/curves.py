@@ -69,6 +69,9 @@ def summary_table(rules: dict[str, list[str]]) -> str:
 
     vals = {}
     for rule, runs in rules.items():
+        missing = [r for r in runs if not (Path(r) / "summary.json").is_file()]
+        if missing:
+            raise SystemExit(f"--summary: {', '.join(missing)} has no summary.json (unfinished?)")
         sums = [json.loads((Path(r) / "summary.json").read_text()) for r in runs]
         for label, keys in SUMMARY:
             vals[rule, label] = [_dig(x, keys) for x in sums]
@@ -137,6 +140,9 @@ def main() -> None:
     a = p.parse_args()
     if a.bin < 1 or a.every < 1:
         p.error("--bin and --every must be >= 1")
+    missing = [r for _, runs in a.rule for r in runs if not (Path(r) / "episodes.csv").is_file()]
+    if missing:
+        p.error(f"--rule: {', '.join(missing)} has no episodes.csv (not a run folder?)")
     curves = rule_curves(dict(a.rule), a.bin)
     print(table(curves, a.every, a.ranges))
     if a.summary:

@@ -17,11 +17,11 @@ from swarmq_torch.sim.observations import LOCAL_CHANNELS
 
 def random_moves(steps: int, seed: int) -> torch.Tensor:
     """``[rows, F]`` the observations of the default deep task's worlds under random moves."""
-    from swarmq_torch.learn.deep.config import DQNConfig
+    from swarmq_torch.bench.deep import deep_config
     from swarmq_torch.learn.deep.run import DeepRun
 
-    cfg = DQNConfig(eval_maps=0, learning_starts=0, frames=2**31 - 1, seed=seed)
-    run = DeepRun(cfg.replace({"task.maps.n_train": 32}))
+    cfg = deep_config("dqn-shared", "fused", 1).replace(seed=seed)  # the bench's task and pool
+    run = DeepRun(cfg)
     env, g = run.env, torch.Generator().manual_seed(seed)
     out = []
     for _ in range(steps):
