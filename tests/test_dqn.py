@@ -789,6 +789,30 @@ def test_the_blocking_preset_is_the_walled_recipe_docs_dqn_md_measured():
     assert recipe["task"]["path_walls"] == "finished" and recipe["task"]["agent_blocking"]
 
 
+def test_the_mixture_preset_is_the_recipe_docs_dqn_md_measured():
+    """``--preset suite-blocking-mix`` is the command of the mixture study in docs/dqn.md
+    (``runs/wmixp-s$s``: ``suite-blocking`` and two ``--set``), field for field, and ``suite-blocking``
+    is left as it was measured."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from swarmq_torch.cli import build_config, make_parser
+
+    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
+    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
+                     r"--out runs/wmixp-s\$s)`", doc).group(1)  # fmt: skip
+    argv = shlex.split(line.replace("$s", "1"))[3:]
+    recipe = build_config(make_parser().parse_args(argv)).to_dict()
+    argv = ["train", "--method", "dqn-shared", "--seed", "1", "--preset", "suite-blocking-mix",
+            "--threads", "1", "--out", "x"]  # fmt: skip
+    assert build_config(make_parser().parse_args(argv)).to_dict() == recipe
+    assert recipe["task"]["path_walls"] == "planner"
+    assert recipe["task"]["maps"]["families"] == "maze,random-10,random-20"
+    argv[6] = "suite-blocking"
+    assert build_config(make_parser().parse_args(argv)).task.path_walls == "finished"
+
+
 def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
     """``scripts/curves.py``: per rule, the success of the episodes ending in each frame bin, mean
     and std over seeds, over the bins every seed reached; and its figure."""

@@ -139,3 +139,30 @@ register(
         family="deep",
     )
 )
+
+#: The blocking recipe trained on a mixture of mazes and random maps, with the planner's distances
+#: in the path (docs/dqn.md, "Random maps in training, on the walled path"): chosen on validation
+#: maps over 5 seeds against ``suite-blocking``, which stays as it was measured.
+_MIX_WHY = "docs/dqn.md, 'Random maps in training, on the walled path': "
+_blocking = PRESETS["suite-blocking"]
+register(
+    Preset(
+        "suite-blocking-mix",
+        "suite-blocking trained on mazes and random maps (task.maps.families=maze,random-10,"
+        "random-20), the target path on the planner's distances (task.path_walls=planner)",
+        {
+            **_blocking.fields,
+            "task.maps.families": "maze,random-10,random-20",
+            "task.path_walls": "planner",
+        },
+        {
+            **_blocking.cites,
+            "task.maps.families": _MIX_WHY + "with the path right on random maps, the mixture "
+            "lifts them and no longer costs the mazes; validation mean over 6 families 0.883 "
+            "against 0.855 (p = 0.017, 5 seeds)",
+            "task.path_walls": _MIX_WHY + "round the finished agents and, where a path can, the "
+            "other free targets; the mixture with the finished agents alone: 0.879 (p = 0.026)",
+        },
+        family="deep",
+    )
+)
