@@ -745,9 +745,9 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
     assert plain.splitlines()[-1] == "| random-20 | 0.250 ± 0.000 (3) |"
 
 
-def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
-    """``--preset suite`` builds the config of the long ``--set`` command the 5-seed table of
-    docs/dqn.md was trained with, field for field (threads aside: a machine setting)."""
+def _doc_recipe(out: str, seed: int) -> dict:
+    """The config of docs/dqn.md's ``train --method dqn-shared --seed $s ... --out runs/OUT-s$s``
+    command, with ``$s`` = ``seed``."""
     import re
     import shlex
     from pathlib import Path
@@ -756,36 +756,35 @@ def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
 
     doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
     line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
-                     r"--out runs/haq1-maze-s\$s)`", doc).group(1)  # fmt: skip
-    argv = shlex.split(line.replace("$s", "3"))[3:]
-    recipe = build_config(make_parser().parse_args(argv)).to_dict()
-    argv = ["train", "--method", "dqn-shared", "--seed", "3", "--preset", "suite", "--threads",
-            "1", "--out", "x"]  # fmt: skip
-    preset = build_config(make_parser().parse_args(argv)).to_dict()
-    assert preset == recipe
+                     rf"--out runs/{re.escape(out)}-s\$s)`", doc).group(1)  # fmt: skip
+    argv = shlex.split(line.replace("$s", str(seed)))[3:]
+    return build_config(make_parser().parse_args(argv)).to_dict()
+
+
+def _preset_config(preset: str, seed: int, *extra: str):
+    """The config of ``train --method dqn-shared --seed SEED --preset PRESET --threads 1 EXTRA``."""
+    from swarmq_torch.cli import build_config, make_parser
+
+    argv = ["train", "--method", "dqn-shared", "--seed", str(seed), "--preset", preset,
+            "--threads", "1", *extra, "--out", "x"]  # fmt: skip
+    return build_config(make_parser().parse_args(argv))
+
+
+def test_the_suite_preset_is_the_recipe_docs_dqn_md_measured():
+    """``--preset suite`` builds the config of the long ``--set`` command the 5-seed table of
+    docs/dqn.md was trained with, field for field (threads aside: a machine setting)."""
+    preset = _preset_config("suite", 3).to_dict()
+    assert preset == _doc_recipe("haq1-maze", 3)
     assert preset != DQNConfig(seed=3, threads=1).to_dict()
-    argv[-2:-2] = ["--set", "path_prior=0.3"]
-    assert build_config(make_parser().parse_args(argv)).path_prior == 0.3
+    assert _preset_config("suite", 3, "--set", "path_prior=0.3").path_prior == 0.3
 
 
 def test_the_blocking_preset_is_the_walled_recipe_docs_dqn_md_measured():
     """``--preset suite-blocking`` is the long command of the walled-path study in docs/dqn.md
     (``runs/walls1-blk-maze-s$s``), field for field but the run's own held-out check (the study
     evaluated its folders separately, ``eval_maps=0``)."""
-    import re
-    import shlex
-    from pathlib import Path
-
-    from swarmq_torch.cli import build_config, make_parser
-
-    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
-    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
-                     r"--out runs/walls1-blk-maze-s\$s)`", doc).group(1)  # fmt: skip
-    argv = shlex.split(line.replace("$s", "2"))[3:]
-    recipe = build_config(make_parser().parse_args(argv)).to_dict()
-    argv = ["train", "--method", "dqn-shared", "--seed", "2", "--preset", "suite-blocking",
-            "--threads", "1", "--set", "eval_maps=0", "--out", "x"]  # fmt: skip
-    assert build_config(make_parser().parse_args(argv)).to_dict() == recipe
+    recipe = _doc_recipe("walls1-blk-maze", 2)
+    assert _preset_config("suite-blocking", 2, "--set", "eval_maps=0").to_dict() == recipe
     assert recipe["task"]["path_walls"] == "finished" and recipe["task"]["agent_blocking"]
 
 
@@ -793,24 +792,11 @@ def test_the_mixture_preset_is_the_recipe_docs_dqn_md_measured():
     """``--preset suite-blocking-mix`` is the command of the mixture study in docs/dqn.md
     (``runs/wmixp-s$s``: ``suite-blocking`` and two ``--set``), field for field, and ``suite-blocking``
     is left as it was measured."""
-    import re
-    import shlex
-    from pathlib import Path
-
-    from swarmq_torch.cli import build_config, make_parser
-
-    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
-    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
-                     r"--out runs/wmixp-s\$s)`", doc).group(1)  # fmt: skip
-    argv = shlex.split(line.replace("$s", "1"))[3:]
-    recipe = build_config(make_parser().parse_args(argv)).to_dict()
-    argv = ["train", "--method", "dqn-shared", "--seed", "1", "--preset", "suite-blocking-mix",
-            "--threads", "1", "--out", "x"]  # fmt: skip
-    assert build_config(make_parser().parse_args(argv)).to_dict() == recipe
+    recipe = _doc_recipe("wmixp", 1)
+    assert _preset_config("suite-blocking-mix", 1).to_dict() == recipe
     assert recipe["task"]["path_walls"] == "planner"
     assert recipe["task"]["maps"]["families"] == "maze,random-10,random-20"
-    argv[6] = "suite-blocking"
-    assert build_config(make_parser().parse_args(argv)).task.path_walls == "finished"
+    assert _preset_config("suite-blocking", 1).task.path_walls == "finished"
 
 
 def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
