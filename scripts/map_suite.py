@@ -58,6 +58,9 @@ def main() -> None:
     ap.add_argument("--run", help="a trained run to evaluate on every family (task form)")
     ap.add_argument("--policy", help="task form: the baseline to run instead of the planner "
                     "(target-path, assigned-path, walled-path, planner-path)")  # fmt: skip
+    ap.add_argument("--agent-networks", choices=["own", "cycle"], default="own",
+                    help="--run with one network per agent, on maps of another K: own (refused) | "
+                    "cycle (agent k acts with network k mod K; swarmq evaluate's option)")  # fmt: skip
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args()
     out = Path(args.out)
@@ -68,6 +71,8 @@ def main() -> None:
     policies = [args.policy or "planner"] if args.task == "form" else ["shortest", "leader"]
     if args.policy and (args.run or args.task != "form"):
         ap.error("--policy: a baseline of the form task, instead of --run")
+    if args.agent_networks != "own" and not args.run:
+        ap.error("--agent-networks: an option of --run")
     if args.run and args.task != "form":
         ap.error("--run: the map families are of the form task")
     policies = ["run"] if args.run else policies
@@ -78,7 +83,8 @@ def main() -> None:
             for policy in policies:
                 t0 = time.perf_counter()
                 if args.run:
-                    rep = evaluate_run(args.run, name, args.n_maps, agent_blocking=blocking)
+                    rep = evaluate_run(args.run, name, args.n_maps, agent_blocking=blocking,
+                                       agent_networks=args.agent_networks)  # fmt: skip
                     policy = rep["method"]
                 else:
                     rep = evaluate_policy(policy, name, args.n_maps, agent_blocking=blocking,

@@ -220,9 +220,9 @@ def cmd_evaluate(args) -> int:
         raise ValueError("run: give either --run DIR (a trained run) or --policy NAME (a baseline)")
     out = check_output_file(args.out)
     if args.policy is not None:
-        if args.epsilon or args.episodes != 1 or args.action_mask:
-            raise ValueError("policy: --epsilon, --episodes and --action-mask apply to trained "
-                             "runs only")  # fmt: skip
+        if args.epsilon or args.episodes != 1 or args.action_mask or args.agent_networks != "own":
+            raise ValueError("policy: --epsilon, --episodes, --action-mask and --agent-networks "
+                             "apply to trained runs only")  # fmt: skip
         route = move = None
         if args.task == "move":
             route = {"seed": args.seed, "sharing": args.route_sharing}
@@ -241,7 +241,7 @@ def cmd_evaluate(args) -> int:
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed,
-                           args.action_mask)  # fmt: skip
+                           args.action_mask, args.agent_networks)  # fmt: skip
     atomic_write_text(out, json.dumps(rep, indent=2))
 
     def m(k):
@@ -429,6 +429,10 @@ def make_parser() -> argparse.ArgumentParser:
     ev.add_argument("--action-mask", action="store_true",
                     help="deep runs: act only among the env's legal actions (no move into a wall), "
                     "whatever the run was trained with (DQNConfig.action_mask)")  # fmt: skip
+    ev.add_argument("--agent-networks", choices=["own", "cycle"], default="own",
+                    help="deep runs with one network per agent (dqn, dqn-sie, ...), on maps of "
+                    "another agent count: own (refused, the default) | cycle (agent k acts with "
+                    "network k mod the run's K; docs/dqn.md)")  # fmt: skip
     ev.add_argument("--move-start", choices=["formed", "base"], default="formed",
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
     ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "

@@ -38,6 +38,13 @@ class EvalRequest:
     where: str = "checkpoint"
     action_mask: bool = False
     """Deep runs: act among the env's legal actions, whatever the run trained with."""
+    agent_networks: str = "own"
+    """Deep runs with one network per agent, on maps of another agent count: ``own`` refuses them;
+    ``cycle`` lets agent ``k`` act with network ``k mod K`` (``K`` the run's agents)."""
+
+
+#: ``EvalRequest.agent_networks``'s readings.
+AGENT_NETWORKS = ("own", "cycle")
 
 
 def _check(n_maps, episodes, epsilon, seed) -> None:
@@ -56,19 +63,24 @@ def _check(n_maps, episodes, epsilon, seed) -> None:
 
 def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = None,
                  episodes: int = 1, agent_blocking: bool | None = None,
-                 epsilon: float = 0.0, seed: int = 0, action_mask: bool = False) -> dict:  # fmt: skip
+                 epsilon: float = 0.0, seed: int = 0, action_mask: bool = False,
+                 agent_networks: str = "own") -> dict:  # fmt: skip
     """Evaluate the run folder ``run`` (see the module docstring); returns the JSON-ready report.
     A run still training is evaluated at its last checkpoint, and the report says so."""
     _check(n_maps, episodes, epsilon, seed)
     if not isinstance(action_mask, bool):
         raise _err("action_mask", f"must be true or false, got {action_mask!r}")
+    if agent_networks not in AGENT_NETWORKS:
+        raise _err("agent_networks", f"must be one of {', '.join(AGENT_NETWORKS)}, "
+                                     f"got {agent_networks!r}")  # fmt: skip
     folder = RunFolder(run)
     if not (folder.path / "config.json").is_file():
         raise _err("run", f"{folder.path} holds no config.json (not a run folder)")
     ck = folder.checkpoint()
     check_start_files(folder, ck.config)
     info = folder.run_info() or {}
-    req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where, action_mask)
+    req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where, action_mask,
+                      agent_networks)  # fmt: skip
     worlds, rows, extra = ck.family.load("evaluator")(ck.config, ck.payload, req)
     task = ck.config.task
     per_map = [{"map": i, "seed": None if w is None else int(w.seed), **r}

@@ -143,6 +143,18 @@ def share_max(value: TensorDictModule, opt: torch.optim.Optimizer, obs: torch.Te
     }
 
 
+def cycle_networks(weights: dict, n_from: int, n_to: int) -> dict:
+    """Per-agent value-network weights (each tensor ``[n_from, ...]``) for ``n_to`` agents, agent
+    ``k`` taking network ``k mod n_from``. Agents are interchangeable in the formation task (any
+    agent may take any target, and no observation names an agent), so a network trained as agent
+    ``j`` is a policy for any agent; with ``n_to == n_from`` the weights are unchanged."""
+    bad = [k for k, v in weights.items() if v.dim() == 0 or v.shape[0] != n_from]
+    if bad:
+        raise ValueError(f"checkpoint: {bad[0]} is not a stack of {n_from} agents' networks")
+    idx = torch.arange(n_to) % n_from
+    return {k: v[idx.to(v.device)] for k, v in weights.items()}
+
+
 def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: float = 0.0):
     """The policy of trained value-network ``weights`` for ``n_agents`` agents: greedy, or with
     ``epsilon`` epsilon-greedy. ``n_inputs`` is the observation size of the task it acts in."""

@@ -14,7 +14,7 @@ import torch
 from swarmq_torch.config import err as _err
 from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.loop import iterations
-from swarmq_torch.learn.deep.networks import greedy_policy
+from swarmq_torch.learn.deep.networks import cycle_networks, greedy_policy
 from swarmq_torch.learn.deep.run import DeepRun
 from swarmq_torch.sim.maps import group_by_shape, heldout_seed, pool_seed
 from swarmq_torch.sim.metrics import summarise
@@ -301,16 +301,22 @@ class LoadedPolicy:
         _check_finite({"value": weights}, where)
         return cls(cfg, weights, K0, run_id)
 
-    def policy(self, world, epsilon: float = 0.0, task=None):
+    def policy(self, world, epsilon: float = 0.0, task=None, agent_networks: str = "own"):
         """The greedy (or ``epsilon``-greedy) policy for maps of ``world``'s shape under ``task``
-        (default: the run's evaluation task)."""
+        (default: the run's evaluation task). A run with one network per agent acts on maps of
+        its own agent count, or on any with ``agent_networks="cycle"`` (agent ``k`` acting with
+        network ``k mod K``: :func:`cycle_networks`)."""
         cfg, task = self.config, task or eval_task(self.config)
         world = pool_worlds([world])[0]
-        K = world.n_agents
+        K, weights = world.n_agents, self.weights
         if K != self.n_agents and not cfg.spec.shared:
-            raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per agent "
-                               f"for {self.n_agents} agents (dqn-shared runs take any K)")  # fmt: skip
-        return greedy_policy(self.weights, cfg, task.observation_size(world), K, epsilon)
+            if agent_networks != "cycle":
+                raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per "
+                                   f"agent for {self.n_agents} agents (dqn-shared runs take any K; "
+                                   f"--agent-networks cycle gives agent k network k mod "
+                                   f"{self.n_agents})")  # fmt: skip
+            weights = cycle_networks(weights, self.n_agents, K)
+        return greedy_policy(weights, cfg, task.observation_size(world), K, epsilon)
 
 
 def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict], dict]:
@@ -325,14 +331,15 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
     rows: list[dict] = [{}] * len(worlds)
     for _shape, idx in group_by_shape(worlds).items():
         part = [maps[i] for i in idx]
-        pol = loaded.policy(part[0], request.epsilon, task)
+        pol = loaded.policy(part[0], request.epsilon, task, request.agent_networks)
         torch.manual_seed(request.seed)  # the exploration's draws (epsilon > 0)
         reps = [greedy_rows(pol, part, task, cfg.device, explore=request.epsilon > 0)
                 for _ in range(request.episodes)]  # fmt: skip
         for j, i in enumerate(idx):
             rows[i] = {k: sum(r[j][k] for r in reps) / request.episodes for k in task.metrics}
     return worlds, rows, {"agent_blocking": task.agent_blocking, "epsilon": request.epsilon,
-                          "action_mask": cfg.action_mask}  # fmt: skip
+                          "action_mask": cfg.action_mask,
+                          "agent_networks": request.agent_networks}  # fmt: skip
 
 
 def greedy_trajectory(ck, index: int, seed: int):

@@ -298,6 +298,9 @@ def evaluate_payload(cfg: TrainConfig, d: dict, request) -> tuple[list, list[dic
         raise _err("agent_blocking", "a tabular run is evaluated under the rules it was trained on")
     if request.action_mask:
         raise _err("action_mask", "a tabular run's greedy moves are its table's (deep runs only)")
+    if request.agent_networks != "own":
+        raise _err("agent_networks", "a tabular run has one table per agent of its own maps "
+                                     "(deep runs only)")  # fmt: skip
     res = result_from_payload(cfg, d, None, request.where)
     ev = evaluate(res, episodes=request.episodes)
     worlds, idx = res.worlds, cfg.map_indices()
