@@ -826,3 +826,49 @@ def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
     assert rows[2] == "| held-out success | `x` | 0.500, 1.000 | 0.750 | - |"
     assert rows[3] == "| held-out success | `y` | 1.000, 0.500 | 0.750 | 1.000 |"
     assert rows[6] == "| training s | `x` | 100, 300 | 200.000 | - |"
+
+
+def test_cycled_networks_give_agent_k_the_values_of_network_k_mod_K():
+    """``cycle_networks``: a 5-agent stack from 2 trained networks, agent ``k`` acting as network
+    ``k mod 2`` on the same observation; to its own K it is the identity; a stack of another K
+    is refused."""
+    from swarmq_torch.learn.deep.networks import cycle_networks
+
+    torch.manual_seed(0)
+    F, K0, K = 7, 2, 5
+    small = value_network(F, K0, False, 16, 2)
+    big = value_network(F, K, False, 16, 2)
+    w = small.state_dict()
+    big.load_state_dict(cycle_networks(w, K0, K))
+    x = torch.randn(3, K0, F)
+    q_small = small(TensorDict({"agents": {"observation": x}}, [3]))["agents", "action_value"]
+    xb = x[:, torch.arange(K) % K0]  # agent k sees what agent k mod 2 saw
+    q_big = big(TensorDict({"agents": {"observation": xb}}, [3]))["agents", "action_value"]
+    assert torch.equal(q_big, q_small[:, torch.arange(K) % K0])
+    same = cycle_networks(w, K0, K0)
+    assert all(torch.equal(same[k], w[k]) for k in w)
+    with pytest.raises(ValueError, match="not a stack of 3"):
+        cycle_networks(w, 3, K)
+
+
+def test_a_per_agent_run_acts_on_another_agent_count_only_when_asked(tmp_path):
+    """``swarmq evaluate``: a ``dqn`` run of 2 agents on 3-agent maps is refused naming ``maps``
+    (the message names the option); with ``agent_networks="cycle"`` it runs them, and on its own
+    agent count ``cycle`` changes nothing."""
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    run = tmp_path / "run"
+    train(tiny(method="dqn", frames=512, eval_maps=0), out=run)
+    three = tmp_path / "three"
+    three.mkdir()
+    (three / "m.txt").write_text("A......T\nA......T\nA......T\n")
+    with pytest.raises(ConfigError, match="--agent-networks cycle") as e:
+        evaluate_run(run, str(three))
+    assert e.value.field == "maps"
+    rep = evaluate_run(run, str(three), agent_networks="cycle")
+    assert rep["agent_networks"] == "cycle" and len(rep["per_map"]) == 1
+    own, cyc = (evaluate_run(run, "heldout", 3, agent_networks=a) for a in ("own", "cycle"))
+    assert own["per_map"] == cyc["per_map"] and own["agent_networks"] == "own"
+    with pytest.raises(ConfigError) as e:
+        evaluate_run(run, "heldout", 3, agent_networks="mod")
+    assert e.value.field == "agent_networks"

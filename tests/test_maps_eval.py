@@ -231,6 +231,8 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
         (["train", "--method", "dqn", "--set", "share_period=2"], "share_period: no longer"),
         (["train", "--method", "dqn", "--set", "gamma=-1"], "gamma"),
         (["evaluate", "--run", "NOPE", "--out", "x.json"], "run"),
+        (["evaluate", "--policy", "planner", "--agent-networks", "cycle", "--out", "x.json"],
+         "--agent-networks"),
     ],
 )
 def test_cli_bad_input_names_the_field(tmp_path, args, match):
@@ -260,7 +262,8 @@ def test_evaluate_a_tabular_run_on_its_own_maps(tmp_path):
                       ({"epsilon": 2.0}, "epsilon"), ({"epsilon": 0.1}, "epsilon"),
                       ({"agent_blocking": True}, "agent_blocking"),
                       ({"action_mask": True}, "action_mask"),
-                      ({"action_mask": "yes"}, "action_mask")):  # fmt: skip
+                      ({"action_mask": "yes"}, "action_mask"),
+                      ({"agent_networks": "cycle"}, "agent_networks")):  # fmt: skip
         with pytest.raises(ConfigError) as e:
             evaluate_run(tmp_path / "run", **kw)
         assert e.value.field == field
