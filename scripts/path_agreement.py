@@ -1,6 +1,7 @@
 """How often a trained run's greedy agents take a move their target path marks.
 
     python3 scripts/path_agreement.py --run runs/DIR --maps maze:validation --n-maps 20 [--show-loop]
+        [--agent-networks cycle]
 
 For a run trained with ``task.target_path=true``: one greedy episode per map (the evaluation's
 rules), and over the agent-steps of agents still moving (not on a target, world not over), the
@@ -22,7 +23,8 @@ from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
 from swarmq_torch.runs.folder import RunFolder
 
 
-def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False) -> dict:
+def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
+              agent_networks: str = "own") -> dict:  # fmt: skip
     ck = RunFolder(run).checkpoint()
     cfg = ck.config
     if not cfg.task.target_path:
@@ -30,7 +32,7 @@ def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False) -> dict
     loaded = LoadedPolicy.from_payload(cfg, ck.payload, None, run)
     task = eval_task(cfg)
     worlds = cfg.task.map_set(maps, n_maps)
-    policy = loaded.policy(worlds[0], 0.0, task)
+    policy = loaded.policy(worlds[0], 0.0, task, agent_networks)
     count = {"moving": 0, "moved_on_path": 0, "moving_first50": 0, "moved_on_path_first50": 0}
     clock = {"step": 0, "over": None}
     trace: list = []  # (cell, move, target path, values) of every step, with --show-loop
@@ -87,9 +89,15 @@ def main() -> None:
     p.add_argument("--maps", default="heldout")
     p.add_argument("--n-maps", type=int, default=20)
     p.add_argument("--show-loop", action="store_true")
+    p.add_argument(
+        "--agent-networks",
+        choices=["own", "cycle"],
+        default="own",
+        help="a run with one network per agent on maps of another K (swarmq evaluate's)",
+    )
     a = p.parse_args()
     torch.set_num_threads(1)
-    print(json.dumps(agreement(a.run, a.maps, a.n_maps, a.show_loop)))
+    print(json.dumps(agreement(a.run, a.maps, a.n_maps, a.show_loop, a.agent_networks)))
 
 
 if __name__ == "__main__":
