@@ -8,7 +8,10 @@ rules), and over the agent-steps of agents still moving (not on a target, world 
 fraction whose move is one the target path marks, overall and over the first 50 steps. With
 ``path_prior`` large, the network's own choices hardly show; this says how much (docs/dqn.md).
 ``--show-loop``: the last 4 steps of the first agent still moving on the first unsolved map (cell,
-move, target path, values), to see a greedy loop.
+move, target path, values), to see a greedy loop. ``--stuck``: every agent left off a target on an
+unsolved map, by what its last move ran into: ``head_on`` (an unfinished agent whose own last move
+was onto this agent's cell: a swap, which blocking forbids, so a greedy pair waits forever),
+``blocked`` (another agent, otherwise) or ``free`` (a free cell: still moving, a loop).
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ import torch
 from swarmq_torch.envs.rollout import greedy_episodes
 from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
 from swarmq_torch.runs.folder import RunFolder
+from swarmq_torch.sim.world import ACTION_DELTAS
 
 
 def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
-              agent_networks: str = "own") -> dict:  # fmt: skip
+              agent_networks: str = "own", stuck: bool = False) -> dict:  # fmt: skip
     ck = RunFolder(run).checkpoint()
     cfg = ck.config
     if not cfg.task.target_path:
@@ -34,8 +38,9 @@ def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
     worlds = cfg.task.map_set(maps, n_maps)
     policy = loaded.policy(worlds[0], 0.0, task, agent_networks)
     count = {"moving": 0, "moved_on_path": 0, "moving_first50": 0, "moved_on_path_first50": 0}
-    clock = {"step": 0, "over": None}
+    clock = {"step": 0, "over": None, "offset": 0, "next_offset": 0}
     trace: list = []  # (cell, move, target path, values) of every step, with --show-loop
+    last: dict = {}  # map index -> (cells, moves, terminated) at its last step, with --stuck
 
     def act(td):
         td = policy(td)
@@ -49,12 +54,18 @@ def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
         if show_loop:
             keys = ("cell", "action", "target_step", "action_value")
             trace.append([td["agents", k].clone() for k in keys])
+        if stuck:
+            cell, term = td["agents", "cell"], td["agents", "terminated"][..., 0]
+            for b in (~clock["over"]).nonzero()[:, 0].tolist():
+                last[clock["offset"] + b] = (cell[b].clone(), a[b].clone(), term[b].clone())
         return td
 
     def watch(env):
         clock["over"] = env.over.clone()
         if not bool(env.over.any()) and env.steps.max() == 0:
             clock["step"] = 0
+            clock["offset"] = clock["next_offset"]
+            clock["next_offset"] += env.batch_size[0]
 
     rows = greedy_episodes(act, worlds, task, on_step=watch)
     failed = [i for i, r in enumerate(rows) if r["success_rate"] < 1]
@@ -66,7 +77,34 @@ def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
         "on_path_first50": count["moved_on_path_first50"] / max(count["moving_first50"], 1),
         **count,
         **({"loop": loop} if loop else {}),
+        **({"stuck": _stuck(last, worlds[0].height, failed)} if stuck else {}),
     }  # fmt: skip
+
+
+def _stuck(last: dict, H: int, failed: list[int]) -> dict:
+    """The agents off a target at the end of each map of ``failed``, by what their last move ran into
+    (see the module docstring), with each one's map, cell, move and the cell it moved toward."""
+    counts, agents = {"head_on": 0, "blocked": 0, "free": 0}, []
+    for b in failed:
+        cells, moves, term = (t.tolist() for t in last[b])
+        dest = [(c // H + ACTION_DELTAS[m][0]) * H + c % H + ACTION_DELTAS[m][1]
+                for c, m in zip(cells, moves)]  # fmt: skip
+        holder = {c: k for k, c in enumerate(cells)}
+        for k in (i for i, t in enumerate(term) if not t):
+            j = holder.get(dest[k])
+            kind = (
+                "free"
+                if j is None
+                else "head_on"
+                if not term[j] and dest[j] == cells[k]
+                else "blocked"
+            )
+            counts[kind] += 1
+            c = cells[k]
+            agents.append(
+                {"map": b, "agent": k, "cell": [c // H, c % H], "move": moves[k], "into": kind}
+            )
+    return {**counts, "agents": agents}
 
 
 def _loop(trace: list, worlds: list, b: int) -> dict:
@@ -89,6 +127,7 @@ def main() -> None:
     p.add_argument("--maps", default="heldout")
     p.add_argument("--n-maps", type=int, default=20)
     p.add_argument("--show-loop", action="store_true")
+    p.add_argument("--stuck", action="store_true", help="list the agents left off a target")
     p.add_argument(
         "--agent-networks",
         choices=["own", "cycle"],
@@ -97,7 +136,7 @@ def main() -> None:
     )
     a = p.parse_args()
     torch.set_num_threads(1)
-    print(json.dumps(agreement(a.run, a.maps, a.n_maps, a.show_loop, a.agent_networks)))
+    print(json.dumps(agreement(a.run, a.maps, a.n_maps, a.show_loop, a.agent_networks, a.stuck)))
 
 
 if __name__ == "__main__":
