@@ -1,7 +1,7 @@
 """How often a trained run's greedy agents take a move their target path marks.
 
     python3 scripts/path_agreement.py --run runs/DIR --maps maze:validation --n-maps 20 [--show-loop]
-        [--agent-networks cycle]
+        [--agent-networks cycle] [--stuck]
 
 For a run trained with ``task.target_path=true``: one greedy episode per map (the evaluation's
 rules), and over the agent-steps of agents still moving (not on a target, world not over), the
@@ -9,9 +9,10 @@ fraction whose move is one the target path marks, overall and over the first 50 
 ``path_prior`` large, the network's own choices hardly show; this says how much (docs/dqn.md).
 ``--show-loop``: the last 4 steps of the first agent still moving on the first unsolved map (cell,
 move, target path, values), to see a greedy loop. ``--stuck``: every agent left off a target on an
-unsolved map, by what its last move ran into: ``head_on`` (an unfinished agent whose own last move
-was onto this agent's cell: a swap, which blocking forbids, so a greedy pair waits forever),
-``blocked`` (another agent, otherwise) or ``free`` (a free cell: still moving, a loop).
+unsolved map (with blocking, of the maps some policy can solve), by what its last move ran into:
+``head_on`` (an unfinished agent whose own last move was onto this agent's cell: a swap, which
+blocking forbids, so a greedy pair waits forever), ``finished`` (an agent on its target),
+``queued`` (another unfinished agent) or ``free`` (a free cell: still moving, a loop).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch
 
 from swarmq_torch.envs.rollout import greedy_episodes
 from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
+from swarmq_torch.runs.evaluation import unsolvable_under_blocking
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.sim.world import ACTION_DELTAS
 
@@ -68,6 +70,7 @@ def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
             clock["next_offset"] += env.batch_size[0]
 
     rows = greedy_episodes(act, worlds, task, on_step=watch)
+    H = worlds[0].height
     failed = [i for i, r in enumerate(rows) if r["success_rate"] < 1]
     loop = _loop(trace, worlds, failed[0]) if show_loop and failed else None
     return {
@@ -77,14 +80,22 @@ def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
         "on_path_first50": count["moved_on_path_first50"] / max(count["moving_first50"], 1),
         **count,
         **({"loop": loop} if loop else {}),
-        **({"stuck": _stuck(last, worlds[0].height, failed)} if stuck else {}),
+        **({"stuck": _stuck(last, H, _solvable(failed, worlds, task))} if stuck else {}),
     }  # fmt: skip
+
+
+def _solvable(failed: list[int], worlds: list, task) -> list[int]:
+    """``failed`` without the maps no policy solves under the task's blocking rule."""
+    if not task.agent_blocking:
+        return failed
+    sealed = set(unsolvable_under_blocking([worlds[i] for i in failed]))
+    return [b for j, b in enumerate(failed) if j not in sealed]
 
 
 def _stuck(last: dict, H: int, failed: list[int]) -> dict:
     """The agents off a target at the end of each map of ``failed``, by what their last move ran into
     (see the module docstring), with each one's map, cell, move and the cell it moved toward."""
-    counts, agents = {"head_on": 0, "blocked": 0, "free": 0}, []
+    counts, agents = {"head_on": 0, "finished": 0, "queued": 0, "free": 0}, []
     for b in failed:
         cells, moves, term = (t.tolist() for t in last[b])
         dest = [(c // H + ACTION_DELTAS[m][0]) * H + c % H + ACTION_DELTAS[m][1]
@@ -92,13 +103,8 @@ def _stuck(last: dict, H: int, failed: list[int]) -> dict:
         holder = {c: k for k, c in enumerate(cells)}
         for k in (i for i, t in enumerate(term) if not t):
             j = holder.get(dest[k])
-            kind = (
-                "free"
-                if j is None
-                else "head_on"
-                if not term[j] and dest[j] == cells[k]
-                else "blocked"
-            )
+            kind = ("free" if j is None else "finished" if term[j]
+                    else "head_on" if dest[j] == cells[k] else "queued")  # fmt: skip
             counts[kind] += 1
             c = cells[k]
             agents.append(

@@ -677,8 +677,8 @@ def test_a_dqn_sie_run_written_before_the_rename_reads_as_dqn_sie_distill(tmp_pa
 
 def test_path_agreement_sorts_the_agents_left_off_a_target_by_what_blocks_them(tmp_path):
     """``path_agreement.py --stuck``: a pair each moving onto the other's cell is ``head_on``, a move
-    onto a finished agent ``blocked``, a move onto a free cell ``free``; finished agents are not
-    listed, nor are maps that were solved."""
+    onto a finished agent ``finished``, onto another moving agent ``queued``, onto a free cell
+    ``free``; finished agents are not listed, nor are maps that were solved."""
     import torch as t
 
     _, agree = load_script("path_agreement")
@@ -687,13 +687,17 @@ def test_path_agreement_sorts_the_agents_left_off_a_target_by_what_blocks_them(t
     def c(x, y):
         return x * H + y
 
-    cells = t.tensor([c(1, 1), c(2, 1), c(3, 3), c(3, 4), c(0, 0)])
-    moves = t.tensor([3, 2, 0, 1, 0])  # +x, -x, +y, -y, +y (ACTION_DELTAS)
-    term = t.tensor([False, False, False, True, False])
+    cells = t.tensor([c(1, 1), c(2, 1), c(3, 3), c(3, 4), c(0, 0), c(4, 0)])
+    moves = t.tensor([3, 2, 0, 1, 0, 2])  # +x, -x, +y, -y, +y, -x (ACTION_DELTAS)
+    term = t.tensor([False, False, False, True, False, False])
     got = agree._stuck({0: (cells, moves, term), 1: (cells, moves, term)}, H, [1])
-    assert (got["head_on"], got["blocked"], got["free"]) == (2, 1, 1)
+    assert (got["head_on"], got["finished"], got["queued"], got["free"]) == (2, 1, 0, 2)
     assert [(a["map"], a["agent"], a["into"]) for a in got["agents"]] == [
-        (1, 0, "head_on"), (1, 1, "head_on"), (1, 2, "blocked"), (1, 4, "free")]  # fmt: skip
+        (1, 0, "head_on"), (1, 1, "head_on"), (1, 2, "finished"), (1, 4, "free"),
+        (1, 5, "free")]  # fmt: skip
+    cells[5] = c(3, 1)  # its -x now runs into agent 1 at (2, 1), whose own move is elsewhere
+    got = agree._stuck({1: (cells, moves, term)}, H, [1])
+    assert (got["head_on"], got["queued"]) == (2, 1)
     # On a run that fails (hardly trained, with blocking), every agent the evaluation leaves off a
     # target is listed once.
     from swarmq_torch.runs.evaluation import evaluate_run
@@ -703,7 +707,8 @@ def test_path_agreement_sorts_the_agents_left_off_a_target_by_what_blocks_them(t
     got = agree.agreement(str(tmp_path / "run"), "heldout", 6, stuck=True)["stuck"]
     rows = evaluate_run(tmp_path / "run", "heldout", 6)["per_map"]
     off = sum(round(2 * (1 - r["agent_success_rate"])) for r in rows if r["success_rate"] < 1)
-    assert off > 0 and got["head_on"] + got["blocked"] + got["free"] == len(got["agents"]) == off
+    kinds = got["head_on"] + got["finished"] + got["queued"] + got["free"]
+    assert off > 0 and kinds == len(got["agents"]) == off
 
 
 def test_path_agreement_and_seed_table_scripts(tmp_path):
