@@ -19,7 +19,7 @@ import json
 import time
 from pathlib import Path
 
-from swarmq_torch.runs.evaluation import evaluate_policy, evaluate_run
+from swarmq_torch.runs.evaluation import AGENT_NETWORKS, evaluate_policy, evaluate_run
 from swarmq_torch.sim.families import FAMILIES
 from swarmq_torch.sim.moving import MOVE_SETS
 
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--run", help="a trained run to evaluate on every family (task form)")
     ap.add_argument("--policy", help="task form: the baseline to run instead of the planner "
                     "(target-path, assigned-path, walled-path, planner-path)")  # fmt: skip
-    ap.add_argument("--agent-networks", choices=["own", "cycle"], default="own",
+    ap.add_argument("--agent-networks", choices=AGENT_NETWORKS, default="own",
                     help="--run with one network per agent, on maps of another K: own (refused) | "
                     "cycle (agent k acts with network k mod K; swarmq evaluate's option)")  # fmt: skip
     ap.add_argument("--out", required=True, help="output folder")

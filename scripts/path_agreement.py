@@ -24,7 +24,7 @@ import torch
 
 from swarmq_torch.envs.rollout import greedy_episodes
 from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
-from swarmq_torch.runs.evaluation import unsolvable_under_blocking
+from swarmq_torch.runs.evaluation import AGENT_NETWORKS, unsolvable_under_blocking
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.sim.world import ACTION_DELTAS
 
@@ -136,7 +136,7 @@ def main() -> None:
     p.add_argument("--stuck", action="store_true", help="list the agents left off a target")
     p.add_argument(
         "--agent-networks",
-        choices=["own", "cycle"],
+        choices=AGENT_NETWORKS,
         default="own",
         help="a run with one network per agent on maps of another K (swarmq evaluate's)",
     )

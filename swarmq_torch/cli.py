@@ -26,6 +26,7 @@ from swarmq_torch.config import (
 )
 from swarmq_torch.learn import registry
 from swarmq_torch.learn.tabular.config import load_config
+from swarmq_torch.runs.evaluation import AGENT_NETWORKS
 from swarmq_torch.study import presets
 
 DEFAULT_METHOD = "sql-sie"
@@ -429,7 +430,7 @@ def make_parser() -> argparse.ArgumentParser:
     ev.add_argument("--action-mask", action="store_true",
                     help="deep runs: act only among the env's legal actions (no move into a wall), "
                     "whatever the run was trained with (DQNConfig.action_mask)")  # fmt: skip
-    ev.add_argument("--agent-networks", choices=["own", "cycle"], default="own",
+    ev.add_argument("--agent-networks", choices=AGENT_NETWORKS, default="own",
                     help="deep runs with one network per agent (dqn, dqn-sie, ...), on maps of "
                     "another agent count: own (refused, the default) | cycle (agent k acts with "
                     "network k mod the run's K; docs/dqn.md)")  # fmt: skip
