@@ -244,7 +244,8 @@ def test_cli_evaluates_the_planner_without_a_run(tmp_path, capsys):
     from swarmq_torch.cli import main
 
     for extra, match in ((["--epsilon", "0.1"], "policy: --epsilon"),
-                         (["--action-mask"], "--action-mask apply to trained runs"),
+                         (["--action-mask"], "--action-mask and --agent-networks apply to trained"),
+                         (["--agent-networks", "cycle"], "--agent-networks apply to trained runs"),
                          (["--run", str(tmp_path)], "run: give either")):  # fmt: skip
         assert main(cmd[3:] + extra) == 2
         assert match in capsys.readouterr().err

@@ -231,10 +231,6 @@ def test_cli_train_and_evaluate_a_deep_run(tmp_path, capsys):
         (["train", "--method", "dqn", "--set", "share_period=2"], "share_period: no longer"),
         (["train", "--method", "dqn", "--set", "gamma=-1"], "gamma"),
         (["evaluate", "--run", "NOPE", "--out", "x.json"], "run"),
-        (
-            ["evaluate", "--policy", "planner", "--agent-networks", "cycle", "--out", "x.json"],
-            "--agent-networks",
-        ),
     ],
 )
 def test_cli_bad_input_names_the_field(tmp_path, args, match):
