@@ -679,17 +679,15 @@ def test_path_agreement_sorts_the_agents_left_off_a_target_by_what_blocks_them(t
     """``path_agreement.py --stuck``: a pair each moving onto the other's cell is ``head_on``, a move
     onto a finished agent ``finished``, onto another moving agent ``queued``, onto a free cell
     ``free``; finished agents are not listed, nor are maps that were solved."""
-    import torch as t
-
     _, agree = load_script("path_agreement")
     H = 5
 
     def c(x, y):
         return x * H + y
 
-    cells = t.tensor([c(1, 1), c(2, 1), c(3, 3), c(3, 4), c(0, 0), c(4, 0)])
-    moves = t.tensor([3, 2, 0, 1, 0, 2])  # +x, -x, +y, -y, +y, -x (ACTION_DELTAS)
-    term = t.tensor([False, False, False, True, False, False])
+    cells = torch.tensor([c(1, 1), c(2, 1), c(3, 3), c(3, 4), c(0, 0), c(4, 0)])
+    moves = torch.tensor([3, 2, 0, 1, 0, 2])  # +x, -x, +y, -y, +y, -x (ACTION_DELTAS)
+    term = torch.tensor([False, False, False, True, False, False])
     got = agree._stuck({0: (cells, moves, term), 1: (cells, moves, term)}, H, [1])
     assert (got["head_on"], got["finished"], got["queued"], got["free"]) == (2, 1, 0, 2)
     assert [(a["map"], a["agent"], a["into"]) for a in got["agents"]] == [
