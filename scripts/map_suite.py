@@ -61,6 +61,9 @@ def main() -> None:
     ap.add_argument("--agent-networks", choices=AGENT_NETWORKS, default="own",
                     help="--run with one network per agent, on maps of another K: own (refused) | "
                     "cycle (agent k acts with network k mod K; swarmq evaluate's option)")  # fmt: skip
+    ap.add_argument("--loop-escape", type=float, default=0.0,
+                    help="--run with a path prior: swarmq evaluate's loop escape (0: off)")  # fmt: skip
+    ap.add_argument("--loop-window", type=int, default=16, help="swarmq evaluate's")
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args()
     out = Path(args.out)
@@ -71,8 +74,8 @@ def main() -> None:
     policies = [args.policy or "planner"] if args.task == "form" else ["shortest", "leader"]
     if args.policy and (args.run or args.task != "form"):
         ap.error("--policy: a baseline of the form task, instead of --run")
-    if args.agent_networks != "own" and not args.run:
-        ap.error("--agent-networks: an option of --run")
+    if (args.agent_networks != "own" or args.loop_escape) and not args.run:
+        ap.error("--agent-networks, --loop-escape: options of --run")
     if args.run and args.task != "form":
         ap.error("--run: the map families are of the form task")
     policies = ["run"] if args.run else policies
@@ -84,7 +87,9 @@ def main() -> None:
                 t0 = time.perf_counter()
                 if args.run:
                     rep = evaluate_run(args.run, name, args.n_maps, agent_blocking=blocking,
-                                       agent_networks=args.agent_networks)  # fmt: skip
+                                       agent_networks=args.agent_networks,
+                                       loop_escape=args.loop_escape,
+                                       loop_window=args.loop_window)  # fmt: skip
                     policy = rep["method"]
                 else:
                     rep = evaluate_policy(policy, name, args.n_maps, agent_blocking=blocking,

@@ -221,9 +221,10 @@ def cmd_evaluate(args) -> int:
         raise ValueError("run: give either --run DIR (a trained run) or --policy NAME (a baseline)")
     out = check_output_file(args.out)
     if args.policy is not None:
-        if args.epsilon or args.episodes != 1 or args.action_mask or args.agent_networks != "own":
-            raise ValueError("policy: --epsilon, --episodes, --action-mask and --agent-networks "
-                             "apply to trained runs only")  # fmt: skip
+        if (args.epsilon or args.episodes != 1 or args.action_mask or args.agent_networks != "own"
+                or args.loop_escape or args.loop_window != 16):  # fmt: skip
+            raise ValueError("policy: --epsilon, --episodes, --action-mask, --agent-networks, "
+                             "--loop-escape and --loop-window apply to trained runs only")  # fmt: skip
         route = move = None
         if args.task == "move":
             route = {"seed": args.seed, "sharing": args.route_sharing}
@@ -242,7 +243,8 @@ def cmd_evaluate(args) -> int:
     else:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed,
-                           args.action_mask, args.agent_networks)  # fmt: skip
+                           args.action_mask, args.agent_networks, args.loop_escape,
+                           args.loop_window)  # fmt: skip
     atomic_write_text(out, json.dumps(rep, indent=2))
 
     def m(k):
@@ -434,6 +436,18 @@ def make_parser() -> argparse.ArgumentParser:
                     help="deep runs with one network per agent (dqn, dqn-sie, ...), on maps of "
                     "another agent count: own (refused, the default) | cycle (agent k acts with "
                     "network k mod the run's K; docs/dqn.md)")  # fmt: skip
+    ev.add_argument("--loop-escape", type=float, default=0.0, metavar="G",
+                    help="deep runs with a path prior: an agent back on a cell it left n times in "
+                    "its last --loop-window moves acts with the prior at path_prior * (1 + G * n), "
+                    "so a greedy loop among free cells gives way to the target path (0: off; "
+                    "docs/dqn.md)")  # fmt: skip
+    ev.add_argument(
+        "--loop-window",
+        type=int,
+        default=16,
+        metavar="N",
+        help="the moves the loop escape looks back over (default 16)",
+    )
     ev.add_argument("--move-start", choices=["formed", "base"], default="formed",
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
     ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "

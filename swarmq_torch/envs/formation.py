@@ -21,6 +21,10 @@ The specs (``print(env.full_observation_spec)`` and friends)::
                  ("agents", "path_distance") Categorical(S+1) [B, K]    path_walls other than "none":
                                                                         the path's BFS distance round
                                                                         its walls (S: none)
+                 ("agents", "revisits")     Bounded int     [B, K, 1]   revisit_window=N: how many of
+                                                                        the cells the agent left in
+                                                                        its last N moves are its cell
+                                                                        now
                  "taken"                    Binary          [B, K]      targets taken
                  "state"                    Bounded [0, 1]  [B, 3K]     every agent's (x, y), then taken
                                                                         targets: a global state for
@@ -156,6 +160,7 @@ class FormationEnv(EnvBase):
         last_move: bool = False,
         path_to: str = "nearest",
         path_walls: str = "none",
+        revisit_window: int = 0,
     ):
         if world is None:
             world = WorldConfig()
@@ -168,6 +173,14 @@ class FormationEnv(EnvBase):
                         ("last_move", last_move)):  # fmt: skip
             if not isinstance(v, bool):
                 raise ValueError(f"{name}: expected True or False, got {v!r}")
+        if (
+            isinstance(revisit_window, bool)
+            or not isinstance(revisit_window, int)
+            or not (0 <= revisit_window <= 1024)
+        ):
+            raise ValueError(
+                f"revisit_window: must be an integer in [0, 1024], got {revisit_window!r}"
+            )
         if path_to not in PATH_TARGETS:
             raise ValueError(f"path_to: got {path_to!r}, allowed values are "
                              f"{', '.join(map(repr, PATH_TARGETS))}")  # fmt: skip
@@ -202,6 +215,7 @@ class FormationEnv(EnvBase):
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self.target_path, self.last_move = target_path, last_move
+        self.revisit_window = revisit_window
         self.path_to, self.assigning = path_to, path_to == "assigned"
         self.path_walls, self.walled = path_walls, path_walls != "none"
         self._fields: torch.Tensor | None = None
@@ -216,6 +230,9 @@ class FormationEnv(EnvBase):
         self.over = torch.zeros(B, dtype=torch.bool, device=self.device)
         #: [B, K] each agent's move of the last step, N_ACTIONS at an episode's start (last_move)
         self.last = torch.full((B, K), N_ACTIONS, dtype=torch.int64, device=self.device)
+        #: [B, K, N] the cells each agent moved from in its last N moves, oldest first, -1 before
+        #: its first (revisit_window = N)
+        self.recent = torch.full((B, K, revisit_window), -1, dtype=torch.int64, device=self.device)
         #: [B, K] each agent's assigned target, K once it is finished (path_to="assigned")
         self.assigned = torch.full((B, K), K, dtype=torch.int64, device=self.device)
         self._assign(torch.ones(B, dtype=torch.bool))
@@ -279,6 +296,7 @@ class FormationEnv(EnvBase):
             last_move=task.last_move,
             path_to=task.path_to,
             path_walls=task.path_walls,
+            revisit_window=task.revisit_window,
             **kw,
         )
 
@@ -294,6 +312,8 @@ class FormationEnv(EnvBase):
             d["last"] = snapshot(self.last)
         if self.assigning:
             d["assigned"] = snapshot(self.assigned)
+        if self.revisit_window:
+            d["recent"] = snapshot(self.recent)
         return d
 
     def set_state(self, d: dict) -> None:
@@ -331,6 +351,9 @@ class FormationEnv(EnvBase):
         if self.assigning:
             got = _bounded_state(d, "assigned", self.assigned, self.n_agents, "targets")
             self.assigned = got.to(self.device)
+        if self.revisit_window:
+            got = _bounded_state(d, "recent", self.recent, S, "cells (-1: none)", shift=1)
+            self.recent = got.to(self.device)
         self.st = EpisodeState.from_state_dict(ep).to(self.device)
         self.over = over.to(self.device)
         self.rng.set_state(rng)
@@ -360,6 +383,7 @@ class FormationEnv(EnvBase):
         self.over = self.over.to(dev)
         self.last = self.last.to(dev)
         self.assigned = self.assigned.to(dev)
+        self.recent = self.recent.to(dev)
         return self
 
     # ------------------------------------------------------------------ specs
@@ -387,6 +411,9 @@ class FormationEnv(EnvBase):
             agents["assigned"] = Categorical(n=K + 1, shape=(K,), dtype=torch.int64)
         if self.walled:
             agents["path_distance"] = Categorical(n=S + 1, shape=(K,), dtype=torch.int64)
+        if self.revisit_window:
+            agents["revisits"] = Bounded(low=0, high=self.revisit_window, shape=(K, 1),
+                                         dtype=torch.int64)  # fmt: skip
         if self.agent_flags:
             # Per-agent flags are observations (as in VMAS): worlds reset on the root done only, so
             # the env has one reset key, "_reset", that transforms infer.
@@ -480,6 +507,8 @@ class FormationEnv(EnvBase):
             "team_bonus": bonus[..., None],
             "action_mask": self.action_mask(),
         }
+        if self.revisit_window:
+            agents["revisits"] = self.revisits()[..., None]
         if self.agent_flags:
             agents.update(terminated=a_term.clone(), truncated=a_trunc, done=a_term | a_trunc)
         if reward is not None:
@@ -556,11 +585,16 @@ class FormationEnv(EnvBase):
         running = ~self.over
         st = self.st
         taken = st.taken.clone() if self.assigning or self.walled else None
+        before = st.pos.clone() if self.revisit_window else None
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
         if self.last_move:  # only a run that observes it pays for it
             self.last = torch.where(running[:, None], a, self.last)
+        if before is not None:  # a stay (blocked, or finished) is no revisit: only moves count
+            shifted = torch.cat([self.recent[..., 1:], before[..., None].long()], -1)
+            moved = running[:, None] & (st.pos != before)
+            self.recent = torch.where(moved[..., None], shifted, self.recent)
         if taken is not None:  # a taken target makes the walls and the assignment stale
             stale = (st.taken != taken).any(1)
             self._refresh_walls(stale)
@@ -574,6 +608,12 @@ class FormationEnv(EnvBase):
     def obs_size(self) -> int:
         """F, the features of one agent's ``("agents", "observation")``."""
         return self.observer.size + N_ACTIONS * (int(self.target_path) + int(self.last_move))
+
+    def revisits(self) -> torch.Tensor:
+        """``[B, K]`` int64: how many of the cells each agent moved from in its last
+        ``revisit_window`` moves are its current cell (0 with no window): a loop among free cells
+        counts up; a step without a move (blocked, or finished) adds nothing."""
+        return (self.recent == self.pos[..., None].long()).sum(-1)
 
     def target_distances(self) -> torch.Tensor:
         """``[M, K, S]`` int32 BFS distance from every cell to target ``j`` of each map (``S``
@@ -725,6 +765,7 @@ class FormationEnv(EnvBase):
         self.over = self.over & ~mask
         if self.last_move:
             self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
+        self.recent = self.recent.masked_fill(mask[:, None, None], -1)
         self._refresh_walls(mask)
         self._assign(mask)
         self.trajectory = [self.pos.clone()]
@@ -801,13 +842,17 @@ class FormationEnv(EnvBase):
         """Paint what a task adds (``img`` ``[B, S, 3]``) under the agents; nothing here."""
 
 
-def _bounded_state(d: dict, name: str, ref: torch.Tensor, hi: int, what: str) -> torch.Tensor:
+def _bounded_state(d: dict, name: str, ref: torch.Tensor, hi: int, what: str,
+                   shift: int = 0) -> torch.Tensor:  # fmt: skip
     """Entry ``name`` of an env state dict, checked to be an int64 tensor of ``ref``'s shape with
-    values in ``0..hi``; raises ``ValueError`` naming the entry."""
+    values in ``-shift..hi - shift``; raises ``ValueError`` naming the entry."""
     got = d.get(name)
+    lo, top = -shift, hi - shift
     if (not isinstance(got, torch.Tensor) or got.shape != ref.shape or got.dtype != torch.int64
-            or bool(((got < 0) | (got > hi)).any())):  # fmt: skip
-        raise ValueError(f"env state {name}: expected {tuple(ref.shape)} int64 {what} in 0..{hi}")
+            or bool(((got < lo) | (got > top)).any())):  # fmt: skip
+        raise ValueError(
+            f"env state {name}: expected {tuple(ref.shape)} int64 {what} in {lo}..{top}"
+        )
     return got
 
 

@@ -41,13 +41,18 @@ class EvalRequest:
     agent_networks: str = "own"
     """Deep runs with one network per agent, on maps of another agent count: ``own`` refuses them;
     ``cycle`` lets agent ``k`` act with network ``k mod K`` (``K`` the run's agents)."""
+    loop_escape: float = 0.0
+    """Deep runs with a path prior: its loop escape, the prior at ``beta * (1 + loop_escape * n)``
+    for an agent back on a cell it left ``n`` times in its last ``loop_window`` moves (0: off)."""
+    loop_window: int = 16
+    """The moves the loop escape looks back over (``task.revisit_window``)."""
 
 
 #: ``EvalRequest.agent_networks``'s readings.
 AGENT_NETWORKS = ("own", "cycle")
 
 
-def _check(n_maps, episodes, epsilon, seed) -> None:
+def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=16) -> None:
     def bad_int(v, lo, hi):
         return isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi
 
@@ -59,15 +64,21 @@ def _check(n_maps, episodes, epsilon, seed) -> None:
         raise _err("epsilon", f"must be a number in [0, 1], got {epsilon!r}")
     if bad_int(seed, 0, 2**32 - 1):
         raise _err("seed", f"must be an integer in [0, 2**32), got {seed!r}")
+    if (isinstance(loop_escape, bool) or not isinstance(loop_escape, (int, float))
+            or not 0 <= loop_escape <= 1000):  # fmt: skip
+        raise _err("loop_escape", f"must be a number in [0, 1000], got {loop_escape!r}")
+    if bad_int(loop_window, 1, 1024):
+        raise _err("loop_window", f"must be an integer in [1, 1024], got {loop_window!r}")
 
 
 def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = None,
                  episodes: int = 1, agent_blocking: bool | None = None,
                  epsilon: float = 0.0, seed: int = 0, action_mask: bool = False,
-                 agent_networks: str = "own") -> dict:  # fmt: skip
+                 agent_networks: str = "own", loop_escape: float = 0.0,
+                 loop_window: int = 16) -> dict:  # fmt: skip
     """Evaluate the run folder ``run`` (see the module docstring); returns the JSON-ready report.
     A run still training is evaluated at its last checkpoint, and the report says so."""
-    _check(n_maps, episodes, epsilon, seed)
+    _check(n_maps, episodes, epsilon, seed, loop_escape, loop_window)
     if not isinstance(action_mask, bool):
         raise _err("action_mask", f"must be true or false, got {action_mask!r}")
     if agent_networks not in AGENT_NETWORKS:
@@ -80,7 +91,7 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
     check_start_files(folder, ck.config)
     info = folder.run_info() or {}
     req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where, action_mask,
-                      agent_networks)  # fmt: skip
+                      agent_networks, float(loop_escape), loop_window)  # fmt: skip
     worlds, rows, extra = ck.family.load("evaluator")(ck.config, ck.payload, req)
     task = ck.config.task
     per_map = [{"map": i, "seed": None if w is None else int(w.seed), **r}

@@ -99,6 +99,11 @@ class TaskConfig(ConfigBase):
     last_move: bool = checked(False, Bool())
     """kind=form: append to the observation the agent's move of the last step (one-hot of 4, all 0
     at an episode's start; ``("agents", "last_move")``): a one-step memory, against greedy loops."""
+    revisit_window: int = checked(0, Int(0, 1024))
+    """kind=form: the env keeps the cells each agent left in its last N moves and reports how many
+    of them are its current cell (``("agents", "revisits")``, not part of the observation; a step
+    without a move adds nothing; 0: off). A loop detector: the deep runs' loop escape (``swarmq
+    evaluate --loop-escape``) reads it."""
     path_to: str = checked("nearest", Choice(choices=PATH_TARGETS))
     """kind=form: the target the target path and the deep methods' shaping lead an agent to:
     nearest (its nearest free target) | assigned (its target in the bottleneck assignment of the
@@ -124,6 +129,10 @@ class TaskConfig(ConfigBase):
             raise _err("target_path", "kind=move has its own path feature (move.guide_path)")
         if self.kind == "move" and self.last_move:
             raise _err("last_move", "is for kind=form (the moving task's env keeps no last move)")
+        if self.kind == "move" and self.revisit_window:
+            raise _err(
+                "revisit_window", "is for kind=form (the moving task's env keeps no history)"
+            )
         if self.kind == "move" and self.path_to != "nearest":
             raise _err("path_to", "is for kind=form (the moving task leads each agent to its slot)")
         if self.kind == "move" and self.path_walls != "none":

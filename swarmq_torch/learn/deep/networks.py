@@ -35,6 +35,7 @@ OBS_KEY = ("agents", "observation")
 VALUE_KEY = ("agents", "action_value")
 ACTION_KEY = ("agents", "action")
 MASK_KEY = ("agents", "action_mask")
+REVISITS_KEY = ("agents", "revisits")
 
 
 def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth: int, device=None,
@@ -62,23 +63,35 @@ class PathPrior(torch.nn.Module):
     plus a fixed multiple of the observation's target path (``task.target_path``: 1 for each move a
     shortest path takes). It has no parameters. With ``path_prior_in="acting"`` it biases the choice
     of action only; with ``"values"`` it is also in the TD target and the loss (a skip connection of
-    fixed weight from the planner feature to the values, the network learning the rest)."""
+    fixed weight from the planner feature to the values, the network learning the rest).
 
-    def __init__(self, beta: float, lo: int, n_actions: int):
+    ``escape`` > 0 is the loop escape of evaluation (``swarmq evaluate --loop-escape``): an agent
+    back on a cell it left ``n`` times in its last moves (``("agents", "revisits")`` ``[*, K, 1]``,
+    ``task.revisit_window``) has the prior at ``beta * (1 + escape * n)``, so a loop among free
+    cells grows it until the path's moves, each one step nearer the target, outweigh the values."""
+
+    def __init__(self, beta: float, lo: int, n_actions: int, escape: float = 0.0):
         super().__init__()
-        self.beta, self.lo, self.hi = beta, lo, lo + n_actions
+        self.beta, self.lo, self.hi, self.escape = beta, lo, lo + n_actions, escape
 
-    def forward(self, q: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        return q + self.beta * obs[..., self.lo : self.hi]
+    def forward(self, q: torch.Tensor, obs: torch.Tensor, revisits: torch.Tensor | None = None):
+        weight = self.beta if revisits is None else self.beta * (1 + self.escape * revisits)
+        return q + weight * obs[..., self.lo : self.hi]
+
+    @property
+    def reads(self) -> list:
+        """The TensorDict entries it reads after the values."""
+        return [OBS_KEY, REVISITS_KEY] if self.escape else [OBS_KEY]
 
 
-def path_prior(cfg, n_inputs: int) -> PathPrior | None:
+def path_prior(cfg, n_inputs: int, escape: float = 0.0) -> PathPrior | None:
     """The :class:`PathPrior` of ``cfg`` for observations of ``n_inputs`` features (the target path
-    sits before the last move, at the observation's end), or None without one."""
+    sits before the last move, at the observation's end), with the loop escape ``escape``, or
+    None without one."""
     if not cfg.path_prior:
         return None
     A = cfg.task.n_actions
-    return PathPrior(cfg.path_prior, n_inputs - A * (1 + int(cfg.task.last_move)), A)
+    return PathPrior(cfg.path_prior, n_inputs - A * (1 + int(cfg.task.last_move)), A, escape)
 
 
 def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_end: float,
@@ -99,7 +112,8 @@ def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_e
     )
     parts = [value, qvalue]
     if prior is not None:
-        parts.insert(1, TensorDictModule(prior, in_keys=[VALUE_KEY, OBS_KEY], out_keys=[VALUE_KEY]))
+        parts.insert(1, TensorDictModule(prior, in_keys=[VALUE_KEY, *prior.reads],
+                                         out_keys=[VALUE_KEY]))  # fmt: skip
     policy = TensorDictSequential(*parts)
     egreedy = EGreedyModule(
         spec=action_spec,
@@ -155,9 +169,11 @@ def cycle_networks(weights: dict, n_from: int, n_to: int) -> dict:
     return {k: v[idx.to(v.device)] for k, v in weights.items()}
 
 
-def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: float = 0.0):
+def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: float = 0.0,
+                  escape: float = 0.0):  # fmt: skip
     """The policy of trained value-network ``weights`` for ``n_agents`` agents: greedy, or with
-    ``epsilon`` epsilon-greedy. ``n_inputs`` is the observation size of the task it acts in."""
+    ``epsilon`` epsilon-greedy, with the path prior's loop escape ``escape`` (:class:`PathPrior`).
+    ``n_inputs`` is the observation size of the task it acts in."""
     from torchrl.data import Categorical, Composite
 
     A = cfg.task.n_actions
@@ -169,7 +185,7 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
     K = n_agents
     spec = Composite(agents=Composite(action=Categorical(A, shape=(K,)), shape=(K,)))
     policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1,
-                                         cfg.action_mask, path_prior(cfg, n_inputs))  # fmt: skip
+                                         cfg.action_mask, path_prior(cfg, n_inputs, escape))  # fmt: skip
     return explorer if epsilon > 0 else policy
 
 

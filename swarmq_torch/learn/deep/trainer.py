@@ -301,11 +301,13 @@ class LoadedPolicy:
         _check_finite({"value": weights}, where)
         return cls(cfg, weights, K0, run_id)
 
-    def policy(self, world, epsilon: float = 0.0, task=None, agent_networks: str = "own"):
+    def policy(self, world, epsilon: float = 0.0, task=None, agent_networks: str = "own",
+               escape: float = 0.0):  # fmt: skip
         """The greedy (or ``epsilon``-greedy) policy for maps of ``world``'s shape under ``task``
         (default: the run's evaluation task). A run with one network per agent acts on maps of
         its own agent count, or on any with ``agent_networks="cycle"`` (agent ``k`` acting with
-        network ``k mod K``: :func:`cycle_networks`)."""
+        network ``k mod K``: :func:`cycle_networks`). ``escape``: the path prior's loop escape
+        (:class:`~swarmq_torch.learn.deep.networks.PathPrior`; ``task.revisit_window`` set)."""
         cfg, task = self.config, task or eval_task(self.config)
         world = pool_worlds([world])[0]
         K, weights = world.n_agents, self.weights
@@ -316,7 +318,7 @@ class LoadedPolicy:
                                    f"--agent-networks cycle gives agent k network k mod "
                                    f"{self.n_agents})")  # fmt: skip
             weights = cycle_networks(weights, self.n_agents, K)
-        return greedy_policy(weights, cfg, task.observation_size(world), K, epsilon)
+        return greedy_policy(weights, cfg, task.observation_size(world), K, epsilon, escape)
 
 
 def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict], dict]:
@@ -325,13 +327,14 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
     if request.action_mask:
         cfg = dataclasses.replace(cfg, action_mask=True)
     loaded = LoadedPolicy.from_payload(cfg, d, None, request.where)
-    task = eval_task(cfg, request.agent_blocking)
+    task = escape_task(cfg, eval_task(cfg, request.agent_blocking), request)
     maps = cfg.task.map_set(request.maps or "heldout", request.n_maps)
     worlds = pool_worlds(maps)
     rows: list[dict] = [{}] * len(worlds)
     for _shape, idx in group_by_shape(worlds).items():
         part = [maps[i] for i in idx]
-        pol = loaded.policy(part[0], request.epsilon, task, request.agent_networks)
+        pol = loaded.policy(part[0], request.epsilon, task, request.agent_networks,
+                            request.loop_escape)  # fmt: skip
         torch.manual_seed(request.seed)  # the exploration's draws (epsilon > 0)
         reps = [greedy_rows(pol, part, task, cfg.device, explore=request.epsilon > 0)
                 for _ in range(request.episodes)]  # fmt: skip
@@ -339,7 +342,22 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
             rows[i] = {k: sum(r[j][k] for r in reps) / request.episodes for k in task.metrics}
     return worlds, rows, {"agent_blocking": task.agent_blocking, "epsilon": request.epsilon,
                           "action_mask": cfg.action_mask,
-                          "agent_networks": request.agent_networks}  # fmt: skip
+                          "agent_networks": request.agent_networks,
+                          "loop_escape": request.loop_escape,
+                          "loop_window": task.revisit_window or None}  # fmt: skip
+
+
+def escape_task(cfg: DQNConfig, task, request):
+    """``task`` with the env's revisit window of ``request``'s loop escape (``loop_escape`` > 0;
+    refused, naming it, for a run without a path prior or of the moving task)."""
+    if not request.loop_escape:
+        return task
+    if not cfg.path_prior:
+        raise _err("loop_escape", f"the loop escape grows the path prior; this {cfg.method} run "
+                                  "has none (path_prior=0)")  # fmt: skip
+    if task.kind != "form":
+        raise _err("loop_escape", "is for kind=form (the moving task's env keeps no history)")
+    return dataclasses.replace(task, revisit_window=request.loop_window)
 
 
 def greedy_trajectory(ck, index: int, seed: int):

@@ -301,6 +301,8 @@ def evaluate_payload(cfg: TrainConfig, d: dict, request) -> tuple[list, list[dic
     if request.agent_networks != "own":
         raise _err("agent_networks", "a tabular run has one table per agent of its own maps "
                                      "(deep runs only)")  # fmt: skip
+    if request.loop_escape:
+        raise _err("loop_escape", "a tabular run has no path prior to grow (deep runs only)")
     res = result_from_payload(cfg, d, None, request.where)
     ev = evaluate(res, episodes=request.episodes)
     worlds, idx = res.worlds, cfg.map_indices()
