@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -906,3 +908,104 @@ def test_a_per_agent_run_acts_on_another_agent_count_only_when_asked(tmp_path):
     with pytest.raises(ConfigError) as e:
         evaluate_run(run, "heldout", 3, agent_networks="mod")
     assert e.value.field == "agent_networks"
+
+
+def test_the_loop_escape_grows_the_path_prior_with_the_revisits():
+    """``PathPrior(escape=G)``: an agent back on a cell it left ``n`` times has the prior at ``beta *
+    (1 + G * n)``, so it takes the path's move where the values lean elsewhere; with ``n = 0`` it
+    is the plain prior."""
+    from swarmq_torch.learn.deep.networks import OBS_KEY, REVISITS_KEY, PathPrior
+
+    q = torch.tensor([[[0.0, 0.0, 0.0, 3.0], [0.0, 0.0, 0.0, 3.0]]])  # [1, K, A]: move 3 best
+    obs = torch.zeros(1, 2, 6)
+    obs[..., 2] = 1.0  # the target path (at 2..5) marks move 0
+    n = torch.tensor([[[0], [3]]])
+    esc = PathPrior(2.0, 2, 4, escape=0.5)
+    out = esc(q, obs, n)
+    assert out.argmax(-1).tolist() == [[3, 0]]
+    torch.testing.assert_close(out[0, 1, 0], torch.tensor(2.0 * (1 + 0.5 * 3)))
+    assert torch.equal(esc(q, obs, torch.zeros_like(n)), PathPrior(2.0, 2, 4)(q, obs))
+    assert PathPrior(2.0, 2, 4).reads == [OBS_KEY] and esc.reads == [OBS_KEY, REVISITS_KEY]
+
+
+def _looping_policy(cfg, world, escape: float):
+    """A shared network whose values ignore the observation (right 1.0, left 0.5, up and down 0):
+    with the action mask, an agent whose target is to its left loops between the two cells by the
+    right wall."""
+    import dataclasses
+
+    from swarmq_torch.learn.deep.networks import greedy_policy
+
+    task = dataclasses.replace(cfg.env_task(), max_steps=cfg.eval_max_steps)
+    F = task.observation_size(world)
+    net = value_network(F, world.n_agents, True, cfg.hidden, cfg.depth, "cpu", 4)
+    weights = {k: torch.zeros_like(v) for k, v in net.state_dict().items()}
+    last_bias = [k for k in weights if k.endswith("bias")][-1]
+    weights[last_bias][..., 2:] = torch.tensor([0.5, 1.0])
+    return greedy_policy(weights, cfg, F, world.n_agents, 0.0, escape), task
+
+
+def test_the_loop_escape_breaks_a_greedy_loop_and_changes_nothing_without_one(tmp_path):
+    """On a corridor ``T.....A`` the values send the agent right, the wall sends it back: without
+    the escape it loops to the step limit; with it (``task.revisit_window``) the path prior grows
+    at each return until it walks to the target. An agent that never revisits a cell (target to
+    its right) acts the same with and without it."""
+    import dataclasses
+
+    from swarmq_torch.envs.rollout import greedy_episodes
+
+    cfg = tiny(method="dqn-shared", path_prior=0.1, action_mask=True, eval_max_steps=300,
+               task={"target_path": True})  # fmt: skip
+    for name, row, looped in (("left", "T.....A", True), ("right", "A.....T", False)):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "m.txt").write_text(row + "\n#######\n")
+        world = cfg.task.map_set(str(folder), None)[0]
+        rows = {}
+        for escape in (0.0, 1.0):
+            policy, task = _looping_policy(cfg, world, escape)
+            if escape:
+                task = dataclasses.replace(task, revisit_window=16)
+            rows[escape] = greedy_episodes(policy, [world], task)[0]
+        if looped:
+            assert rows[0.0]["success_rate"] == 0 and rows[0.0]["team_steps"] == 300
+            assert rows[1.0]["success_rate"] == 1 and rows[1.0]["team_steps"] < 300
+        else:
+            assert rows[0.0] == rows[1.0] and rows[0.0]["success_rate"] == 1
+
+
+def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_path):
+    """``swarmq evaluate --loop-escape``: 0 is the plain evaluation; ``G > 0`` is reported with its
+    window; a run without a path prior, bad values and a tabular run are refused naming the
+    field, a baseline on the command line too."""
+    from conftest import tabular
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    run, plain_run = tmp_path / "run", tmp_path / "plain"
+    train(tiny(method="dqn-shared", frames=512, eval_maps=0, path_prior=1.0,
+               task={"target_path": True}), out=run)  # fmt: skip
+    base = evaluate_run(run, "heldout", 3)
+    zero = evaluate_run(run, "heldout", 3, loop_escape=0.0)
+    assert base["per_map"] == zero["per_map"] and zero["loop_window"] is None
+    rep = evaluate_run(run, "heldout", 3, loop_escape=2.0, loop_window=8)
+    assert rep["loop_escape"] == 2.0 and rep["loop_window"] == 8
+    for field, kw in (("loop_escape", {"loop_escape": -1.0}),
+                      ("loop_escape", {"loop_escape": float("nan")}),
+                      ("loop_escape", {"loop_escape": True}),
+                      ("loop_window", {"loop_escape": 1.0, "loop_window": 0})):  # fmt: skip
+        with pytest.raises(ConfigError) as e:
+            evaluate_run(run, "heldout", 3, **kw)
+        assert e.value.field == field
+    train(tiny(method="dqn-shared", frames=512, eval_maps=0), out=plain_run)
+    with pytest.raises(ConfigError, match="path_prior=0") as e:
+        evaluate_run(plain_run, "heldout", 3, loop_escape=1.0)
+    assert e.value.field == "loop_escape"
+    tab = tmp_path / "tab"
+    train(tabular(episodes=5, trials=1, world={"width": 8, "height": 8, "agents": 2}), out=tab)
+    with pytest.raises(ConfigError) as e:
+        evaluate_run(tab, loop_escape=1.0)
+    assert e.value.field == "loop_escape"
+    out = subprocess.run([sys.executable, "-m", "swarmq_torch", "evaluate", "--policy", "planner",
+                          "--loop-escape", "1", "--out", str(tmp_path / "p.json")],
+                         capture_output=True, text=True)  # fmt: skip
+    assert out.returncode != 0 and "--loop-escape" in out.stderr

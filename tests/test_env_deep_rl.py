@@ -489,3 +489,48 @@ def test_the_last_move_is_the_move_of_the_last_step_and_nothing_at_a_start():
     with pytest.raises(ValueError, match="env state last"):
         env.set_state(bad)
     assert env.obs_size == env.observer.size + 8
+
+
+def test_revisits_count_the_cells_an_agent_left_in_its_last_moves():
+    """``revisit_window=N``: each agent's ``revisits`` is how many of the cells it left in its last
+    N moves are its cell now, checked against lists kept by hand over random steps with blocking
+    (a step without a move adds nothing); a reset clears a world's history, the state round-trips
+    and a bad one is refused naming ``recent``; off, the key is absent."""
+    N, B = 3, 2
+    env = FormationEnv(make_world(small()), batch_size=B, revisit_window=N, max_steps=60,
+                       agent_blocking=True)  # fmt: skip
+    check_env_specs(env)
+    td = env.reset()
+    K = env.n_agents
+    left = [[[] for _ in range(K)] for _ in range(B)]
+    g = torch.Generator().manual_seed(4)
+    for _ in range(40):
+        before = env.pos.clone()
+        running = ~env.over
+        a = torch.randint(0, 4, (B, K), generator=g)
+        td = env.step(td.set(("agents", "action"), a))["next"]
+        for b in range(B):
+            for k in range(K):
+                if running[b] and env.pos[b, k] != before[b, k]:
+                    left[b][k] = (left[b][k] + [int(before[b, k])])[-N:]
+        want = [[left[b][k].count(int(env.pos[b, k])) for k in range(K)] for b in range(B)]
+        assert td["agents", "revisits"][..., 0].tolist() == want
+    assert int(td["agents", "revisits"].max()) > 0  # random steps come back to a cell
+    st = env.get_state()
+    env.reset_worlds(torch.tensor([True, False]))
+    assert env.revisits()[0].sum() == 0 and torch.equal(env.recent[1], st["recent"][1])
+    env.set_state(st)
+    assert torch.equal(env.recent, st["recent"])
+    for bad in (-2, env.tables.n_states):
+        recent = st["recent"].clone()
+        recent[0, 0, 0] = bad
+        with pytest.raises(ValueError, match="env state recent"):
+            env.set_state({**st, "recent": recent})
+    assert ("agents", "revisits") not in FormationEnv(make_world(small())).reset().keys(True)
+    with pytest.raises(ValueError, match="revisit_window"):
+        FormationEnv(make_world(small()), revisit_window=-1)
+    from swarmq_torch.config import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        TaskConfig.from_dict({"kind": "move", "revisit_window": 4})
+    assert e.value.field == "task.revisit_window"
