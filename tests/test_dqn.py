@@ -992,7 +992,8 @@ def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_p
     for field, kw in (("loop_escape", {"loop_escape": -1.0}),
                       ("loop_escape", {"loop_escape": float("nan")}),
                       ("loop_escape", {"loop_escape": True}),
-                      ("loop_window", {"loop_escape": 1.0, "loop_window": 0})):  # fmt: skip
+                      ("loop_window", {"loop_escape": 1.0, "loop_window": 0}),
+                      ("loop_window", {"loop_window": 8})):  # fmt: skip
         with pytest.raises(ConfigError) as e:
             evaluate_run(run, "heldout", 3, **kw)
         assert e.value.field == field

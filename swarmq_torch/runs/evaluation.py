@@ -69,6 +69,8 @@ def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=16) -> 
         raise _err("loop_escape", f"must be a number in [0, 1000], got {loop_escape!r}")
     if bad_int(loop_window, 1, 1024):
         raise _err("loop_window", f"must be an integer in [1, 1024], got {loop_window!r}")
+    if loop_window != 16 and not loop_escape:
+        raise _err("loop_window", "is the window of the loop escape; give loop_escape > 0 too")
 
 
 def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = None,
