@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -977,7 +975,7 @@ def test_the_loop_escape_breaks_a_greedy_loop_and_changes_nothing_without_one(tm
 def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_path):
     """``swarmq evaluate --loop-escape``: 0 is the plain evaluation; ``G > 0`` is reported with its
     window; a run without a path prior, bad values and a tabular run are refused naming the
-    field, a baseline on the command line too."""
+    field (a baseline on the command line: tests/test_families.py)."""
     from conftest import tabular
     from swarmq_torch.runs.evaluation import evaluate_run
 
@@ -1006,7 +1004,3 @@ def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_p
     with pytest.raises(ConfigError) as e:
         evaluate_run(tab, loop_escape=1.0)
     assert e.value.field == "loop_escape"
-    out = subprocess.run([sys.executable, "-m", "swarmq_torch", "evaluate", "--policy", "planner",
-                          "--loop-escape", "1", "--out", str(tmp_path / "p.json")],
-                         capture_output=True, text=True)  # fmt: skip
-    assert out.returncode != 0 and "--loop-escape" in out.stderr
