@@ -19,7 +19,7 @@ import json
 import time
 from pathlib import Path
 
-from swarmq_torch.runs.evaluation import AGENT_NETWORKS, evaluate_policy, evaluate_run
+from swarmq_torch.runs.evaluation import AGENT_NETWORKS, LOOP_WINDOW, evaluate_policy, evaluate_run
 from swarmq_torch.sim.families import FAMILIES
 from swarmq_torch.sim.moving import MOVE_SETS
 
@@ -63,7 +63,7 @@ def main() -> None:
                     "cycle (agent k acts with network k mod K; swarmq evaluate's option)")  # fmt: skip
     ap.add_argument("--loop-escape", type=float, default=0.0,
                     help="--run with a path prior: swarmq evaluate's loop escape (0: off)")  # fmt: skip
-    ap.add_argument("--loop-window", type=int, default=16, help="swarmq evaluate's")
+    ap.add_argument("--loop-window", type=int, default=LOOP_WINDOW, help="swarmq evaluate's")
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args()
     out = Path(args.out)

@@ -13,7 +13,7 @@ unsolved map (with blocking, of the maps some policy can solve), by what its las
 ``head_on`` (an unfinished agent whose own last move was onto this agent's cell: a swap, which
 blocking forbids, so a greedy pair waits forever), ``finished`` (an agent on its target),
 ``queued`` (another unfinished agent) or ``free`` (a free cell: still moving, a loop).
-``--loop-escape G``: the agents act with ``swarmq evaluate``'s loop escape (window 16).
+``--loop-escape G``: the agents act with ``swarmq evaluate``'s loop escape (its default window).
 """
 
 from __future__ import annotations
@@ -23,9 +23,15 @@ import json
 
 import torch
 
+from swarmq_torch.config import ConfigError
 from swarmq_torch.envs.rollout import greedy_episodes
 from swarmq_torch.learn.deep.trainer import LoadedPolicy, escape_task, eval_task
-from swarmq_torch.runs.evaluation import AGENT_NETWORKS, EvalRequest, unsolvable_under_blocking
+from swarmq_torch.runs.evaluation import (
+    AGENT_NETWORKS,
+    EvalRequest,
+    check_loop_escape,
+    unsolvable_under_blocking,
+)
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.sim.world import ACTION_DELTAS
 
@@ -33,6 +39,7 @@ from swarmq_torch.sim.world import ACTION_DELTAS
 def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
               agent_networks: str = "own", stuck: bool = False,
               loop_escape: float = 0.0) -> dict:  # fmt: skip
+    check_loop_escape(loop_escape)
     ck = RunFolder(run).checkpoint()
     cfg = ck.config
     if not cfg.task.target_path:
@@ -145,7 +152,11 @@ def main() -> None:
     p.add_argument("--loop-escape", type=float, default=0.0, help="swarmq evaluate's")
     a = p.parse_args()
     torch.set_num_threads(1)
-    rep = agreement(a.run, a.maps, a.n_maps, a.show_loop, a.agent_networks, a.stuck, a.loop_escape)
+    try:
+        rep = agreement(a.run, a.maps, a.n_maps, a.show_loop, a.agent_networks, a.stuck,
+                        a.loop_escape)  # fmt: skip
+    except ConfigError as e:  # a bad option: one line naming it, as swarmq's commands do
+        p.error(str(e))
     print(json.dumps(rep))
 
 

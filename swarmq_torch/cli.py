@@ -26,7 +26,7 @@ from swarmq_torch.config import (
 )
 from swarmq_torch.learn import registry
 from swarmq_torch.learn.tabular.config import load_config
-from swarmq_torch.runs.evaluation import AGENT_NETWORKS
+from swarmq_torch.runs.evaluation import AGENT_NETWORKS, LOOP_WINDOW
 from swarmq_torch.study import presets
 
 DEFAULT_METHOD = "sql-sie"
@@ -222,7 +222,7 @@ def cmd_evaluate(args) -> int:
     out = check_output_file(args.out)
     if args.policy is not None:
         if (args.epsilon or args.episodes != 1 or args.action_mask or args.agent_networks != "own"
-                or args.loop_escape or args.loop_window != 16):  # fmt: skip
+                or args.loop_escape or args.loop_window != LOOP_WINDOW):  # fmt: skip
             raise ValueError("policy: --epsilon, --episodes, --action-mask, --agent-networks, "
                              "--loop-escape and --loop-window apply to trained runs only")  # fmt: skip
         route = move = None
@@ -444,9 +444,9 @@ def make_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--loop-window",
         type=int,
-        default=16,
+        default=LOOP_WINDOW,
         metavar="N",
-        help="the moves the loop escape looks back over (default 16)",
+        help=f"the moves the loop escape looks back over (default {LOOP_WINDOW})",
     )
     ev.add_argument("--move-start", choices=["formed", "base"], default="formed",
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip

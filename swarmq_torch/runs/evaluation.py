@@ -50,26 +50,37 @@ class EvalRequest:
 
 #: ``EvalRequest.agent_networks``'s readings.
 AGENT_NETWORKS = ("own", "cycle")
+#: ``EvalRequest.loop_window``'s default: the moves the loop escape looks back over.
+LOOP_WINDOW = EvalRequest.loop_window
 
 
-def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=16) -> None:
-    def bad_int(v, lo, hi):
-        return isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi
+def _bad_int(v, lo, hi) -> bool:
+    return isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi
 
-    if n_maps is not None and bad_int(n_maps, 1, MAX_MAPS):
+
+def _bad_number(v, lo, hi) -> bool:
+    return isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi
+
+
+def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=LOOP_WINDOW) -> None:
+    if n_maps is not None and _bad_int(n_maps, 1, MAX_MAPS):
         raise _err("n_maps", f"must be an integer in [1, {MAX_MAPS}], got {n_maps!r}")
-    if bad_int(episodes, 1, 10_000):
+    if _bad_int(episodes, 1, 10_000):
         raise _err("episodes", f"must be an integer in [1, 10000], got {episodes!r}")
-    if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0 <= epsilon <= 1:
+    if _bad_number(epsilon, 0, 1):
         raise _err("epsilon", f"must be a number in [0, 1], got {epsilon!r}")
-    if bad_int(seed, 0, 2**32 - 1):
+    if _bad_int(seed, 0, 2**32 - 1):
         raise _err("seed", f"must be an integer in [0, 2**32), got {seed!r}")
-    if (isinstance(loop_escape, bool) or not isinstance(loop_escape, (int, float))
-            or not 0 <= loop_escape <= 1000):  # fmt: skip
+    check_loop_escape(loop_escape, loop_window)
+
+
+def check_loop_escape(loop_escape, loop_window=LOOP_WINDOW) -> None:
+    """``EvalRequest.loop_escape`` and ``loop_window`` checked; errors name the field."""
+    if _bad_number(loop_escape, 0, 1000):
         raise _err("loop_escape", f"must be a number in [0, 1000], got {loop_escape!r}")
-    if bad_int(loop_window, 1, 1024):
+    if _bad_int(loop_window, 1, 1024):
         raise _err("loop_window", f"must be an integer in [1, 1024], got {loop_window!r}")
-    if loop_window != 16 and not loop_escape:
+    if loop_window != LOOP_WINDOW and not loop_escape:
         raise _err("loop_window", "is the window of the loop escape; give loop_escape > 0 too")
 
 
@@ -77,7 +88,7 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
                  episodes: int = 1, agent_blocking: bool | None = None,
                  epsilon: float = 0.0, seed: int = 0, action_mask: bool = False,
                  agent_networks: str = "own", loop_escape: float = 0.0,
-                 loop_window: int = 16) -> dict:  # fmt: skip
+                 loop_window: int = LOOP_WINDOW) -> dict:  # fmt: skip
     """Evaluate the run folder ``run`` (see the module docstring); returns the JSON-ready report.
     A run still training is evaluated at its last checkpoint, and the report says so."""
     _check(n_maps, episodes, epsilon, seed, loop_escape, loop_window)
