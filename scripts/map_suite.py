@@ -64,6 +64,9 @@ def main() -> None:
     ap.add_argument("--loop-escape", type=float, default=0.0,
                     help="--run with a path prior: swarmq evaluate's loop escape (0: off)")  # fmt: skip
     ap.add_argument("--loop-window", type=int, default=LOOP_WINDOW, help="swarmq evaluate's")
+    ap.add_argument("--give-way", type=int, default=0,
+                    help="--run acting on the action mask, with blocking: swarmq evaluate's "
+                    "give-way patience (0: off)")  # fmt: skip
     ap.add_argument("--out", required=True, help="output folder")
     args = ap.parse_args()
     out = Path(args.out)
@@ -74,8 +77,8 @@ def main() -> None:
     policies = [args.policy or "planner"] if args.task == "form" else ["shortest", "leader"]
     if args.policy and (args.run or args.task != "form"):
         ap.error("--policy: a baseline of the form task, instead of --run")
-    if (args.agent_networks != "own" or args.loop_escape) and not args.run:
-        ap.error("--agent-networks, --loop-escape: options of --run")
+    if (args.agent_networks != "own" or args.loop_escape or args.give_way) and not args.run:
+        ap.error("--agent-networks, --loop-escape, --give-way: options of --run")
     if args.run and args.task != "form":
         ap.error("--run: the map families are of the form task")
     policies = ["run"] if args.run else policies
@@ -89,7 +92,8 @@ def main() -> None:
                     rep = evaluate_run(args.run, name, args.n_maps, agent_blocking=blocking,
                                        agent_networks=args.agent_networks,
                                        loop_escape=args.loop_escape,
-                                       loop_window=args.loop_window)  # fmt: skip
+                                       loop_window=args.loop_window,
+                                       give_way=args.give_way)  # fmt: skip
                     policy = rep["method"]
                 else:
                     rep = evaluate_policy(policy, name, args.n_maps, agent_blocking=blocking,

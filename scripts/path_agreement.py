@@ -1,7 +1,7 @@
 """How often a trained run's greedy agents take a move their target path marks.
 
     python3 scripts/path_agreement.py --run runs/DIR --maps maze:validation --n-maps 20 [--show-loop]
-        [--agent-networks cycle] [--stuck] [--loop-escape G]
+        [--agent-networks cycle] [--stuck] [--loop-escape G] [--give-way P]
 
 For a run trained with ``task.target_path=true``: one greedy episode per map (the evaluation's
 rules), and over the agent-steps of agents still moving (not on a target, world not over), the
@@ -13,7 +13,8 @@ unsolved map (with blocking, of the maps some policy can solve), by what its las
 ``head_on`` (an unfinished agent whose own last move was onto this agent's cell: a swap, which
 blocking forbids, so a greedy pair waits forever), ``finished`` (an agent on its target),
 ``queued`` (another unfinished agent) or ``free`` (a free cell: still moving, a loop).
-``--loop-escape G``: the agents act with ``swarmq evaluate``'s loop escape (its default window).
+``--loop-escape G``: the agents act with ``swarmq evaluate``'s loop escape (its default window);
+``--give-way P``: with its give-way rule.
 """
 
 from __future__ import annotations
@@ -25,10 +26,11 @@ import torch
 
 from swarmq_torch.config import ConfigError
 from swarmq_torch.envs.rollout import greedy_episodes
-from swarmq_torch.learn.deep.trainer import LoadedPolicy, escape_task, eval_task
+from swarmq_torch.learn.deep.trainer import LoadedPolicy, acting_task, eval_task
 from swarmq_torch.runs.evaluation import (
     AGENT_NETWORKS,
     EvalRequest,
+    check_give_way,
     check_loop_escape,
     unsolvable_under_blocking,
 )
@@ -38,14 +40,15 @@ from swarmq_torch.sim.world import ACTION_DELTAS
 
 def agreement(run: str, maps: str, n_maps: int, show_loop: bool = False,
               agent_networks: str = "own", stuck: bool = False,
-              loop_escape: float = 0.0) -> dict:  # fmt: skip
+              loop_escape: float = 0.0, give_way: int = 0) -> dict:  # fmt: skip
     check_loop_escape(loop_escape)
+    check_give_way(give_way)
     ck = RunFolder(run).checkpoint()
     cfg = ck.config
     if not cfg.task.target_path:
         raise SystemExit(f"run: {run} was trained without task.target_path")
     loaded = LoadedPolicy.from_payload(cfg, ck.payload, None, run)
-    task = escape_task(cfg, eval_task(cfg), EvalRequest(loop_escape=loop_escape))
+    task = acting_task(cfg, eval_task(cfg), EvalRequest(loop_escape=loop_escape, give_way=give_way))
     worlds = cfg.task.map_set(maps, n_maps)
     policy = loaded.policy(worlds[0], 0.0, task, agent_networks, loop_escape)
     count = {"moving": 0, "moved_on_path": 0, "moving_first50": 0, "moved_on_path_first50": 0}
@@ -150,11 +153,12 @@ def main() -> None:
         help="a run with one network per agent on maps of another K (swarmq evaluate's)",
     )
     p.add_argument("--loop-escape", type=float, default=0.0, help="swarmq evaluate's")
+    p.add_argument("--give-way", type=int, default=0, help="swarmq evaluate's")
     a = p.parse_args()
     torch.set_num_threads(1)
     try:
         rep = agreement(a.run, a.maps, a.n_maps, a.show_loop, a.agent_networks, a.stuck,
-                        a.loop_escape)  # fmt: skip
+                        a.loop_escape, a.give_way)  # fmt: skip
     except ConfigError as e:  # a bad option: one line naming it, as swarmq's commands do
         p.error(str(e))
     print(json.dumps(rep))

@@ -222,9 +222,10 @@ def cmd_evaluate(args) -> int:
     out = check_output_file(args.out)
     if args.policy is not None:
         if (args.epsilon or args.episodes != 1 or args.action_mask or args.agent_networks != "own"
-                or args.loop_escape or args.loop_window != LOOP_WINDOW):  # fmt: skip
+                or args.loop_escape or args.loop_window != LOOP_WINDOW or args.give_way):  # fmt: skip
             raise ValueError("policy: --epsilon, --episodes, --action-mask, --agent-networks, "
-                             "--loop-escape and --loop-window apply to trained runs only")  # fmt: skip
+                             "--loop-escape, --loop-window and --give-way apply to trained runs "
+                             "only")  # fmt: skip
         route = move = None
         if args.task == "move":
             route = {"seed": args.seed, "sharing": args.route_sharing}
@@ -244,7 +245,7 @@ def cmd_evaluate(args) -> int:
         rep = evaluate_run(args.run, args.maps, args.n_maps, args.episodes,
                            True if args.agent_blocking else None, args.epsilon, args.seed,
                            args.action_mask, args.agent_networks, args.loop_escape,
-                           args.loop_window)  # fmt: skip
+                           args.loop_window, args.give_way)  # fmt: skip
     atomic_write_text(out, json.dumps(rep, indent=2))
 
     def m(k):
@@ -448,6 +449,10 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="N",
         help=f"the moves the loop escape looks back over (default {LOOP_WINDOW})",
     )
+    ev.add_argument("--give-way", type=int, default=0, metavar="P",
+                    help="deep runs acting on the action mask, with --agent-blocking: an agent that "
+                    "chose a move onto a cell another agent held P steps in a row has those moves "
+                    "masked out, so it steps aside (the planner's patience; 0: off; docs/dqn.md)")  # fmt: skip
     ev.add_argument("--move-start", choices=["formed", "base"], default="formed",
                     help="--task move: start formed in the ROI, or in the base (form, then move)")  # fmt: skip
     ev.add_argument("--waypoints", help="--task move: regions to pass formed before the goal, as "

@@ -58,6 +58,10 @@ counters) is held as tensors that follow ``env.to(device)``.
 The action mask is True for the moves an agent may make: not into an obstacle, off the grid or (with
 ``roi_border="wall"``) out of the ROI; an agent already on a target moves no more, and its mask allows
 action 0 alone (any action is ignored; one legal action keeps a masked distribution proper). With
+``give_way=P`` (an acting rule of evaluation, ``swarmq evaluate --give-way P``; with
+``agent_blocking``) an agent that chose a move onto a cell another agent held ``P`` steps in a row
+has the moves onto held cells masked out too, unless no other move is legal (``sim.paths.give_way``,
+the planner's patience): the agent steps aside, which breaks a head-on pair. With
 ``agent_flags=False`` the per-agent ``terminated``/``truncated``/``done`` entries are left out: the
 form TorchRL's multi-agent example scripts expect, which write the root flags, expanded, there
 (docs/world.md, "Ecosystems").
@@ -75,7 +79,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from swarmq_torch.sim import dynamics
+from swarmq_torch.sim import dynamics, paths
 from swarmq_torch.sim.bounds import assign_free_targets, path_distance, walled_fields
 from swarmq_torch.sim.dynamics import RewardScheme, build_tables
 from swarmq_torch.sim.episode import EpisodeState, close_step, episode_bonus, reset_worlds
@@ -161,6 +165,7 @@ class FormationEnv(EnvBase):
         path_to: str = "nearest",
         path_walls: str = "none",
         revisit_window: int = 0,
+        give_way: int = 0,
     ):
         if world is None:
             world = WorldConfig()
@@ -180,6 +185,12 @@ class FormationEnv(EnvBase):
         ):
             raise ValueError(
                 f"revisit_window: must be an integer in [0, 1024], got {revisit_window!r}"
+            )
+        if isinstance(give_way, bool) or not isinstance(give_way, int) or not 0 <= give_way <= 1000:
+            raise ValueError(f"give_way: must be an integer in [0, 1000], got {give_way!r}")
+        if give_way and not agent_blocking:
+            raise ValueError(
+                "give_way: without agent_blocking no agent holds a cell against another"
             )
         if path_to not in PATH_TARGETS:
             raise ValueError(f"path_to: got {path_to!r}, allowed values are "
@@ -215,7 +226,7 @@ class FormationEnv(EnvBase):
         self.group_map = {"agents": list(self.agent_names)}
         self.observer = Observer(obs, self.tables, max_steps, view_radius)
         self.target_path, self.last_move = target_path, last_move
-        self.revisit_window = revisit_window
+        self.revisit_window, self.give_way = revisit_window, give_way
         self.path_to, self.assigning = path_to, path_to == "assigned"
         self.path_walls, self.walled = path_walls, path_walls != "none"
         self._fields: torch.Tensor | None = None
@@ -233,6 +244,9 @@ class FormationEnv(EnvBase):
         #: [B, K, N] the cells each agent moved from in its last N moves, oldest first, -1 before
         #: its first (revisit_window = N)
         self.recent = torch.full((B, K, revisit_window), -1, dtype=torch.int64, device=self.device)
+        #: [B, K] how many steps in a row each agent chose a move onto a cell another agent held
+        #: (give_way)
+        self.waited = torch.zeros((B, K), dtype=torch.int64, device=self.device)
         #: [B, K] each agent's assigned target, K once it is finished (path_to="assigned")
         self.assigned = torch.full((B, K), K, dtype=torch.int64, device=self.device)
         self._assign(torch.ones(B, dtype=torch.bool))
@@ -297,6 +311,7 @@ class FormationEnv(EnvBase):
             path_to=task.path_to,
             path_walls=task.path_walls,
             revisit_window=task.revisit_window,
+            give_way=task.give_way,
             **kw,
         )
 
@@ -314,6 +329,8 @@ class FormationEnv(EnvBase):
             d["assigned"] = snapshot(self.assigned)
         if self.revisit_window:
             d["recent"] = snapshot(self.recent)
+        if self.give_way:
+            d["waited"] = snapshot(self.waited)
         return d
 
     def set_state(self, d: dict) -> None:
@@ -354,6 +371,9 @@ class FormationEnv(EnvBase):
         if self.revisit_window:
             got = _bounded_state(d, "recent", self.recent, S, "cells (-1: none)", shift=1)
             self.recent = got.to(self.device)
+        if self.give_way:
+            got = _bounded_state(d, "waited", self.waited, self.max_steps, "steps")
+            self.waited = got.to(self.device)
         self.st = EpisodeState.from_state_dict(ep).to(self.device)
         self.over = over.to(self.device)
         self.rng.set_state(rng)
@@ -384,6 +404,7 @@ class FormationEnv(EnvBase):
         self.last = self.last.to(dev)
         self.assigned = self.assigned.to(dev)
         self.recent = self.recent.to(dev)
+        self.waited = self.waited.to(dev)
         return self
 
     # ------------------------------------------------------------------ specs
@@ -468,9 +489,16 @@ class FormationEnv(EnvBase):
     def action_mask(self) -> torch.Tensor:
         """``[B, K, A]`` the legal moves of every agent (see the module docstring)."""
         legal = self.legal_actions(self.map_idx, self.pos)  # [B, K, A]
+        if self.give_way:
+            legal = paths.give_way(legal, self.held_moves(), self.waited, self.give_way)
         only_first = torch.zeros_like(legal)
         only_first[..., 0] = True
         return torch.where(self.finished[..., None], only_first, legal)
+
+    def held_moves(self) -> torch.Tensor:
+        """``[B, K, A]`` the moves of every agent onto a cell another agent holds now."""
+        nxt = self.tables.next_state[self.map_idx[:, None], self.pos.long()]  # [B, K, A]
+        return paths.held_cells(nxt, self.pos)
 
     def state(self) -> torch.Tensor:
         """``[B, 3K]`` the global state: every agent's ``(x, y)`` scaled to [0, 1], then which targets
@@ -586,6 +614,9 @@ class FormationEnv(EnvBase):
         st = self.st
         taken = st.taken.clone() if self.assigning or self.walled else None
         before = st.pos.clone() if self.revisit_window else None
+        if self.give_way:  # the choice against the cells held at the step's start, as the planner
+            chose = self.held_moves().gather(-1, a[..., None])[..., 0]
+            self.waited = paths.count_waits(chose & running[:, None] & ~st.finished, self.waited)
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
@@ -766,6 +797,7 @@ class FormationEnv(EnvBase):
         if self.last_move:
             self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
         self.recent = self.recent.masked_fill(mask[:, None, None], -1)
+        self.waited = self.waited.masked_fill(mask[:, None], 0)
         self._refresh_walls(mask)
         self._assign(mask)
         self.trajectory = [self.pos.clone()]

@@ -46,6 +46,9 @@ class EvalRequest:
     for an agent back on a cell it left ``n`` times in its last ``loop_window`` moves (0: off)."""
     loop_window: int = 16
     """The moves the loop escape looks back over (``task.revisit_window``)."""
+    give_way: int = 0
+    """Deep runs acting on the action mask, with agent blocking: an agent that chose a move onto a
+    cell another agent held this many steps in a row steps aside (``task.give_way``; 0: off)."""
 
 
 #: ``EvalRequest.agent_networks``'s readings.
@@ -62,7 +65,8 @@ def _bad_number(v, lo, hi) -> bool:
     return isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi
 
 
-def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=LOOP_WINDOW) -> None:
+def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=LOOP_WINDOW,
+           give_way=0) -> None:  # fmt: skip
     if n_maps is not None and _bad_int(n_maps, 1, MAX_MAPS):
         raise _err("n_maps", f"must be an integer in [1, {MAX_MAPS}], got {n_maps!r}")
     if _bad_int(episodes, 1, 10_000):
@@ -72,6 +76,13 @@ def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=LOOP_WI
     if _bad_int(seed, 0, 2**32 - 1):
         raise _err("seed", f"must be an integer in [0, 2**32), got {seed!r}")
     check_loop_escape(loop_escape, loop_window)
+    check_give_way(give_way)
+
+
+def check_give_way(give_way) -> None:
+    """``EvalRequest.give_way`` checked; the error names the field."""
+    if _bad_int(give_way, 0, 1000):
+        raise _err("give_way", f"must be an integer in [0, 1000] (steps), got {give_way!r}")
 
 
 def check_loop_escape(loop_escape, loop_window=LOOP_WINDOW) -> None:
@@ -88,10 +99,10 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
                  episodes: int = 1, agent_blocking: bool | None = None,
                  epsilon: float = 0.0, seed: int = 0, action_mask: bool = False,
                  agent_networks: str = "own", loop_escape: float = 0.0,
-                 loop_window: int = LOOP_WINDOW) -> dict:  # fmt: skip
+                 loop_window: int = LOOP_WINDOW, give_way: int = 0) -> dict:  # fmt: skip
     """Evaluate the run folder ``run`` (see the module docstring); returns the JSON-ready report.
     A run still training is evaluated at its last checkpoint, and the report says so."""
-    _check(n_maps, episodes, epsilon, seed, loop_escape, loop_window)
+    _check(n_maps, episodes, epsilon, seed, loop_escape, loop_window, give_way)
     if not isinstance(action_mask, bool):
         raise _err("action_mask", f"must be true or false, got {action_mask!r}")
     if agent_networks not in AGENT_NETWORKS:
@@ -104,7 +115,7 @@ def evaluate_run(run: str | Path, maps: str | None = None, n_maps: int | None = 
     check_start_files(folder, ck.config)
     info = folder.run_info() or {}
     req = EvalRequest(maps, n_maps, episodes, agent_blocking, epsilon, seed, ck.where, action_mask,
-                      agent_networks, float(loop_escape), loop_window)  # fmt: skip
+                      agent_networks, float(loop_escape), loop_window, give_way)  # fmt: skip
     worlds, rows, extra = ck.family.load("evaluator")(ck.config, ck.payload, req)
     task = ck.config.task
     per_map = [{"map": i, "seed": None if w is None else int(w.seed), **r}

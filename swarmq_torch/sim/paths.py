@@ -6,6 +6,10 @@ after each move (twice it, so a half-step penalty can break ties), and with agen
 a cell held by another agent costs as much as waiting, for at most ``PATIENCE`` steps in a row, then it
 is ruled out (the agent steps aside: that breaks a head-on standoff in a corridor). Ties go to the
 lowest action index, so every planner is deterministic.
+
+The same patience is the give-way rule of the networks' evaluation (``swarmq evaluate --give-way
+P``, :func:`give_way`): an agent that chose a move onto a held cell ``P`` steps in a row has those
+moves masked out, so it takes its best move onto a free cell.
 """
 
 from __future__ import annotations
@@ -35,5 +39,20 @@ def choose(cost: torch.Tensor, here: torch.Tensor, held: torch.Tensor | None,
     action = cost.argmin(-1)  # the first of equal costs: the lowest action index
     if held is None:
         return action, torch.zeros_like(waited)
-    waits = torch.gather(held, 2, action[..., None])[..., 0]
-    return action, torch.where(waits, waited + 1, torch.zeros_like(waited))
+    return action, count_waits(torch.gather(held, 2, action[..., None])[..., 0], waited)
+
+
+def count_waits(waits: torch.Tensor, waited: torch.Tensor) -> torch.Tensor:
+    """``[B, K]`` consecutive waits after a step in which the ``waits`` agents chose a move onto a
+    held cell (any other choice starts the count again)."""
+    return torch.where(waits, waited + 1, torch.zeros_like(waited))
+
+
+def give_way(legal: torch.Tensor, held: torch.Tensor, waited: torch.Tensor,
+             patience: int) -> torch.Tensor:  # fmt: skip
+    """``[B, K, A]`` the moves ``legal`` with the ``held`` ones ruled out for agents that chose a
+    held move ``patience`` steps in a row (``waited`` ``[B, K]``), unless no other move is legal:
+    an agent walled in by walls and agents keeps its moves (it waits, by the collision)."""
+    free = legal & ~held
+    rule = (waited >= patience)[..., None] & free.any(-1, keepdim=True)
+    return torch.where(rule, free, legal)

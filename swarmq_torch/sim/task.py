@@ -104,6 +104,11 @@ class TaskConfig(ConfigBase):
     of them are its current cell (``("agents", "revisits")``, not part of the observation; a step
     without a move adds nothing; 0: off). A loop detector: the deep runs' loop escape (``swarmq
     evaluate --loop-escape``) reads it."""
+    give_way: int = checked(0, Int(0, 1000))
+    """kind=form, with ``agent_blocking``: an acting rule of evaluation (``swarmq evaluate
+    --give-way P``; training refuses it): an agent that chose a move onto a cell another agent held
+    P steps in a row has those moves masked out of its ``action_mask`` (so it steps aside: the
+    planner's patience, ``sim.paths``). 0: off."""
     path_to: str = checked("nearest", Choice(choices=PATH_TARGETS))
     """kind=form: the target the target path and the deep methods' shaping lead an agent to:
     nearest (its nearest free target) | assigned (its target in the bottleneck assignment of the
@@ -133,6 +138,10 @@ class TaskConfig(ConfigBase):
             raise _err(
                 "revisit_window", "is for kind=form (the moving task's env keeps no history)"
             )
+        if self.kind == "move" and self.give_way:
+            raise _err("give_way", "is for kind=form (the moving task's env has no give-way rule)")
+        if self.give_way and not self.agent_blocking:
+            raise _err("give_way", "without agent_blocking no agent holds a cell against another")
         if self.kind == "move" and self.path_to != "nearest":
             raise _err("path_to", "is for kind=form (the moving task leads each agent to its slot)")
         if self.kind == "move" and self.path_walls != "none":

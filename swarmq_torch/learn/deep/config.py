@@ -230,6 +230,9 @@ class DQNConfig(RunConfig):
         validate_fields(self)
         if self.task.maps is None:
             raise _err("task.maps", "a deep method trains on a distribution of maps; give one")
+        if self.task.give_way:
+            raise _err("task.give_way", "is an acting rule of evaluation (swarmq evaluate "
+                                        "--give-way P); training does not use it")  # fmt: skip
         if self.eps_min > self.eps0:
             raise _err("eps_min", f"eps_min={self.eps_min} is above eps0={self.eps0}")
         if self.buffer_size < self.batch_size:

@@ -327,7 +327,7 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
     if request.action_mask:
         cfg = dataclasses.replace(cfg, action_mask=True)
     loaded = LoadedPolicy.from_payload(cfg, d, None, request.where)
-    task = escape_task(cfg, eval_task(cfg, request.agent_blocking), request)
+    task = acting_task(cfg, eval_task(cfg, request.agent_blocking), request)
     maps = cfg.task.map_set(request.maps or "heldout", request.n_maps)
     worlds = pool_worlds(maps)
     rows: list[dict] = [{}] * len(worlds)
@@ -344,12 +344,23 @@ def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict]
                           "action_mask": cfg.action_mask,
                           "agent_networks": request.agent_networks,
                           "loop_escape": request.loop_escape,
-                          "loop_window": task.revisit_window or None}  # fmt: skip
+                          "loop_window": task.revisit_window or None,
+                          "give_way": task.give_way or None}  # fmt: skip
 
 
-def escape_task(cfg: DQNConfig, task, request):
-    """``task`` with the env's revisit window of ``request``'s loop escape (``loop_escape`` > 0;
-    refused, naming it, for a run without a path prior or of the moving task)."""
+def acting_task(cfg: DQNConfig, task, request):
+    """``task`` with the env fields of ``request``'s acting rules: the revisit window of its loop
+    escape (``loop_escape`` > 0; refused, naming it, for a run without a path prior or of the
+    moving task) and its give-way patience (``give_way`` > 0; refused without agent blocking or
+    for a run that acts without the action mask)."""
+    if request.give_way:
+        if task.kind != "form" or not task.agent_blocking:
+            raise _err("give_way", "steps an agent aside from another under agent blocking "
+                                   "(kind=form with --agent-blocking)")  # fmt: skip
+        if not cfg.action_mask:
+            raise _err("give_way", f"acts through the env's action mask; this {cfg.method} run "
+                                   "acts without one (give --action-mask too)")  # fmt: skip
+        task = dataclasses.replace(task, give_way=request.give_way)
     if not request.loop_escape:
         return task
     if not cfg.path_prior:

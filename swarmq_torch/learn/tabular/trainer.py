@@ -303,6 +303,8 @@ def evaluate_payload(cfg: TrainConfig, d: dict, request) -> tuple[list, list[dic
                                      "(deep runs only)")  # fmt: skip
     if request.loop_escape:
         raise _err("loop_escape", "a tabular run has no path prior to grow (deep runs only)")
+    if request.give_way:
+        raise _err("give_way", "a tabular run's greedy moves are its table's (deep runs only)")
     res = result_from_payload(cfg, d, None, request.where)
     ev = evaluate(res, episodes=request.episodes)
     worlds, idx = res.worlds, cfg.map_indices()
