@@ -1004,3 +1004,45 @@ def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_p
     with pytest.raises(ConfigError) as e:
         evaluate_run(tab, loop_escape=1.0)
     assert e.value.field == "loop_escape"
+
+
+def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking(tmp_path):
+    """``swarmq evaluate --give-way P``: 0 is the plain evaluation; ``P > 0`` is reported; bad
+    values, maps without blocking, a run that acts without the action mask (unless
+    ``--action-mask`` is given), training with it and a tabular run are refused naming the field
+    (a baseline on the command line: tests/test_families.py)."""
+    from conftest import tabular
+    from swarmq_torch.learn.tabular.config import TrainConfig
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    run, plain_run = tmp_path / "run", tmp_path / "plain"
+    train(tiny(method="dqn-shared", frames=512, eval_maps=0, action_mask=True,
+               task={"agent_blocking": True}), out=run)  # fmt: skip
+    base = evaluate_run(run, "heldout", 3)
+    zero = evaluate_run(run, "heldout", 3, give_way=0)
+    assert base["per_map"] == zero["per_map"] and zero["give_way"] is None
+    assert evaluate_run(run, "heldout", 3, give_way=3)["give_way"] == 3
+    for bad in (-1, 1.5, True, 1001):
+        with pytest.raises(ConfigError) as e:
+            evaluate_run(run, "heldout", 3, give_way=bad)
+        assert e.value.field == "give_way"
+    train(tiny(method="dqn-shared", frames=512, eval_maps=0), out=plain_run)
+    with pytest.raises(ConfigError, match="agent blocking") as e:
+        evaluate_run(plain_run, "heldout", 3, give_way=3, action_mask=True)
+    assert e.value.field == "give_way"
+    with pytest.raises(ConfigError, match="--action-mask") as e:
+        evaluate_run(plain_run, "heldout", 3, agent_blocking=True, give_way=3)
+    assert e.value.field == "give_way"
+    rep = evaluate_run(plain_run, "heldout", 3, agent_blocking=True, give_way=3, action_mask=True)
+    assert rep["give_way"] == 3 and rep["action_mask"] is True
+    with pytest.raises(ConfigError) as e:
+        tiny(task={"agent_blocking": True, "give_way": 3})
+    assert e.value.field == "task.give_way"
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.from_dict({"task": {"agent_blocking": True, "give_way": 3}})
+    assert e.value.field == "task.give_way"
+    tab = tmp_path / "tab"
+    train(tabular(episodes=5, trials=1, world={"width": 8, "height": 8, "agents": 2}), out=tab)
+    with pytest.raises(ConfigError) as e:
+        evaluate_run(tab, give_way=3)
+    assert e.value.field == "give_way"

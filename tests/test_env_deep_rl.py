@@ -534,3 +534,71 @@ def test_revisits_count_the_cells_an_agent_left_in_its_last_moves():
     with pytest.raises(ConfigError) as e:
         TaskConfig.from_dict({"kind": "move", "revisit_window": 4})
     assert e.value.field == "task.revisit_window"
+
+
+def test_give_way_masks_the_held_moves_of_an_agent_that_waited_patience_steps():
+    """``give_way=P`` (with blocking): each agent's ``waited`` counts the steps in a row it chose a
+    move onto a cell another agent held at the step's start, and once it reaches ``P`` its
+    ``action_mask`` holds no move onto a held cell (unless no other move is legal), checked against
+    a count and a mask kept by hand over steps of a policy that pushes into other agents where its
+    mask lets it; a reset clears the count, the state round-trips and a bad one is refused naming
+    ``waited``; refused without blocking, and for kind=move."""
+    P, B = 2, 3
+    env = FormationEnv(make_world(small()), batch_size=B, give_way=P, max_steps=60,
+                       agent_blocking=True)  # fmt: skip
+    check_env_specs(env)
+    td = env.reset()
+    K, A = env.n_agents, env.n_actions
+    waited = torch.zeros(B, K, dtype=torch.int64)
+    g = torch.Generator().manual_seed(5)
+    ruled = 0
+    for _ in range(50):
+        nxt = env.tables.next_state[env.map_idx[:, None], env.pos]  # [B, K, A]
+        held = torch.zeros(B, K, A, dtype=torch.bool)
+        for b in range(B):
+            for k in range(K):
+                others = {int(env.pos[b, j]) for j in range(K) if j != k}
+                for a in range(A):
+                    c = int(nxt[b, k, a])
+                    held[b, k, a] = c != int(env.pos[b, k]) and c in others
+        legal = env.legal_actions(env.map_idx, env.pos)
+        free = legal & ~held
+        want = legal.clone()
+        for b in range(B):
+            for k in range(K):
+                if waited[b, k] >= P and free[b, k].any():
+                    want[b, k] = free[b, k]
+                    ruled += int(bool((legal[b, k] & held[b, k]).any()))
+        want = torch.where(env.finished[..., None], torch.eye(A, dtype=torch.bool)[0], want)
+        mask = td["agents", "action_mask"]
+        assert torch.equal(mask, want)
+        push = mask & held  # a held move where the mask allows one, else a random allowed move
+        score = torch.rand(B, K, A, generator=g) + 2 * push
+        a = score.masked_fill(~mask, -1).argmax(-1)
+        chose = held.gather(-1, a[..., None])[..., 0] & ~env.over[:, None] & ~env.finished
+        waited = torch.where(chose, waited + 1, torch.zeros_like(waited))
+        td = env.step(td.set(("agents", "action"), a))["next"]
+        assert torch.equal(env.waited, waited)
+    assert ruled > 0  # the rule acted: an agent that had waited had a held move masked out
+    st = env.get_state()
+    assert torch.equal(st["waited"], env.waited)
+    env.reset_worlds(torch.tensor([True] + [False] * (B - 1)))
+    assert env.waited[0].sum() == 0
+    env.set_state(st)
+    assert torch.equal(env.waited, st["waited"])
+    for bad in (-1, env.max_steps + 1):
+        w = st["waited"].clone()
+        w[0, 0] = bad
+        with pytest.raises(ValueError, match="env state waited"):
+            env.set_state({**st, "waited": w})
+    assert "waited" not in FormationEnv(make_world(small()), agent_blocking=True).get_state()
+    with pytest.raises(ValueError, match="give_way"):
+        FormationEnv(make_world(small()), give_way=2)  # no blocking: nobody holds a cell
+    with pytest.raises(ValueError, match="give_way"):
+        FormationEnv(make_world(small()), give_way=-1, agent_blocking=True)
+    from swarmq_torch.config import ConfigError
+
+    for d in ({"kind": "move", "give_way": 3}, {"give_way": 3}):
+        with pytest.raises(ConfigError) as e:
+            TaskConfig.from_dict(d)
+        assert e.value.field == "task.give_way"

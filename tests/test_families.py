@@ -245,9 +245,10 @@ def test_cli_evaluates_the_planner_without_a_run(tmp_path, capsys):
 
     for extra, match in ((["--epsilon", "0.1"], "policy: --epsilon"),
                          (["--action-mask"], "--action-mask, --agent-networks"),
-                         (["--agent-networks", "cycle"], "--loop-window apply to trained runs"),
-                         (["--loop-escape", "1"], "--loop-escape and --loop-window apply"),
-                         (["--loop-window", "8"], "--loop-window apply to trained runs"),
+                         (["--agent-networks", "cycle"], "--give-way apply to trained runs"),
+                         (["--loop-escape", "1"], "--loop-escape, --loop-window and"),
+                         (["--loop-window", "8"], "--loop-window and --give-way apply"),
+                         (["--give-way", "3"], "--give-way apply to trained runs"),
                          (["--run", str(tmp_path)], "run: give either")):  # fmt: skip
         assert main(cmd[3:] + extra) == 2
         assert match in capsys.readouterr().err
