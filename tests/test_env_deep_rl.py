@@ -537,12 +537,12 @@ def test_revisits_count_the_cells_an_agent_left_in_its_last_moves():
 
 
 def test_give_way_masks_the_held_moves_of_an_agent_that_waited_patience_steps():
-    """``give_way=P`` (with blocking): each agent's ``waited`` counts the steps in a row it chose a
+    """``give_way=P`` (with blocking): each agent's ``held_waits`` counts the steps in a row it chose a
     move onto a cell another agent held at the step's start, and once it reaches ``P`` its
     ``action_mask`` holds no move onto a held cell (unless no other move is legal), checked against
     a count and a mask kept by hand over steps of a policy that pushes into other agents where its
     mask lets it; a reset clears the count, the state round-trips and a bad one is refused naming
-    ``waited``; refused without blocking, and for kind=move."""
+    ``held_waits``; refused without blocking, and for kind=move."""
     P, B = 2, 3
     env = FormationEnv(make_world(small()), batch_size=B, give_way=P, max_steps=60,
                        agent_blocking=True)  # fmt: skip
@@ -578,20 +578,20 @@ def test_give_way_masks_the_held_moves_of_an_agent_that_waited_patience_steps():
         chose = held.gather(-1, a[..., None])[..., 0] & ~env.over[:, None] & ~env.finished
         waited = torch.where(chose, waited + 1, torch.zeros_like(waited))
         td = env.step(td.set(("agents", "action"), a))["next"]
-        assert torch.equal(env.waited, waited)
+        assert torch.equal(env.held_waits, waited)
     assert ruled > 0  # the rule acted: an agent that had waited had a held move masked out
     st = env.get_state()
-    assert torch.equal(st["waited"], env.waited)
+    assert torch.equal(st["held_waits"], env.held_waits)
     env.reset_worlds(torch.tensor([True] + [False] * (B - 1)))
-    assert env.waited[0].sum() == 0
+    assert env.held_waits[0].sum() == 0
     env.set_state(st)
-    assert torch.equal(env.waited, st["waited"])
+    assert torch.equal(env.held_waits, st["held_waits"])
     for bad in (-1, env.max_steps + 1):
-        w = st["waited"].clone()
+        w = st["held_waits"].clone()
         w[0, 0] = bad
-        with pytest.raises(ValueError, match="env state waited"):
-            env.set_state({**st, "waited": w})
-    assert "waited" not in FormationEnv(make_world(small()), agent_blocking=True).get_state()
+        with pytest.raises(ValueError, match="env state held_waits"):
+            env.set_state({**st, "held_waits": w})
+    assert "held_waits" not in FormationEnv(make_world(small()), agent_blocking=True).get_state()
     with pytest.raises(ValueError, match="give_way"):
         FormationEnv(make_world(small()), give_way=2)  # no blocking: nobody holds a cell
     with pytest.raises(ValueError, match="give_way"):

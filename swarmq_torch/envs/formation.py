@@ -246,7 +246,7 @@ class FormationEnv(EnvBase):
         self.recent = torch.full((B, K, revisit_window), -1, dtype=torch.int64, device=self.device)
         #: [B, K] how many steps in a row each agent chose a move onto a cell another agent held
         #: (give_way)
-        self.waited = torch.zeros((B, K), dtype=torch.int64, device=self.device)
+        self.held_waits = torch.zeros((B, K), dtype=torch.int64, device=self.device)
         #: [B, K] each agent's assigned target, K once it is finished (path_to="assigned")
         self.assigned = torch.full((B, K), K, dtype=torch.int64, device=self.device)
         self._assign(torch.ones(B, dtype=torch.bool))
@@ -330,7 +330,7 @@ class FormationEnv(EnvBase):
         if self.revisit_window:
             d["recent"] = snapshot(self.recent)
         if self.give_way:
-            d["waited"] = snapshot(self.waited)
+            d["held_waits"] = snapshot(self.held_waits)
         return d
 
     def set_state(self, d: dict) -> None:
@@ -372,8 +372,8 @@ class FormationEnv(EnvBase):
             got = _bounded_state(d, "recent", self.recent, S, "cells (-1: none)", shift=1)
             self.recent = got.to(self.device)
         if self.give_way:
-            got = _bounded_state(d, "waited", self.waited, self.max_steps, "steps")
-            self.waited = got.to(self.device)
+            got = _bounded_state(d, "held_waits", self.held_waits, self.max_steps, "steps")
+            self.held_waits = got.to(self.device)
         self.st = EpisodeState.from_state_dict(ep).to(self.device)
         self.over = over.to(self.device)
         self.rng.set_state(rng)
@@ -404,7 +404,7 @@ class FormationEnv(EnvBase):
         self.last = self.last.to(dev)
         self.assigned = self.assigned.to(dev)
         self.recent = self.recent.to(dev)
-        self.waited = self.waited.to(dev)
+        self.held_waits = self.held_waits.to(dev)
         return self
 
     # ------------------------------------------------------------------ specs
@@ -490,7 +490,7 @@ class FormationEnv(EnvBase):
         """``[B, K, A]`` the legal moves of every agent (see the module docstring)."""
         legal = self.legal_actions(self.map_idx, self.pos)  # [B, K, A]
         if self.give_way:
-            legal = paths.give_way(legal, self.held_moves(), self.waited, self.give_way)
+            legal = paths.give_way(legal, self.held_moves(), self.held_waits, self.give_way)
         only_first = torch.zeros_like(legal)
         only_first[..., 0] = True
         return torch.where(self.finished[..., None], only_first, legal)
@@ -616,7 +616,9 @@ class FormationEnv(EnvBase):
         before = st.pos.clone() if self.revisit_window else None
         if self.give_way:  # the choice against the cells held at the step's start, as the planner
             chose = self.held_moves().gather(-1, a[..., None])[..., 0]
-            self.waited = paths.count_waits(chose & running[:, None] & ~st.finished, self.waited)
+            self.held_waits = paths.count_waits(
+                chose & running[:, None] & ~st.finished, self.held_waits
+            )
         out = dynamics.step(self.tables, st.map_idx, st.pos, a, st.finished, st.taken, running)
         r = dynamics.step_rewards(self.scheme, out)
         success, end = close_step(st, out, r, running, self.max_steps)
@@ -797,7 +799,7 @@ class FormationEnv(EnvBase):
         if self.last_move:
             self.last = self.last.masked_fill(mask[:, None], N_ACTIONS)
         self.recent = self.recent.masked_fill(mask[:, None, None], -1)
-        self.waited = self.waited.masked_fill(mask[:, None], 0)
+        self.held_waits = self.held_waits.masked_fill(mask[:, None], 0)
         self._refresh_walls(mask)
         self._assign(mask)
         self.trajectory = [self.pos.clone()]
