@@ -976,7 +976,6 @@ def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_p
     """``swarmq evaluate --loop-escape``: 0 is the plain evaluation; ``G > 0`` is reported with its
     window; a run without a path prior, bad values and a tabular run are refused naming the
     field (a baseline on the command line: tests/test_families.py)."""
-    from conftest import tabular
     from swarmq_torch.runs.evaluation import evaluate_run
 
     run, plain_run = tmp_path / "run", tmp_path / "plain"
@@ -999,11 +998,20 @@ def test_the_loop_escape_is_an_evaluation_option_of_runs_with_a_path_prior(tmp_p
     with pytest.raises(ConfigError, match="path_prior=0") as e:
         evaluate_run(plain_run, "heldout", 3, loop_escape=1.0)
     assert e.value.field == "loop_escape"
+    _refused_by_a_tabular_run(tmp_path, loop_escape=1.0)
+
+
+def _refused_by_a_tabular_run(tmp_path, **option) -> None:
+    """A tabular run's evaluation refuses the deep runs' ``option`` (one), naming it."""
+    from conftest import tabular
+    from swarmq_torch.runs.evaluation import evaluate_run
+
     tab = tmp_path / "tab"
     train(tabular(episodes=5, trials=1, world={"width": 8, "height": 8, "agents": 2}), out=tab)
+    (field,) = option
     with pytest.raises(ConfigError) as e:
-        evaluate_run(tab, loop_escape=1.0)
-    assert e.value.field == "loop_escape"
+        evaluate_run(tab, **option)
+    assert e.value.field == field
 
 
 def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking(tmp_path):
@@ -1011,7 +1019,6 @@ def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking
     values, maps without blocking, a run that acts without the action mask (unless
     ``--action-mask`` is given), training with it and a tabular run are refused naming the field
     (a baseline on the command line: tests/test_families.py)."""
-    from conftest import tabular
     from swarmq_torch.learn.tabular.config import TrainConfig
     from swarmq_torch.runs.evaluation import evaluate_run
 
@@ -1041,8 +1048,4 @@ def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking
     with pytest.raises(ConfigError) as e:
         TrainConfig.from_dict({"task": {"agent_blocking": True, "give_way": 3}})
     assert e.value.field == "task.give_way"
-    tab = tmp_path / "tab"
-    train(tabular(episodes=5, trials=1, world={"width": 8, "height": 8, "agents": 2}), out=tab)
-    with pytest.raises(ConfigError) as e:
-        evaluate_run(tab, give_way=3)
-    assert e.value.field == "give_way"
+    _refused_by_a_tabular_run(tmp_path, give_way=3)
