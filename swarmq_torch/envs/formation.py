@@ -186,8 +186,9 @@ class FormationEnv(EnvBase):
             raise ValueError(
                 f"revisit_window: must be an integer in [0, 1024], got {revisit_window!r}"
             )
-        if isinstance(give_way, bool) or not isinstance(give_way, int) or not 0 <= give_way <= 1000:
-            raise ValueError(f"give_way: must be an integer in [0, 1000], got {give_way!r}")
+        top = paths.MAX_GIVE_WAY
+        if isinstance(give_way, bool) or not isinstance(give_way, int) or not 0 <= give_way <= top:
+            raise ValueError(f"give_way: must be an integer in [0, {top}], got {give_way!r}")
         if give_way and not agent_blocking:
             raise ValueError(
                 "give_way: without agent_blocking no agent holds a cell against another"

@@ -20,6 +20,7 @@ from swarmq_torch.config import err as _err
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.runs.lifecycle import check_start_files
 from swarmq_torch.sim.metrics import summarise
+from swarmq_torch.sim.paths import MAX_GIVE_WAY
 
 #: The most maps one evaluation takes (the held-out seeds are 2**31; this keeps a report finite).
 MAX_MAPS = 100_000
@@ -81,8 +82,9 @@ def _check(n_maps, episodes, epsilon, seed, loop_escape=0.0, loop_window=LOOP_WI
 
 def check_give_way(give_way) -> None:
     """``EvalRequest.give_way`` checked; the error names the field."""
-    if _bad_int(give_way, 0, 1000):
-        raise _err("give_way", f"must be an integer in [0, 1000] (steps), got {give_way!r}")
+    if _bad_int(give_way, 0, MAX_GIVE_WAY):
+        raise _err("give_way", f"must be an integer in [0, {MAX_GIVE_WAY}] (steps), "
+                               f"got {give_way!r}")  # fmt: skip
 
 
 def check_loop_escape(loop_escape, loop_window=LOOP_WINDOW) -> None:

@@ -18,6 +18,8 @@ import torch
 
 #: Steps an agent waits behind another (agent blocking) before it steps aside.
 PATIENCE = 3
+#: The longest give-way patience (steps) a task, an env or an evaluation request takes.
+MAX_GIVE_WAY = 1000
 #: A cost above every distance (distances are below the number of cells).
 RULED_OUT = 1 << 40
 

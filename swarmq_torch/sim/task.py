@@ -47,6 +47,7 @@ from swarmq_torch.sim.maps import MapDistribution, family_names
 from swarmq_torch.sim.metrics import EVAL_METRICS
 from swarmq_torch.sim.moving import MOVE_METRICS, N_MOVE_ACTIONS, MoveConfig, move_features
 from swarmq_torch.sim.observations import OBS_KINDS, observation_size
+from swarmq_torch.sim.paths import MAX_GIVE_WAY
 from swarmq_torch.sim.world import N_ACTIONS, World, WorldConfig, make_world
 
 TASK_KINDS = ("form", "move")
@@ -104,7 +105,7 @@ class TaskConfig(ConfigBase):
     of them are its current cell (``("agents", "revisits")``, not part of the observation; a step
     without a move adds nothing; 0: off). A loop detector: the deep runs' loop escape (``swarmq
     evaluate --loop-escape``) reads it."""
-    give_way: int = checked(0, Int(0, 1000))
+    give_way: int = checked(0, Int(0, MAX_GIVE_WAY))
     """kind=form, with ``agent_blocking``: an acting rule of evaluation (``swarmq evaluate
     --give-way P``; training refuses it): an agent that chose a move onto a cell another agent held
     P steps in a row has those moves masked out of its ``action_mask`` (so it steps aside: the
