@@ -44,18 +44,35 @@ def _dense(x, w, b, shared, every):
 @needs_numba
 @pytest.mark.parametrize("shared,every", CASES)
 @pytest.mark.parametrize("density", [0.0, 0.07, 1.0])
-def test_the_kernel_is_its_torch_specification_bit_for_bit(shared, every, density):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_kernel_is_its_torch_specification_bit_for_bit(shared, every, density, threads,
+                                                           monkeypatch):  # fmt: skip
+    """At 2 threads the kernels split their work in tasks (a shared network's rows and units in
+    halves): each output is still the one sum of the specification."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    try:
+        _kernel_against_specification(shared, every, density)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _kernel_against_specification(shared, every, density):
     N, K, F, U = 6, 3, 40, 24
     x = _inputs(N, K, F, density)
     w, _ = _layer(shared, K, F, U)
     wt = (w[None] if shared else w).transpose(-1, -2).contiguous()
     rows = x.reshape(-1, F)
     out = sparse_input._SparseLinear.apply(rows, w[None] if shared else w, every and not shared)
-    assert torch.equal(out, sparse_input.reference_forward(rows, wt, every and not shared))
+    ref = sparse_input.reference_forward(rows, wt, every and not shared)  # [R, 1 or K, U]
+    G = out.shape[0]  # network-major: row r at [r % G, r // G] without every
+    assert torch.equal(out, ref.reshape(-1, G, ref.shape[-1]).transpose(0, 1))
     dy = torch.randn(out.shape, generator=torch.Generator().manual_seed(2))
     wg = (w[None] if shared else w).clone().requires_grad_(True)
     sparse_input._SparseLinear.apply(rows, wg, every and not shared).backward(dy)
-    ref = sparse_input.reference_weight_grad(rows, dy, wt.shape, every and not shared)
+    ref = sparse_input.reference_weight_grad(rows, dy.transpose(0, 1).reshape(ref.shape),
+                                             wt.shape, every and not shared)  # fmt: skip
     assert torch.equal(wg.grad, ref.transpose(-1, -2))
 
 
@@ -67,9 +84,10 @@ def test_a_zero_input_is_skipped_not_multiplied():
     x[:, 5] = 0.0
     w, _ = _layer(True, 1, 20, 8)
     w[:, 5] = float("inf")
-    out = sparse_input._SparseLinear.apply(x, w[None], False)
+    out = sparse_input._SparseLinear.apply(x, w[None], False)[0]
     assert torch.isfinite(out).all()
-    assert torch.equal(out, sparse_input.reference_forward(x, w[None].transpose(-1, -2), False))
+    ref = sparse_input.reference_forward(x, w[None].transpose(-1, -2), False)[:, 0]
+    assert torch.equal(out, ref)
 
 
 @pytest.mark.parametrize("shared,every", CASES)

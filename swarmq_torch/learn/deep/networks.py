@@ -27,7 +27,7 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from swarmq_torch.learn.deep.sparse_input import sparse_first_layer
+from swarmq_torch.learn.deep.sparse_input import network_major_first_layer, sparse_first_layer
 from swarmq_torch.learn.seam import agent_max
 from swarmq_torch.sim.world import N_ACTIONS
 
@@ -216,21 +216,35 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
     ``every``: ``x [N, K, F]`` through every agent's network -> ``[N * K, K, A]`` (network ``m`` on
     agent ``k``'s row at ``[n * K + k, m]``). ``sparse``: the first layer on the nonzero inputs only
     (:mod:`~swarmq_torch.learn.deep.sparse_input`, ``DQNConfig.first_layer``): the same maths,
-    another rounding."""
+    another rounding.
+
+    Biases and ReLUs are applied in place (the same values as fresh tensors): in ``dqn-sie``'s
+    every-network passes each activation is megabytes, and a fresh one per operation cost more in
+    allocation and page faults than the operation itself. Per-agent networks keep their
+    activations network-major, ``[K, N, U]``, so each batched product reads contiguous rows; the
+    result is a ``[N, K, A]`` view of it."""
     w, b = layers[0]
-    if sparse:
-        h = sparse_first_layer(x, w, b, shared, every)
-    else:
-        if every:
-            N, K, F_ = x.shape
-            x = x[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_)
-        h = _linear(x, w, b, shared)
-    for w, b in layers[1:]:
-        h = _linear(torch.relu(h), w, b, shared)
-    return h
-
-
-def _linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared: bool) -> torch.Tensor:
+    if every:
+        N, K, F_ = x.shape
     if shared:
-        return torch.nn.functional.linear(h, w, b)
-    return torch.matmul(h.transpose(-3, -2), w.transpose(-1, -2)).transpose(-3, -2) + b
+        if sparse:
+            h = sparse_first_layer(x, w, b, True, every)
+        else:
+            xe = x[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_) if every else x
+            h = torch.nn.functional.linear(xe, w, b)
+        for w, b in layers[1:]:
+            h = torch.nn.functional.linear(torch.relu_(h), w, b)
+        return h
+    if sparse:
+        h = network_major_first_layer(x, w, b, every)
+    else:
+        xe = x[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_) if every else x
+        h = _network_major_linear(xe.transpose(-3, -2), w, b)
+    for w, b in layers[1:]:
+        h = _network_major_linear(torch.relu_(h), w, b)
+    return h.transpose(-3, -2)
+
+
+def _network_major_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``h [K, N, F]`` through network ``k``'s layer ``w [K, O, F]``, ``b [K, O]`` -> ``[K, N, O]``."""
+    return torch.matmul(h, w.transpose(-1, -2)).add_(b[:, None, :])

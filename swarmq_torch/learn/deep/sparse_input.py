@@ -17,8 +17,11 @@ Shapes (``U`` units, ``F`` inputs, ``G`` networks: 1 when the agents share one, 
 
 * ``x`` ``[R, F]`` input rows, agent-major (row ``n * K + k`` is agent ``k`` of transition ``n``);
 * ``wt`` ``[G, F, U]`` the weights transposed, so that one input's weights are contiguous;
-* ``every=False``: ``[R, 1, U]``, row ``r`` through network ``r % G`` (its own agent's, or the shared
-  one); ``every=True``: ``[R, G, U]``, every row through every network.
+* the kernels' output (and the gradient they read) is network-major: ``every=False``: ``[G, R / G,
+  U]``, row ``r`` through network ``r % G`` (its own agent's, or the shared one) at ``[r % G, r //
+  G]``; ``every=True``: ``[G, R, U]``, every row through every network. The later layers'
+  batched products then read each network's rows as one contiguous matrix, with no copy into
+  that layout.
 """
 
 from __future__ import annotations
@@ -29,11 +32,13 @@ import numpy as np
 import torch
 
 try:
-    from numba import njit
+    import numba
+    from numba import njit, prange
 
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised on machines without the [fast] extra
     AVAILABLE = False
+    prange = range
 
 _SCRATCH = threading.local()
 
@@ -63,50 +68,70 @@ def _compact_py(x, idx, val, start):
     start[R] = c
 
 
-def _forward_py(idx, val, start, wt, every, out):
+def _forward_py(idx, val, start, wt, every, chunks, out):
     # Network by network, so that one network's weights stay in cache over its rows (row by row,
     # 16 networks' weights cycled through it); each output's sum is in the same order either way.
     # Indices are unsigned and the sum is kept in a local buffer: numba checks signed indices for
     # wrap-around, and an output that may alias the weights keeps the inner loop from vectorising
-    # (each measured 2-3x slower).
+    # (each measured 2-3x slower). ``out`` is network-major, [G, R / G or R, U]. The tasks, one
+    # network's rows split in ``chunks``, write disjoint outputs: run in parallel, each output is
+    # the same sum.
     u = np.uint64
     R = start.shape[0] - 1
-    G, U = u(wt.shape[0]), u(wt.shape[2])
-    acc = np.empty(wt.shape[2], np.float32)
-    for g in range(G):
-        j = g if every else u(0)
-        for r in range(u(0) if every else g, u(R), u(1) if every else G):
+    G, U, C = u(wt.shape[0]), u(wt.shape[2]), u(chunks)
+    Rn = u(R) if every else u(R) // G
+    for t in prange(G * C):
+        g, c = u(t) // C, u(t) % C
+        acc = np.empty(wt.shape[2], np.float32)
+        for n in range(c * Rn // C, (c + u(1)) * Rn // C):
+            r = n if every else n * G + g
             acc[:] = np.float32(0.0)
             for i in range(u(start[r]), u(start[r + u(1)])):
                 f, v = u(idx[i]), val[i]
                 for o in range(U):
                     acc[o] += v * wt[g, f, o]
             for o in range(U):
-                out[r, j, o] = acc[o]
+                out[g, n, o] = acc[o]
 
 
-def _weight_grad_py(idx, val, start, dy, every, gwt):
+def _weight_grad_py(idx, val, start, dy, every, chunks, gwt):
+    # ``dy`` network-major, as the forward's ``out``. A task is one network's gradient for a
+    # slice of the units, summed over its rows in increasing order: the tasks write disjoint
+    # entries, and each entry is the same sum whatever runs in parallel.
     u = np.uint64
     R = start.shape[0] - 1
-    G, U = u(gwt.shape[0]), u(gwt.shape[2])
-    d = np.empty(gwt.shape[2], np.float32)
-    gwt[:] = np.float32(0.0)
-    for g in range(G):
-        j = g if every else u(0)
-        for r in range(u(0) if every else g, u(R), u(1) if every else G):
-            for o in range(U):
-                d[o] = dy[r, j, o]
+    G, U, C = u(gwt.shape[0]), u(gwt.shape[2]), u(chunks)
+    Rn = u(R) if every else u(R) // G
+    for t in prange(G * C):
+        g, c = u(t) // C, u(t) % C
+        lo, hi = c * U // C, (c + u(1)) * U // C
+        d = np.empty(hi - lo, np.float32)
+        for f in range(u(gwt.shape[1])):
+            for o in range(lo, hi):
+                gwt[g, f, o] = np.float32(0.0)
+        for n in range(Rn):
+            r = n if every else n * G + g
+            for o in range(lo, hi):
+                d[o - lo] = dy[g, n, o]
             for i in range(u(start[r]), u(start[r + u(1)])):
                 f, v = u(idx[i]), val[i]
-                for o in range(U):
-                    gwt[g, f, o] += v * d[o]
+                for o in range(lo, hi):
+                    gwt[g, f, o] += v * d[o - lo]
 
 
 if AVAILABLE:
     # Compiled on first use.
     _compact = njit(cache=True, nogil=True)(_compact_py)
-    _forward = njit(cache=True, nogil=True)(_forward_py)
-    _weight_grad = njit(cache=True, nogil=True)(_weight_grad_py)
+    _forward = njit(cache=True, nogil=True, parallel=True)(_forward_py)
+    _weight_grad = njit(cache=True, nogil=True, parallel=True)(_weight_grad_py)
+
+
+def _chunks(G: int) -> int:
+    """Tasks per network for the kernels, with numba's threads set to torch's (a run at 1 thread
+    stays on 1): one per network is enough where there are several networks."""
+    n = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+    numba.set_num_threads(n)
+    return 1 if G >= n else n
 
 
 def _nets(R: int, G: int, every: bool) -> torch.Tensor:
@@ -156,27 +181,29 @@ def _compacted(x: np.ndarray):
 
 class _SparseLinear(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, w, every):  # x [R, F], w [G, U, F] -> [R, J, U]
+    def forward(ctx, x, w, every):  # x [R, F], w [G, U, F] -> [G, R / G or R, U]
         wt = w.detach().transpose(-1, -2).contiguous()
         R, G, U = x.shape[0], wt.shape[0], wt.shape[2]
         ctx.every, ctx.wt_shape = every, wt.shape
+        n = R if every else R // G
         if not AVAILABLE:
             ctx.save_for_backward(x)
-            return reference_forward(x, wt, every)
+            return reference_forward(x, wt, every).reshape(n, G, U).transpose(0, 1).contiguous()
         ctx.rows = _compacted(x.numpy())  # the backward reuses the compacted rows
-        out = np.empty((R, G if every else 1, U), np.float32)
-        _forward(*ctx.rows, wt.numpy(), every, out)
+        out = np.empty((G, n, U), np.float32)
+        _forward(*ctx.rows, wt.numpy(), every, _chunks(G), out)
         return torch.from_numpy(out)
 
     @staticmethod
-    def backward(ctx, dy):
-        dy = dy.contiguous()
+    def backward(ctx, dy):  # dy [G, R / G or R, U]
         if not AVAILABLE:
             (x,) = ctx.saved_tensors
+            dy = dy.transpose(0, 1).reshape(x.shape[0], -1, dy.shape[-1])
             gwt = reference_weight_grad(x, dy, ctx.wt_shape, ctx.every)
         else:
             gwt = np.empty(tuple(ctx.wt_shape), np.float32)
-            _weight_grad(*ctx.rows, dy.numpy(), ctx.every, gwt)
+            _weight_grad(*ctx.rows, dy.contiguous().numpy(), ctx.every, _chunks(gwt.shape[0]),
+                         gwt)  # fmt: skip
             gwt = torch.from_numpy(gwt)
             del ctx.rows
         return None, gwt.transpose(-1, -2), None
@@ -189,21 +216,30 @@ def sparse_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared
     ``shared``: ``x [..., F]``, ``w [U, F]``, ``b [U]`` -> ``[..., U]``. Per-agent networks: ``x [N,
     K, F]``, ``w [K, U, F]``, ``b [K, U]`` -> ``[N, K, U]`` (network ``k`` on agent ``k``), or with
     ``every`` ``[N * K, K, U]`` (network ``m`` on every agent's row, at ``[n * K + k, m]``: the
-    layout ``mlp_forward`` gets from the expanded input).
+    layout ``mlp_forward`` gets from the expanded input), views of
+    :func:`network_major_first_layer`.
     """
+    if not shared:
+        return network_major_first_layer(x, w, b, every).transpose(0, 1)
+    h = _SparseLinear.apply(_rows(x), w[None], False)[0]  # [R, U]
+    h = h.reshape(*x.shape[:-1], -1) + b
+    if every:
+        N, K = x.shape[:2]
+        h = h[:, :, None, :].expand(N, K, K, h.shape[-1]).reshape(N * K, K, -1)
+    return h
+
+
+def network_major_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor,
+                              every: bool = False) -> torch.Tensor:  # fmt: skip
+    """Per-agent networks' first layer network-major: ``x [N, K, F]`` -> ``[K, N, U]``, or with
+    ``every`` ``[K, N * K, U]`` (network ``m``'s rows at ``[m]``); the bias added in place."""
+    return _SparseLinear.apply(_rows(x), w, every).add_(b[:, None, :])
+
+
+def _rows(x: torch.Tensor) -> torch.Tensor:
+    """``x [..., F]`` -> ``[R, F]``, checked for the kernel."""
     if x.dtype != torch.float32 or x.device.type != "cpu":
         raise ValueError(
             f"first_layer='sparse': needs float32 CPU inputs, got {x.dtype} on {x.device}"
         )
-    F = x.shape[-1]
-    rows = x.detach().reshape(-1, F).contiguous()
-    if shared:
-        h = _SparseLinear.apply(rows, w[None], False)  # [R, 1, U]
-        h = h.reshape(*x.shape[:-1], -1) + b
-        if every:
-            N, K = x.shape[:2]
-            h = h[:, :, None, :].expand(N, K, K, h.shape[-1]).reshape(N * K, K, -1)
-        return h
-    N, K = x.shape[:2]
-    h = _SparseLinear.apply(rows, w, every)  # [N * K, 1 or K, U]
-    return h.reshape(N * K, K, -1) + b if every else h.reshape(N, K, -1) + b
+    return x.detach().reshape(-1, x.shape[-1]).contiguous()
