@@ -120,18 +120,27 @@ def _weight_grad_py(idx, val, start, dy, every, chunks, gwt):
 
 
 if AVAILABLE:
-    # Compiled on first use.
+    # Compiled on first use. Each kernel has a serial build (``prange`` runs as ``range``) and a
+    # parallel one, the same loops and so the same sums: a run at 1 thread never starts numba's
+    # thread pool, whose idle worker spins (measured: half a core taken beside a 1-thread run).
+    # The parallel builds are not cached: numba's cache keys a function by its name and line,
+    # not by its flags, so a cached parallel build could be loaded as the serial one.
     _compact = njit(cache=True, nogil=True)(_compact_py)
-    _forward = njit(cache=True, nogil=True, parallel=True)(_forward_py)
-    _weight_grad = njit(cache=True, nogil=True, parallel=True)(_weight_grad_py)
+    _SERIAL = (njit(cache=True, nogil=True)(_forward_py),
+               njit(cache=True, nogil=True)(_weight_grad_py))  # fmt: skip
+    _PARALLEL = (njit(nogil=True, parallel=True)(_forward_py),
+                 njit(nogil=True, parallel=True)(_weight_grad_py))  # fmt: skip
 
 
-def _chunks(G: int) -> int:
-    """Tasks per network for the kernels, with numba's threads set to torch's (a run at 1 thread
-    stays on 1): one per network is enough where there are several networks."""
+def _kernels(G: int):
+    """``(forward, weight_grad, chunks)`` for ``G`` networks at torch's thread count: the serial
+    kernels at 1 thread; else the parallel ones on that many threads, each network's work in
+    ``chunks`` tasks (one is enough where there are as many networks as threads)."""
     n = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+    if n <= 1:
+        return (*_SERIAL, 1)
     numba.set_num_threads(n)
-    return 1 if G >= n else n
+    return (*_PARALLEL, 1 if G >= n else n)
 
 
 def _nets(R: int, G: int, every: bool) -> torch.Tensor:
@@ -191,7 +200,8 @@ class _SparseLinear(torch.autograd.Function):
             return reference_forward(x, wt, every).reshape(n, G, U).transpose(0, 1).contiguous()
         ctx.rows = _compacted(x.numpy())  # the backward reuses the compacted rows
         out = np.empty((G, n, U), np.float32)
-        _forward(*ctx.rows, wt.numpy(), every, _chunks(G), out)
+        forward, _, chunks = _kernels(G)
+        forward(*ctx.rows, wt.numpy(), every, chunks, out)
         return torch.from_numpy(out)
 
     @staticmethod
@@ -202,8 +212,8 @@ class _SparseLinear(torch.autograd.Function):
             gwt = reference_weight_grad(x, dy, ctx.wt_shape, ctx.every)
         else:
             gwt = np.empty(tuple(ctx.wt_shape), np.float32)
-            _weight_grad(*ctx.rows, dy.contiguous().numpy(), ctx.every, _chunks(gwt.shape[0]),
-                         gwt)  # fmt: skip
+            _, weight_grad, chunks = _kernels(gwt.shape[0])
+            weight_grad(*ctx.rows, dy.contiguous().numpy(), ctx.every, chunks, gwt)
             gwt = torch.from_numpy(gwt)
             del ctx.rows
         return None, gwt.transpose(-1, -2), None
