@@ -27,7 +27,11 @@ from __future__ import annotations
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from swarmq_torch.learn.deep.sparse_input import network_major_first_layer, sparse_first_layer
+from swarmq_torch.learn.deep.sparse_input import (
+    every_network,
+    network_major_first_layer,
+    sparse_first_layer,
+)
 from swarmq_torch.learn.seam import agent_max
 from swarmq_torch.sim.world import N_ACTIONS
 
@@ -224,27 +228,22 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
     activations network-major, ``[K, N, U]``, so each batched product reads contiguous rows; the
     result is a ``[N, K, A]`` view of it."""
     w, b = layers[0]
-    if every:
-        N, K, F_ = x.shape
-    if shared:
-        if sparse:
-            h = sparse_first_layer(x, w, b, True, every)
-        else:
-            xe = x[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_) if every else x
-            h = torch.nn.functional.linear(xe, w, b)
-        for w, b in layers[1:]:
-            h = torch.nn.functional.linear(torch.relu_(h), w, b)
-        return h
     if sparse:
-        h = network_major_first_layer(x, w, b, every)
+        h = (sparse_first_layer(x, w, b, True, every) if shared
+             else network_major_first_layer(x, w, b, every))  # fmt: skip
     else:
-        xe = x[:, :, None, :].expand(N, K, K, F_).reshape(N * K, K, F_) if every else x
-        h = _network_major_linear(xe.transpose(-3, -2), w, b)
+        h = _layer(every_network(x) if every else x, w, b, shared, first=True)
     for w, b in layers[1:]:
-        h = _network_major_linear(torch.relu_(h), w, b)
-    return h.transpose(-3, -2)
+        h = _layer(torch.relu_(h), w, b, shared)
+    return h if shared else h.transpose(-3, -2)
 
 
-def _network_major_linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``h [K, N, F]`` through network ``k``'s layer ``w [K, O, F]``, ``b [K, O]`` -> ``[K, N, O]``."""
+def _layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared: bool,
+           first: bool = False) -> torch.Tensor:  # fmt: skip
+    """One linear layer: ``linear`` for the shared network; per-agent networks network-major,
+    ``h [K, N, F]`` (the ``first`` layer: the input's ``[N, K, F]``) through network ``k``'s ``w [K,
+    O, F]``, ``b [K, O]`` -> ``[K, N, O]``."""
+    if shared:
+        return torch.nn.functional.linear(h, w, b)
+    h = h.transpose(-3, -2) if first else h
     return torch.matmul(h, w.transpose(-1, -2)).add_(b[:, None, :])

@@ -233,10 +233,14 @@ def sparse_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared
         return network_major_first_layer(x, w, b, every).transpose(0, 1)
     h = _SparseLinear.apply(_rows(x), w[None], False)[0]  # [R, U]
     h = h.reshape(*x.shape[:-1], -1) + b
-    if every:
-        N, K = x.shape[:2]
-        h = h[:, :, None, :].expand(N, K, K, h.shape[-1]).reshape(N * K, K, -1)
-    return h
+    return every_network(h) if every else h
+
+
+def every_network(t: torch.Tensor) -> torch.Tensor:
+    """``t [N, K, D]`` -> ``[N * K, K, D]``: agent ``k``'s row of transition ``n`` once for every
+    network ``m``, at ``[n * K + k, m]`` (a copy)."""
+    N, K, D = t.shape
+    return t[:, :, None, :].expand(N, K, K, D).reshape(N * K, K, D)
 
 
 def network_major_first_layer(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor,
