@@ -15,6 +15,7 @@ Bit-exact on one machine only (torch's CPU kernels differ between processors).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 
@@ -55,15 +56,23 @@ def main(argv=None) -> int:
     ap.add_argument("--first-layer", default="dense", choices=["dense", "sparse"])
     ap.add_argument("--out", required=True, help="the file of the states saved before the change")
     a = ap.parse_args(argv)
+    if a.action == "check" and not Path(a.out).is_file():
+        ap.error(f"--out: {a.out} is not a file of saved states (run 'save' on the code before)")
+    if a.action == "save" and Path(a.out).exists():
+        ap.error(f"--out: {a.out} exists; saving would overwrite the states of an earlier save")
     now = run_states(a.first_layer)
     if a.action == "save":
         torch.save(now, a.out)
         print(f"saved {len(now)} runs to {a.out}")
         return 0
     before = torch.load(a.out, weights_only=True)
+    if not isinstance(before, dict) or set(before) != set(now):
+        ap.error(f"--out: {a.out} holds other runs than these ({sorted(now)}); saved with "
+                 "another --first-layer or another version of this script?")  # fmt: skip
     bad = 0
     for key, tensors in now.items():
-        differ = [k for k in tensors if not torch.equal(tensors[k], before[key][k])]
+        differ = [k for k in tensors
+                  if k not in before[key] or not torch.equal(tensors[k], before[key][k])]  # fmt: skip
         bad += bool(differ)
         print(f"{key}: " + ("equal" if not differ else f"{len(differ)} of {len(tensors)} differ"))
     return 1 if bad else 0
