@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import statistics
 from pathlib import Path
 
@@ -63,8 +64,6 @@ SUMMARY = (("held-out success", ("heldout", "success_rate", "mean")),
 def summary_table(rules: dict[str, list[str]]) -> str:
     """Markdown: each rule's per-seed values of :data:`SUMMARY` from its runs' ``summary.json``,
     their mean, and Welch's p against the first rule (needs scipy)."""
-    import json
-
     from scipy.stats import ttest_ind
 
     vals = {}
@@ -86,6 +85,46 @@ def summary_table(rules: dict[str, list[str]]) -> str:
             per = ", ".join(f"{x:.3f}" if x < 10 else f"{x:.0f}" for x in v)
             lines.append(f"| {label} | `{rule}` | {per} | {statistics.mean(v):.3f} | {p} |")
     return "\n".join(lines)
+
+
+def pace(run: str | Path, width: int, threshold: float) -> tuple[float, int | None]:
+    """``(area, first)`` of one run: its mean training success over the bins of its frames (a bin
+    in which no episode ended counts 0: no world was solved there), and the end frame of the first
+    bin at ``threshold`` or more (None: never)."""
+    ends = range(width, _last_bin(run, width) + 1, width)
+    got = binned_success(run, width)
+    curve = [got.get(b, 0.0) for b in ends]
+    first = next((b for b, v in zip(ends, curve) if v >= threshold), None)
+    return statistics.mean(curve), first
+
+
+def pace_table(rules: dict[str, list[str]], width: int, threshold: float) -> str:
+    """Markdown: per rule, each seed's :func:`pace` (a run that never reaches ``threshold`` counts
+    its last bin's end), the means, and Welch's p against the first rule (needs scipy)."""
+    from scipy.stats import ttest_ind
+
+    vals = {}
+    for rule, runs in rules.items():
+        per = [pace(r, width, threshold) for r in runs]
+        never = [_last_bin(r, width) for r in runs]
+        vals[rule] = ([a for a, _ in per], [f or e for (_, f), e in zip(per, never)])
+    first = next(iter(rules))
+    lines = [f"| rule | area per seed | mean | p | frames to {threshold} per seed | mean | p |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for rule, (area, frames) in vals.items():
+        ps = ["-", "-"] if rule == first else [
+            f"{ttest_ind(ref, v, equal_var=False).pvalue:.3f}"
+            for ref, v in zip(vals[first], (area, frames))]  # fmt: skip
+        lines.append(f"| `{rule}` | {', '.join(f'{a:.3f}' for a in area)} | "
+                     f"{statistics.mean(area):.3f} | {ps[0]} | {', '.join(f'{f:,}' for f in frames)} | "
+                     f"{statistics.mean(frames):,.0f} | {ps[1]} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def _last_bin(run: str | Path, width: int) -> int:
+    """The end frame of the last bin of a run's ``frames`` (its ``config.json``)."""
+    frames = int(json.loads((Path(run) / "config.json").read_text())["frames"])
+    return -(-frames // width) * width
 
 
 def _dig(d: dict, keys: tuple) -> float:
@@ -135,6 +174,9 @@ def main() -> None:
     p.add_argument("--ranges", action="store_true", help="mean (min-max) over seeds, not ± std")
     p.add_argument("--summary", action="store_true",
                    help="also: held-out success, team steps and seconds from each summary.json")  # fmt: skip
+    p.add_argument("--pace", type=float, metavar="THRESHOLD",
+                   help="also: per seed, the mean success over the run's bins and the frames to the "
+                   "first bin at THRESHOLD, with Welch's p against the first rule")  # fmt: skip
     p.add_argument("--title", default="training success over frames")
     p.add_argument("--out", type=Path, help="PNG to draw")
     a = p.parse_args()
@@ -148,6 +190,9 @@ def main() -> None:
     if a.summary:
         print()
         print(summary_table(dict(a.rule)))
+    if a.pace is not None:
+        print()
+        print(pace_table(dict(a.rule), a.bin, a.pace))
     if a.out:
         draw(curves, a.out, a.title)
         print(f"wrote {a.out}")

@@ -862,6 +862,27 @@ def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
     assert rows[6] == "| training s | `x` | 100, 300 | 200.000 | - |"
 
 
+def test_the_curves_script_paces_a_run_over_every_bin_of_its_frames(tmp_path):
+    """``curves.py --pace``: the mean success over every bin of the run's frames, a bin in which no
+    episode ended counting 0, and the first bin at the threshold (a run that never gets there
+    counts its last bin)."""
+    _, curves = load_script("curves")
+    rows = {"a": [(10, 0), (15, 1), (50, 1)], "b": [(25, 0), (45, 1), (48, 0)]}
+    for name, eps in rows.items():
+        (tmp_path / name).mkdir()
+        lines = ["episode,frames,world,team_steps,success,on_targets"]
+        lines += [f"{i},{f},0,5,{s},1" for i, (f, s) in enumerate(eps)]
+        (tmp_path / name / "episodes.csv").write_text("\n".join(lines) + "\n")
+        (tmp_path / name / "config.json").write_text(json.dumps({"frames": 55}))
+    # a: bins 20, 40, 60 -> 0.5, (none) 0, 1.0; b: 0, 0, 0.5 (45 and 48 end in the bin at 60)
+    assert curves.pace(tmp_path / "a", 20, 0.5) == (pytest.approx(0.5), 20)
+    assert curves.pace(tmp_path / "b", 20, 0.6) == (pytest.approx(1 / 6), None)
+    rows = curves.pace_table({"x": [str(tmp_path / "a")] * 2, "y": [str(tmp_path / "b")] * 2},
+                             20, 0.6).splitlines()  # fmt: skip
+    assert rows[2] == "| `x` | 0.500, 0.500 | 0.500 | - | 60, 60 | 60 | - |"
+    assert rows[3].startswith("| `y` | 0.167, 0.167 | 0.167 |")
+
+
 def test_cycled_networks_give_agent_k_the_values_of_network_k_mod_K():
     """``cycle_networks``: a 5-agent stack from 2 trained networks, agent ``k`` acting as network
     ``k mod 2`` on the same observation; to its own K it is the identity; a stack of another K
