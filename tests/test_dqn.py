@@ -1035,11 +1035,54 @@ def _refused_by_a_tabular_run(tmp_path, **option) -> None:
     assert e.value.field == field
 
 
+def test_a_run_trained_with_the_give_way_rule_acts_under_it_and_resumes_exactly(tmp_path,
+                                                                               monkeypatch):  # fmt: skip
+    """``task.give_way`` in training (a masked run under blocking): every move the loop makes is
+    legal under the env's mask with the rule in it, the rule engages (an agent waits out its
+    patience) and changes the run, a stopped run resumes to the same weights and episodes, and its
+    own held-out evaluation acts without the rule (evaluation takes its acting rules from the
+    request only)."""
+    from swarmq_torch.envs.formation import FormationEnv
+    from swarmq_torch.learn.deep.trainer import eval_task
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    seen = {"steps": 0, "illegal": 0, "waited": 0}
+    advance = FormationEnv.advance
+
+    def checked(env, action):
+        if env.give_way:
+            legal = env.action_mask()
+            seen["steps"] += 1
+            seen["illegal"] += int((~legal.gather(-1, action[..., None])).sum())
+            seen["waited"] += int((env.held_waits >= env.give_way).sum())
+        return advance(env, action)
+
+    monkeypatch.setattr(FormationEnv, "advance", checked)
+    task = {"agent_blocking": True, "give_way": 1, "world": {"width": 8, "height": 8, "agents": 4}}
+    cfg = tiny(method="dqn-shared", action_mask=True, task=task, eval_maps=2, learning_starts=64)
+    whole = train(cfg, out=tmp_path / "whole")
+    assert seen["steps"] > 0 and seen["illegal"] == 0 and seen["waited"] > 0
+    plain = train(cfg.replace({"task.give_way": 0}))
+    a, c = _weights(whole), _weights(plain)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+    part = tmp_path / "part"
+    train(cfg, out=part, stop_after=3 * BATCH)
+    resumed = train(cfg, out=part, resume=True)
+    b = _weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "whole" / "episodes.csv").read_text() == (part / "episodes.csv").read_text()
+    assert eval_task(cfg).give_way == 0
+    rep = evaluate_run(tmp_path / "whole", "heldout", 2)
+    assert rep["give_way"] is None
+    assert whole.summary()["heldout"]["team_steps"] == rep["team_steps"]
+
+
 def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking(tmp_path):
     """``swarmq evaluate --give-way P``: 0 is the plain evaluation; ``P > 0`` is reported; bad
     values, maps without blocking, a run that acts without the action mask (unless
-    ``--action-mask`` is given), training with it and a tabular run are refused naming the field
-    (a baseline on the command line: tests/test_families.py)."""
+    ``--action-mask`` is given), training with it without the mask or in the torchrl loop, and a
+    tabular run are refused naming the field (a baseline on the command line:
+    tests/test_families.py)."""
     from swarmq_torch.learn.tabular.config import TrainConfig
     from swarmq_torch.runs.evaluation import evaluate_run
 
@@ -1063,9 +1106,10 @@ def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking
     assert e.value.field == "give_way"
     rep = evaluate_run(plain_run, "heldout", 3, agent_blocking=True, give_way=3, action_mask=True)
     assert rep["give_way"] == 3 and rep["action_mask"] is True
-    with pytest.raises(ConfigError) as e:
-        tiny(task={"agent_blocking": True, "give_way": 3})
-    assert e.value.field == "task.give_way"
+    for refused in ({}, {"action_mask": True, "loop": "torchrl"}):  # no mask; TorchRL's loss
+        with pytest.raises(ConfigError) as e:
+            tiny(task={"agent_blocking": True, "give_way": 3}, **refused)
+        assert e.value.field == "task.give_way"
     with pytest.raises(ConfigError) as e:
         TrainConfig.from_dict({"task": {"agent_blocking": True, "give_way": 3}})
     assert e.value.field == "task.give_way"

@@ -106,10 +106,12 @@ class TaskConfig(ConfigBase):
     without a move adds nothing; 0: off). A loop detector: the deep runs' loop escape (``swarmq
     evaluate --loop-escape``) reads it."""
     give_way: int = checked(0, Int(0, MAX_GIVE_WAY))
-    """kind=form, with ``agent_blocking``: an acting rule of evaluation (``swarmq evaluate
-    --give-way P``; training refuses it): an agent that chose a move onto a cell another agent held
+    """kind=form, with ``agent_blocking``: an acting rule (``swarmq evaluate --give-way P``; a deep
+    run with ``action_mask`` may also train with it, where it shapes the behaviour, not the TD
+    target; tabular training refuses it): an agent that chose a move onto a cell another agent held
     P steps in a row has those moves masked out of its ``action_mask`` (so it steps aside: the
-    planner's patience, ``sim.paths``). 0: off."""
+    planner's patience, ``sim.paths``). 0: off. A run's evaluation acts with the rules its request
+    gives only, whatever the run trained with."""
     path_to: str = checked("nearest", Choice(choices=PATH_TARGETS))
     """kind=form: the target the target path and the deep methods' shaping lead an agent to:
     nearest (its nearest free target) | assigned (its target in the bottleneck assignment of the

@@ -231,8 +231,15 @@ class DQNConfig(RunConfig):
         if self.task.maps is None:
             raise _err("task.maps", "a deep method trains on a distribution of maps; give one")
         if self.task.give_way:
-            raise _err("task.give_way", "is an acting rule of evaluation (swarmq evaluate "
-                                        "--give-way P); training does not use it")  # fmt: skip
+            # In training it shapes the behaviour only: the TD target's next action is chosen
+            # among the moves the walls allow (a replayed transition keeps no waiting counts), and
+            # TorchRL's loss would read the stored mask, give-way included.
+            if not self.action_mask:
+                raise _err("task.give_way", "acts through the env's action mask; give "
+                                            "action_mask=true too")  # fmt: skip
+            if self.loop != "fused":
+                raise _err("task.give_way", "in training runs in the fused loop (loop='fused'), "
+                                            "whose TD target reads the walls' mask only")  # fmt: skip
         if self.eps_min > self.eps0:
             raise _err("eps_min", f"eps_min={self.eps_min} is above eps0={self.eps0}")
         if self.buffer_size < self.batch_size:

@@ -176,8 +176,9 @@ class TrainConfig(RunConfig):
                                     "--policy sql-move) and the deep methods train on it (swarmq "
                                     "train --task move --method dqn-shared; docs/moving.md)")  # fmt: skip
         if self.task.give_way:
-            raise _err("task.give_way", "is an acting rule of the deep runs' evaluation (swarmq "
-                                        "evaluate --give-way P); the tabular methods have none")  # fmt: skip
+            raise _err("task.give_way", "is an acting rule of the deep runs (swarmq evaluate "
+                                        "--give-way P, or a masked deep run's training); the "
+                                        "tabular methods have none")  # fmt: skip
         seed = self.task.world.seed
         if self.map_per_trial and seed + self.trials - 1 > SEED_MAX:
             raise _err(
