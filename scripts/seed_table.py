@@ -143,6 +143,27 @@ def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success",
     return "\n".join(lines)
 
 
+def per_map_table(rules: dict[str, list], blocking: bool) -> str:
+    """Per family and map (its index in the family's set): each rule's seeds that solved it and
+    their mean team steps / bound, with the range over those seeds."""
+    reps = {rule: [family_reports(s, blocking) for s in seeds] for rule, seeds in rules.items()}
+    lines = ["| family | map | " + " | ".join(f"`{r}`" for r in rules) + " |",
+             "|---|---|" + "---|" * len(rules)]  # fmt: skip
+    for name in _ordered({n for rs in reps.values() for r in rs for n in r}):
+        maps = sorted({m["map"] for rs in reps.values() for r in rs if name in r
+                       for m in r[name]["per_map"]})  # fmt: skip
+        for i in maps:
+            cells = []
+            for rs in reps.values():
+                rows = [m for r in rs if name in r for m in r[name]["per_map"] if m["map"] == i]
+                got = [m["team_steps"] / m["lower_bound"] for m in rows if m["success_rate"] == 1]
+                span = f" ({min(got):.2f}-{max(got):.2f})" if len(got) > 1 else ""
+                cells.append(f"{len(got)}/{len(rows)}" +
+                             (f", {statistics.mean(got):.2f} x{span}" if got else ""))  # fmt: skip
+            lines.append(f"| {name} | {i} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _rule(text: str) -> tuple[str, list[str]]:
     name, sep, seeds = text.partition("=")
     if not sep or not name or not seeds:
@@ -158,17 +179,25 @@ def main() -> None:
     p.add_argument("--blocking", action="store_true", help="the agent-blocking reports")
     p.add_argument("--metric", choices=list(METRICS), default="success",
                    help="with --rule: what the rules are compared on")  # fmt: skip
+    p.add_argument("--per-map", action="store_true",
+                   help="with --rule: per map, the seeds that solved it and their team steps / "
+                   "bound")  # fmt: skip
     p.add_argument("--against", action="append", metavar="RULE",
                    help="with --rule: a rule every other is tested against (repeatable; default: "
                    + " and ".join(BASELINES) + ")")  # fmt: skip
     a = p.parse_args()
     if bool(a.folders) == bool(a.rule):
         p.error("give seed folders or --rule, one of the two")
+    if a.per_map and not a.rule:
+        p.error("--per-map: a reading of --rule")
     if a.rule:
         missing = [r for r in a.against or () if r not in dict(a.rule)]
         if missing:
             p.error(f"--against: {', '.join(missing)} is not a --rule")
-        print(rule_table(dict(a.rule), a.blocking, a.metric, tuple(a.against or BASELINES)))
+        if a.per_map:
+            print(per_map_table(dict(a.rule), a.blocking))
+        else:
+            print(rule_table(dict(a.rule), a.blocking, a.metric, tuple(a.against or BASELINES)))
     else:
         print(table(a.folders, a.blocking))
 

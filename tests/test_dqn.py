@@ -779,6 +779,23 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
     assert plain.splitlines()[-1] == "| random-20 | 0.250 ± 0.000 (3) |"
 
 
+def test_the_seed_table_reads_each_map_over_seeds(tmp_path):
+    """``seed_table.py --per-map``: per map, how many of a rule's seeds solved it, and their mean
+    team steps / bound with its range."""
+    _, seeds = load_script("seed_table")
+    for s, steps in enumerate((11, 13)):
+        d = tmp_path / f"s{s}"
+        d.mkdir()
+        rows = [{"map": 0, "success_rate": 1.0, "team_steps": steps, "lower_bound": 10},
+                {"map": 1, "success_rate": float(s == 0), "team_steps": 20, "lower_bound": 10}]  # fmt: skip
+        rep = {"maps": "files", "agent_blocking": True, "per_map": rows}
+        (d / "r.json").write_text(json.dumps(rep))
+    got = seeds.per_map_table({"a": [str(tmp_path / "s0"), str(tmp_path / "s1")],
+                               "b": [str(tmp_path / "s1")]}, True).splitlines()  # fmt: skip
+    assert got[2] == "| files | 0 | 2/2, 1.20 x (1.10-1.30) | 1/1, 1.30 x |"
+    assert got[3] == "| files | 1 | 1/2, 2.00 x | 0/1 |"
+
+
 def _doc_recipe(out: str, seed: int) -> dict:
     """The config of docs/dqn.md's ``train --method dqn-shared --seed $s ... --out runs/OUT-s$s``
     command, with ``$s`` = ``seed``."""
