@@ -185,6 +185,12 @@ def main() -> None:
     missing = [r for _, runs in a.rule for r in runs if not (Path(r) / "episodes.csv").is_file()]
     if missing:
         p.error(f"--rule: {', '.join(missing)} has no episodes.csv (not a run folder?)")
+    if a.pace is not None:
+        if not 0 < a.pace <= 1:
+            p.error(f"--pace: a training success in (0, 1], got {a.pace}")
+        missing = [r for _, runs in a.rule for r in runs if not (Path(r) / "config.json").is_file()]
+        if missing:
+            p.error(f"--pace: {', '.join(missing)} has no config.json (its frames)")
     curves = rule_curves(dict(a.rule), a.bin)
     print(table(curves, a.every, a.ranges))
     if a.summary:
