@@ -150,8 +150,10 @@ def per_map_table(rules: dict[str, list], blocking: bool) -> str:
     lines = ["| family | map | " + " | ".join(f"`{r}`" for r in rules) + " |",
              "|---|---|" + "---|" * len(rules)]  # fmt: skip
     for name in _ordered({n for rs in reps.values() for r in rs for n in r}):
-        maps = sorted({m["map"] for rs in reps.values() for r in rs if name in r
-                       for m in r[name]["per_map"]})  # fmt: skip
+        rows = [m for rs in reps.values() for r in rs if name in r for m in r[name]["per_map"]]
+        if any("map" not in m for m in rows):
+            raise SystemExit(f"--per-map: a report of {name} has per-map rows without a map index")
+        maps = sorted({m["map"] for m in rows})
         for i in maps:
             cells = []
             for rs in reps.values():
