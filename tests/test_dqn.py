@@ -1094,6 +1094,54 @@ def test_a_run_trained_with_the_give_way_rule_acts_under_it_and_resumes_exactly(
     assert whole.summary()["heldout"]["team_steps"] == rep["team_steps"]
 
 
+def test_a_run_trained_with_the_loop_escape_grows_its_prior_on_revisits_and_resumes_exactly(
+    tmp_path, monkeypatch
+):
+    """``loop_escape`` in training: the loop acts on the prior grown by the env's revisit counts,
+    the rule engages (some agent acts on a revisit) and changes the run, a stopped run resumes to the
+    same weights and episodes, its own held-out check acts without it, and a config without what it
+    needs is refused naming the field."""
+    from swarmq_torch.learn.deep.networks import PathPrior
+    from swarmq_torch.learn.deep.trainer import eval_task
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    seen = {"calls": 0, "revisited": 0}
+    forward = PathPrior.forward
+
+    def counted(prior, q, obs, revisits=None):
+        if prior.escape:
+            seen["calls"] += 1
+            seen["revisited"] += int((revisits > 0).sum())
+        return forward(prior, q, obs, revisits)
+
+    monkeypatch.setattr(PathPrior, "forward", counted)
+    task = {"target_path": True, "revisit_window": 8}
+    cfg = tiny(method="dqn-shared", action_mask=True, path_prior=0.01, loop_escape=100.0, task=task,
+               eval_maps=2, learning_starts=64)  # fmt: skip
+    whole = train(cfg, out=tmp_path / "whole")
+    assert seen["calls"] > 0 and seen["revisited"] > 0
+    a, c = _weights(whole), _weights(train(cfg.replace({"loop_escape": 0.0})))
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+    part = tmp_path / "part"
+    train(cfg, out=part, stop_after=3 * BATCH)
+    b = _weights(train(cfg, out=part, resume=True))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "whole" / "episodes.csv").read_text() == (part / "episodes.csv").read_text()
+    assert eval_task(cfg).revisit_window == 0
+    calls = seen["calls"]
+    rep = evaluate_run(tmp_path / "whole", "heldout", 2)
+    assert seen["calls"] == calls and rep["loop_escape"] == 0 and rep["loop_window"] is None
+    assert whole.summary()["heldout"]["team_steps"] == rep["team_steps"]
+    for bad, field in (({"path_prior": 0.0}, "loop_escape"),
+                       ({"path_prior_in": "values"}, "loop_escape"),
+                       ({"loop": "torchrl"}, "loop_escape"),
+                       ({"task.revisit_window": 0}, "loop_escape"),
+                       ({"loop_escape": -1.0}, "loop_escape")):  # fmt: skip
+        with pytest.raises(ConfigError) as e:
+            cfg.replace(bad)
+        assert field in str(e.value)
+
+
 def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking(tmp_path):
     """``swarmq evaluate --give-way P``: 0 is the plain evaluation; ``P > 0`` is reported; bad
     values, maps without blocking, a run that acts without the action mask (unless

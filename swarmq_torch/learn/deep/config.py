@@ -161,6 +161,12 @@ class DQNConfig(RunConfig):
     """acting: the prior biases the choice of action only; Q is learned by the plain TD rule (HAQL)
     | values: the prior is part of the values, in the TD target and the loss too (the network
     learns ``Q - xi * target_step``: a skip connection of fixed weight)."""
+    loop_escape: float = checked(0.0, Float(0.0, 1e3))
+    """The loop escape in training (``swarmq evaluate --loop-escape`` is its evaluation form): an
+    agent back on a cell it left ``n`` times in its last ``task.revisit_window`` moves acts with the
+    path prior at ``path_prior * (1 + loop_escape * n)``. It shapes the behaviour only (the prior is
+    in acting), in the fused loop; the run's own held-out check and ``swarmq evaluate`` act without
+    it unless asked. 0: off."""
     target_update: str = checked("soft", Choice(choices=("soft", "hard")))
     """SoftUpdate (every gradient step, rate tau) | HardUpdate (a copy every hard_update_every)."""
     tau: float = checked(0.005, Float(0.0, 1.0, lo_open=True))
@@ -226,6 +232,17 @@ class DQNConfig(RunConfig):
     log_seconds: float = checked(30.0, Float(0.0, 1e9))
     """Seconds between progress lines."""
 
+    def _check_loop_escape(self) -> None:
+        """``loop_escape`` > 0 needs what it grows and what it counts; errors name the field."""
+        if not self.path_prior or self.path_prior_in != "acting":
+            raise _err("loop_escape", "grows the path prior in acting; give path_prior > 0 with "
+                                      "path_prior_in='acting'")  # fmt: skip
+        if self.loop != "fused":
+            raise _err("loop_escape", "in training runs in the fused loop (loop='fused')")
+        if self.task.kind != "form" or not self.task.revisit_window:
+            raise _err("loop_escape", "counts an agent's returns over task.revisit_window moves "
+                                      "(kind=form); give task.revisit_window > 0 too")  # fmt: skip
+
     def __post_init__(self) -> None:
         validate_fields(self)
         if self.task.maps is None:
@@ -240,6 +257,8 @@ class DQNConfig(RunConfig):
             if self.loop != "fused":
                 raise _err("task.give_way", "in training runs in the fused loop (loop='fused'), "
                                             "whose TD target reads the walls' mask only")  # fmt: skip
+        if self.loop_escape:
+            self._check_loop_escape()
         if self.eps_min > self.eps0:
             raise _err("eps_min", f"eps_min={self.eps_min} is above eps0={self.eps0}")
         if self.buffer_size < self.batch_size:

@@ -60,9 +60,7 @@ def collect(run) -> dict:
     for _ in range(cfg.steps_per_batch):
         rec = dict(cur)
         rec.update(map=env.map_idx.clone(), terminated=env.flags()[2][..., 0].clone())
-        q = _with_prior(
-            run.prior, mlp_forward(run.online, run.shared, run.obs, run.sparse), run.obs
-        )
+        q = _acting_values(run)
         legal = _legal(run)
         greedy = (q if legal is None else _masked(q, legal)).argmax(-1)
         explore = torch.rand((B, K), device=run.device) < run.egreedy.eps
@@ -85,6 +83,15 @@ def collect(run) -> dict:
         for k, v in rec.items():
             out.setdefault(k, []).append(v)
     return {k: torch.stack(v, 1) for k, v in out.items()}
+
+
+def _acting_values(run) -> torch.Tensor:
+    """``[B, K, A]`` the values the loop acts on: the network's, with the path prior (and its loop
+    escape, ``DQNConfig.loop_escape``, on the env's revisit counts)."""
+    q = mlp_forward(run.online, run.shared, run.obs, run.sparse)
+    if run.escape_prior is not None:
+        return run.escape_prior(q, run.obs, run.env.revisits()[..., None])
+    return _with_prior(run.prior, q, run.obs)
 
 
 def _masked(q: torch.Tensor, legal: torch.Tensor) -> torch.Tensor:

@@ -109,6 +109,11 @@ class DeepRun:
         self.value = value_network(env.obs_size, self.K, cfg.spec.shared, cfg.hidden,
                                    cfg.depth, self.device, env.n_actions)  # fmt: skip
         self.prior = path_prior(cfg, env.obs_size)
+        # The fused loop's acting prior with the loop escape (None: ``self.prior``); the policy
+        # modules keep the plain prior, so the run's own held-out check acts without the escape.
+        self.escape_prior = (
+            path_prior(cfg, env.obs_size, cfg.loop_escape) if cfg.loop_escape else None
+        )
         self.policy, self.explorer, self.egreedy = policy_modules(
             self.value, spec, cfg.eps0, cfg.eps_min, cfg.eps_frames, cfg.action_mask, self.prior
         )

@@ -238,12 +238,12 @@ def recent(run: DeepRun, n: int = RECENT) -> dict:
 
 def eval_task(cfg: DQNConfig, agent_blocking: bool | None = None):
     """The task a greedy evaluation runs: the run's, with the evaluation step limit (and, if given,
-    the blocking rule), and no give-way rule: an evaluation acts with the acting rules its request
-    gives (:func:`acting_task`), whatever the run trained with."""
+    the blocking rule), and no give-way rule or revisit window: an evaluation acts with the acting
+    rules its request gives (:func:`acting_task`), whatever the run trained with."""
     task = cfg.env_task()
     blocking = task.agent_blocking if agent_blocking is None else agent_blocking
     return dataclasses.replace(task, max_steps=cfg.eval_max_steps, agent_blocking=blocking,
-                               give_way=0)  # fmt: skip
+                               give_way=0, revisit_window=0)  # fmt: skip
 
 
 def greedy_rows(policy, maps, task, device, explore: bool = False, on_step=None) -> list[dict]:
