@@ -69,10 +69,11 @@ class PathPrior(torch.nn.Module):
     of action only; with ``"values"`` it is also in the TD target and the loss (a skip connection of
     fixed weight from the planner feature to the values, the network learning the rest).
 
-    ``escape`` > 0 is the loop escape of evaluation (``swarmq evaluate --loop-escape``): an agent
-    back on a cell it left ``n`` times in its last moves (``("agents", "revisits")`` ``[*, K, 1]``,
-    ``task.revisit_window``) has the prior at ``beta * (1 + escape * n)``, so a loop among free
-    cells grows it until the path's moves, each one step nearer the target, outweigh the values."""
+    ``escape`` > 0 is the loop escape (``swarmq evaluate --loop-escape``; in training,
+    ``DQNConfig.loop_escape``): an agent back on a cell it left ``n`` times in its last moves
+    (``("agents", "revisits")`` ``[*, K, 1]``, ``task.revisit_window``) has the prior at
+    ``beta * (1 + escape * n)``, so a loop among free cells grows it until the path's moves, each
+    one step nearer the target, outweigh the values."""
 
     def __init__(self, beta: float, lo: int, n_actions: int, escape: float = 0.0):
         super().__init__()
