@@ -154,6 +154,35 @@ def test_the_loss_side_sharing_rules_are_their_hand_computed_targets(method):
     assert all(float(w.grad[k].abs().sum()) > 0 for w, _ in run.online for k in range(K))
 
 
+def test_the_late_max_is_dqn_se_before_epsilons_floor_and_dqn_se_max_from_it():
+    """dqn-se-max-late: the TD target is dqn-se's (each network's own target) until the frames
+    reach eps_frames, and dqn-se-max's (the max over the agents' target networks) from then on; the
+    switch reads the run's frame counter, which a checkpoint holds."""
+    from swarmq_torch.learn.deep import fused
+
+    task = {"world": {"width": 8, "height": 8, "agents": 3}}
+    late, se, se_max = (DeepRun(tiny(method=m, task=task)) for m in
+                        ("dqn-se-max-late", "dqn-se", "dqn-se-max"))  # fmt: skip
+    with torch.no_grad():  # online and target networks that differ, the same in all three runs
+        for run in (late, se, se_max):
+            torch.manual_seed(3)
+            for w, _ in run.online:
+                w.add_(torch.randn_like(w) * 0.3)
+    N, K, F = 5, late.K, late.env.obs_size
+    g = torch.Generator().manual_seed(2)
+    batch = {"observation": torch.rand(N, K, F, generator=g),
+             "next_observation": torch.rand(N, K, F, generator=g),
+             "action": torch.randint(0, 4, (N, K), generator=g),
+             "reward": torch.rand(N, K, generator=g) * 10 - 1,
+             "next_terminated": torch.rand(N, K, generator=g) < 0.3}  # fmt: skip
+    own, pooled = fused.td_loss(se, batch), fused.td_loss(se_max, batch)
+    assert not torch.allclose(own, pooled)  # the two targets differ on this batch
+    for frames, want in ((0, own), (late.cfg.eps_frames - 1, own), (late.cfg.eps_frames, pooled),
+                         (10 * late.cfg.eps_frames, pooled)):  # fmt: skip
+        late.counters.frames = frames
+        assert torch.equal(fused.td_loss(late, batch), want), frames
+
+
 @pytest.mark.parametrize("where", ["acting", "values"])
 def test_the_path_prior_biases_acting_and_enters_the_loss_only_as_values(where):
     """``path_prior``: the agents act by ``argmax Q + xi * target_step``; with ``acting`` (HAQL)

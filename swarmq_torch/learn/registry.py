@@ -170,6 +170,8 @@ _DEEP_DOCS = {
     "dqn-se": "one Q-network per agent, each learning from every agent's transitions (SEAC's shared "
     "experience)",
     "dqn-se-max": "dqn-se with dqn-sie-target's max in the TD target",
+    "dqn-se-max-late": "dqn-se-max with the max in the TD target only once epsilon is at its floor "
+    "(dqn-se before)",
 }
 for _name in DQN_METHODS:
     register(Method(_name, DEEP, _DEEP_DOCS[_name], traits=vars(DEEP_SPECS[_name])))

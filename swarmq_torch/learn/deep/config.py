@@ -37,6 +37,14 @@ class DeepSpec:
     #: What each network learns from: own (its own agent's transitions) | all (every agent's, as
     #: in SEAC's shared experience: K times the samples and the arithmetic of ``own``)
     experience: str = "own"
+    #: When a ``max`` target starts: start (the first update) | floor (once epsilon has reached its
+    #: floor, ``frames >= eps_frames``; before it, the agent's own target network). The floor
+    #: form asks whether the max's optimism costs while the values are still unsettled.
+    max_from: str = "start"
+
+    def pools(self, frames: int, eps_frames: int) -> bool:
+        """Whether the TD target takes the max over the agents' target networks after ``frames``."""
+        return self.target == "max" and (self.max_from == "start" or frames >= eps_frames)
 
     @property
     def fused_only(self) -> bool:
@@ -51,6 +59,9 @@ DEEP_SPECS = {
     "dqn-sie-target": DeepSpec(shared=False, sharing="none", target="max"),
     "dqn-se": DeepSpec(shared=False, sharing="none", experience="all"),
     "dqn-se-max": DeepSpec(shared=False, sharing="none", target="max", experience="all"),
+    "dqn-se-max-late": DeepSpec(
+        shared=False, sharing="none", target="max", experience="all", max_from="floor"
+    ),
 }
 #: ``dqn-sie``, the default knowledge-sharing method, is the rule the sharing study chose
 #: (docs/dqn.md, "The sharing study"); the others keep their own names.
@@ -117,7 +128,7 @@ class DQNConfig(RunConfig):
     method: str = checked("dqn-shared", Choice(choices=DQN_METHODS))
     """dqn (independent networks) | dqn-shared (one network) | dqn-sie (independent networks with
     knowledge sharing: the study's rule, SIE_RULE) | dqn-sie-distill | dqn-sie-target | dqn-se |
-    dqn-se-max (the sharing rules of docs/dqn.md)."""
+    dqn-se-max | dqn-se-max-late (the sharing rules of docs/dqn.md)."""
     method_names: int = checked(METHOD_NAMES, Int(METHOD_NAMES, METHOD_NAMES))
     """The version of the method names (2 since 2026-12-21, when dqn-sie became the study's rule
     and the distillation rule dqn-sie-distill); a saved run config without it reads by version 1."""

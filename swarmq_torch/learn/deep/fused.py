@@ -131,7 +131,7 @@ def td_loss(run, batch: dict) -> torch.Tensor:
     pred = q.gather(-1, index).squeeze(-1)  # [N, K, M]
     with torch.no_grad():
         nxt = batch["next_observation"]
-        pooled = spec.target == "max"
+        pooled = spec.pools(run.counters.frames, cfg.eps_frames)
         next_q = _values(run, run.target_layers, nxt, every or pooled)
         pick = _values(run, run.online, nxt, every or pooled) if cfg.double_dqn else next_q
         if pooled:  # Eq. 6 before the update: every network's best estimate, for every network
