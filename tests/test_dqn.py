@@ -311,8 +311,11 @@ def test_sie_shares_and_dqn_does_not():
 
 
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move",
-                                    "assigned", "walled", "sparse"])  # fmt: skip
+                                    "assigned", "walled", "sparse",
+                                    "dqn-se-max-late"])  # fmt: skip
 def test_resume_is_exact(tmp_path, method):
+    """A run stopped and resumed is the run made whole (dqn-se-max-late: its target switches at
+    eps_frames, after the stop)."""
     extra = {"last-move": {"task": {"last_move": True}}, "sparse": {"first_layer": "sparse"},
              "assigned": {"task": {"target_path": True, "path_to": "assigned"}},
              "walled": {"task": {"target_path": True, "path_to": "assigned",
