@@ -123,6 +123,16 @@ def _hand_loss(run, batch, every: bool, pooled: bool) -> torch.Tensor:
     return out
 
 
+def _loss_batch(N: int, K: int, F: int, seed: int) -> dict:
+    """A sampled batch of ``N`` world transitions of ``K`` agents (``F`` inputs) for ``td_loss``."""
+    g = torch.Generator().manual_seed(seed)
+    return {"observation": torch.rand(N, K, F, generator=g),
+            "next_observation": torch.rand(N, K, F, generator=g),
+            "action": torch.randint(0, 4, (N, K), generator=g),
+            "reward": torch.rand(N, K, generator=g) * 10 - 1,
+            "next_terminated": torch.rand(N, K, generator=g) < 0.3}  # fmt: skip
+
+
 @pytest.mark.parametrize("method", ["dqn", "dqn-sie-target", "dqn-se", "dqn-se-max"])
 def test_the_loss_side_sharing_rules_are_their_hand_computed_targets(method):
     """dqn-sie-target: the next value is the max over every agent's target network (the action
@@ -135,12 +145,7 @@ def test_the_loss_side_sharing_rules_are_their_hand_computed_targets(method):
         for w, _ in run.online:
             w.add_(torch.randn_like(w) * 0.3)
     N, K, F = 5, run.K, run.env.obs_size
-    g = torch.Generator().manual_seed(1)
-    batch = {"observation": torch.rand(N, K, F, generator=g),
-             "next_observation": torch.rand(N, K, F, generator=g),
-             "action": torch.randint(0, 4, (N, K), generator=g),
-             "reward": torch.rand(N, K, generator=g) * 10 - 1,
-             "next_terminated": torch.rand(N, K, generator=g) < 0.3}  # fmt: skip
+    batch = _loss_batch(N, K, F, seed=1)
     spec = run.cfg.spec
     want = _hand_loss(run, batch, spec.experience == "all", spec.target == "max")
     got = fused.td_loss(run, batch)
@@ -168,13 +173,7 @@ def test_the_late_max_is_dqn_se_before_epsilons_floor_and_dqn_se_max_from_it():
             torch.manual_seed(3)
             for w, _ in run.online:
                 w.add_(torch.randn_like(w) * 0.3)
-    N, K, F = 5, late.K, late.env.obs_size
-    g = torch.Generator().manual_seed(2)
-    batch = {"observation": torch.rand(N, K, F, generator=g),
-             "next_observation": torch.rand(N, K, F, generator=g),
-             "action": torch.randint(0, 4, (N, K), generator=g),
-             "reward": torch.rand(N, K, generator=g) * 10 - 1,
-             "next_terminated": torch.rand(N, K, generator=g) < 0.3}  # fmt: skip
+    batch = _loss_batch(5, late.K, late.env.obs_size, seed=2)
     own, pooled = fused.td_loss(se, batch), fused.td_loss(se_max, batch)
     assert not torch.allclose(own, pooled)  # the two targets differ on this batch
     for frames, want in ((0, own), (late.cfg.eps_frames - 1, own), (late.cfg.eps_frames, pooled),
