@@ -436,7 +436,8 @@ def make_parser() -> argparse.ArgumentParser:
     ev.add_argument("--agent-networks", choices=AGENT_NETWORKS, default="own",
                     help="deep runs with one network per agent (dqn, dqn-sie, ...), on maps of "
                     "another agent count: own (refused, the default) | cycle (agent k acts with "
-                    "network k mod the run's K; docs/dqn.md)")  # fmt: skip
+                    "network k mod the run's K); on any maps: mean | max (every agent acts on "
+                    "all the run's networks, their values pooled; docs/dqn.md)")  # fmt: skip
     ev.add_argument("--loop-escape", type=float, default=0.0, metavar="G",
                     help="deep runs with a path prior: an agent back on a cell it left n times in "
                     "its last --loop-window moves acts with the prior at path_prior * (1 + G * n), "

@@ -977,6 +977,62 @@ def test_a_per_agent_run_acts_on_another_agent_count_only_when_asked(tmp_path):
     assert e.value.field == "agent_networks"
 
 
+@pytest.mark.parametrize("pool", ["mean", "max"])
+def test_pooled_networks_give_every_agent_the_pool_of_all_networks_values(pool):
+    """``PooledNetworks``: 5 agents acting on 2 trained networks get, each on its own
+    observation, the mean or the element-wise max of both networks' values there (computed here
+    network by network); with two equal networks the pool is that network."""
+    from swarmq_torch.learn.deep.networks import PooledNetworks, cycle_networks
+
+    torch.manual_seed(0)
+    F, K0, K = 7, 2, 5
+    small = value_network(F, K0, False, 16, 2)
+    pooled = PooledNetworks(small.module, K0, pool)
+    x = torch.randn(3, K, F)
+    per_net = torch.stack([small.module(x[:, k, None].expand(3, K0, F)) for k in range(K)], 1)
+    want = per_net.mean(2) if pool == "mean" else per_net.amax(2)  # [3, K, K0, A] -> [3, K, A]
+    assert torch.allclose(pooled(x), want, atol=1e-6)
+    same = value_network(F, K0, False, 16, 2)
+    same.load_state_dict(cycle_networks(cycle_networks(small.state_dict(), K0, 1), 1, K0))
+    one = value_network(F, 1, False, 16, 2)
+    one.load_state_dict(cycle_networks(small.state_dict(), K0, 1))
+    q_one = one.module(x.reshape(15, 1, F)).reshape(3, K, -1)
+    assert torch.allclose(PooledNetworks(same.module, K0, pool)(x), q_one, atol=1e-6)
+
+
+def test_a_run_acts_with_pooled_networks_on_any_agent_count_and_a_shared_run_is_refused(tmp_path):
+    """``swarmq evaluate --agent-networks mean|max``: a ``dqn`` run of 2 agents acts on 3-agent
+    maps, reports the pool it used, and each agent's values there are the pool's (not its own
+    network's; the max at least the mean); a
+    ``dqn-shared`` run (one network) is refused naming ``agent_networks``, writing nothing."""
+    from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
+    from swarmq_torch.runs.evaluation import evaluate_run
+    from swarmq_torch.runs.folder import RunFolder
+
+    run, shared = tmp_path / "run", tmp_path / "shared"
+    train(tiny(method="dqn", frames=512, eval_maps=0), out=run)
+    train(tiny(method="dqn-shared", frames=512, eval_maps=0), out=shared)
+    three = tmp_path / "three"
+    three.mkdir()
+    (three / "m.txt").write_text("A......T\nA......T\nA......T\n")
+    for pool in ("mean", "max"):
+        rep = evaluate_run(run, str(three), agent_networks=pool)
+        assert rep["agent_networks"] == pool and len(rep["per_map"]) == 1
+        with pytest.raises(ConfigError, match="one network for all") as e:
+            evaluate_run(shared, "heldout", 2, agent_networks=pool)
+        assert e.value.field == "agent_networks"
+    ck = RunFolder(run).checkpoint()
+    loaded = LoadedPolicy.from_payload(ck.config, ck.payload, None, "run")
+    world = ck.config.task.map_set("heldout", 1)[0]
+    obs = torch.rand(4, 2, eval_task(ck.config).observation_size(world))
+    values = {a: loaded.policy(world, agent_networks=a)(
+                  TensorDict({"agents": TensorDict({"observation": obs}, [4, 2])}, [4])
+              )["agents", "action_value"] for a in ("own", "mean", "max")}  # fmt: skip
+    assert not torch.equal(values["mean"], values["own"])  # each agent sees the other network
+    assert torch.all(values["max"] >= values["mean"])
+    assert not torch.equal(values["max"], values["mean"])
+
+
 def test_the_loop_escape_grows_the_path_prior_with_the_revisits():
     """``PathPrior(escape=G)``: an agent back on a cell it left ``n`` times has the prior at ``beta *
     (1 + G * n)``, so it takes the path's move where the values lean elsewhere; with ``n = 0`` it

@@ -42,3 +42,16 @@ def agent_max(q: torch.Tensor, dim: int = 1, nonzero: bool = False) -> torch.Ten
     neg_inf = torch.tensor(float("-inf"), dtype=q.dtype, device=q.device)
     m = torch.where(q != 0, q, neg_inf).amax(dim=dim, keepdim=True)
     return torch.where(torch.isinf(m), torch.zeros_like(m), m)
+
+
+#: The ways a team's per-agent networks can be pooled so that every agent acts on all of them
+#: (``swarmq evaluate --agent-networks``): their mean (an ensemble) or SIE's max.
+POOLS = ("mean", "max")
+
+
+def pool_agents(q: torch.Tensor, dim: int, pool: str) -> torch.Tensor:
+    """``q`` pooled over the agent dim ``dim`` (removed) by ``pool``, one of :data:`POOLS`:
+    ``"max"`` is :func:`agent_max`, ``"mean"`` the mean."""
+    if pool not in POOLS:
+        raise ValueError(f"pool must be one of {', '.join(POOLS)}, got {pool!r}")
+    return agent_max(q, dim=dim).squeeze(dim) if pool == "max" else q.mean(dim=dim)

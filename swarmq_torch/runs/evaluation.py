@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from swarmq_torch.config import err as _err
+from swarmq_torch.learn.seam import POOLS
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.runs.lifecycle import check_start_files
 from swarmq_torch.sim.metrics import summarise
@@ -41,7 +42,9 @@ class EvalRequest:
     """Deep runs: act among the env's legal actions, whatever the run trained with."""
     agent_networks: str = "own"
     """Deep runs with one network per agent, on maps of another agent count: ``own`` refuses them;
-    ``cycle`` lets agent ``k`` act with network ``k mod K`` (``K`` the run's agents)."""
+    ``cycle`` lets agent ``k`` act with network ``k mod K`` (``K`` the run's agents). On any maps,
+    ``mean`` and ``max`` let every agent act on all ``K`` networks' values, pooled by their mean
+    or their element-wise max (``learn.seam.pool_agents``)."""
     loop_escape: float = 0.0
     """Deep runs with a path prior: its loop escape, the prior at ``beta * (1 + loop_escape * n)``
     for an agent back on a cell it left ``n`` times in its last ``loop_window`` moves (0: off)."""
@@ -53,7 +56,7 @@ class EvalRequest:
 
 
 #: ``EvalRequest.agent_networks``'s readings.
-AGENT_NETWORKS = ("own", "cycle")
+AGENT_NETWORKS = ("own", "cycle", *POOLS)
 #: ``EvalRequest.loop_window``'s default: the moves the loop escape looks back over.
 LOOP_WINDOW = EvalRequest.loop_window
 

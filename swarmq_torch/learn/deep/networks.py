@@ -32,7 +32,7 @@ from swarmq_torch.learn.deep.sparse_input import (
     network_major_first_layer,
     sparse_first_layer,
 )
-from swarmq_torch.learn.seam import agent_max
+from swarmq_torch.learn.seam import agent_max, pool_agents
 from swarmq_torch.sim.world import N_ACTIONS
 
 OBS_KEY = ("agents", "observation")
@@ -174,19 +174,39 @@ def cycle_networks(weights: dict, n_from: int, n_to: int) -> dict:
     return {k: v[idx.to(v.device)] for k, v in weights.items()}
 
 
+class PooledNetworks(torch.nn.Module):
+    """``[*, K, F] -> [*, K, A]``: each agent's values from all ``n`` networks of ``net`` (a
+    per-agent ``MultiAgentMLP``) on its own observation, pooled over the networks by
+    :func:`~swarmq_torch.learn.seam.pool_agents`: ``"mean"`` (an ensemble) or ``"max"`` (Eq. 6's
+    element-wise max, here at acting time). Any number ``K`` of agents acts; each pays ``n`` networks' forward."""
+
+    def __init__(self, net: torch.nn.Module, n: int, pool: str):
+        super().__init__()
+        self.net, self.n, self.pool = net, n, pool
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        q = self.net(obs.unsqueeze(-2).expand(*obs.shape[:-1], self.n, obs.shape[-1]))
+        return pool_agents(q, -2, self.pool)
+
+
 def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: float = 0.0,
-                  escape: float = 0.0):  # fmt: skip
+                  escape: float = 0.0, pool: str | None = None):  # fmt: skip
     """The policy of trained value-network ``weights`` for ``n_agents`` agents: greedy, or with
     ``epsilon`` epsilon-greedy, with the path prior's loop escape ``escape`` (:class:`PathPrior`).
-    ``n_inputs`` is the observation size of the task it acts in."""
+    ``n_inputs`` is the observation size of the task it acts in. ``pool`` (``"mean"`` or
+    ``"max"``; per-agent ``weights`` only): every agent acts on all the networks' values, pooled
+    (:class:`PooledNetworks`); without it agent ``k`` acts with network ``k``."""
     from torchrl.data import Categorical, Composite
 
-    A = cfg.task.n_actions
-    value = value_network(n_inputs, n_agents, cfg.spec.shared, cfg.hidden, cfg.depth, cfg.device, A)
+    A, n_nets = cfg.task.n_actions, next(iter(weights.values())).shape[0] if pool else n_agents
+    value = value_network(n_inputs, n_nets, cfg.spec.shared, cfg.hidden, cfg.depth, cfg.device, A)
     try:
         value.load_state_dict(weights)
     except RuntimeError as e:
         raise ValueError(f"checkpoint: the value network does not load ({e})") from None
+    if pool:
+        value = TensorDictModule(PooledNetworks(value.module, n_nets, pool), in_keys=[OBS_KEY],
+                                 out_keys=[VALUE_KEY])  # fmt: skip
     K = n_agents
     spec = Composite(agents=Composite(action=Categorical(A, shape=(K,)), shape=(K,)))
     policy, explorer, _ = policy_modules(value, spec.to(cfg.device), epsilon, epsilon, 1,

@@ -16,6 +16,7 @@ from swarmq_torch.learn.deep.config import DQNConfig
 from swarmq_torch.learn.deep.loop import iterations
 from swarmq_torch.learn.deep.networks import cycle_networks, greedy_policy
 from swarmq_torch.learn.deep.run import DeepRun
+from swarmq_torch.learn.seam import POOLS
 from swarmq_torch.sim.maps import group_by_shape, heldout_seed, pool_seed
 from swarmq_torch.sim.metrics import summarise
 from swarmq_torch.sim.moving import MOVE_MAP_FIELDS, MoveConfig, pool_worlds
@@ -308,11 +309,18 @@ class LoadedPolicy:
         """The greedy (or ``epsilon``-greedy) policy for maps of ``world``'s shape under ``task``
         (default: the run's evaluation task). A run with one network per agent acts on maps of
         its own agent count, or on any with ``agent_networks="cycle"`` (agent ``k`` acting with
-        network ``k mod K``: :func:`cycle_networks`). ``escape``: the path prior's loop escape
-        (:class:`~swarmq_torch.learn.deep.networks.PathPrior`; ``task.revisit_window`` set)."""
+        network ``k mod K``: :func:`cycle_networks`), ``"mean"`` or ``"max"`` (every agent acting
+        on all ``K`` networks' values, pooled: :class:`~.networks.PooledNetworks`). ``escape``: the
+        path prior's loop escape (:class:`~.networks.PathPrior`; ``task.revisit_window`` set)."""
         cfg, task = self.config, task or eval_task(self.config)
         world = pool_worlds([world])[0]
-        K, weights = world.n_agents, self.weights
+        K, weights, n_inputs = world.n_agents, self.weights, task.observation_size(world)
+        if agent_networks in POOLS:
+            if cfg.spec.shared:
+                raise _err("agent_networks", f"{agent_networks} pools the networks of a run with "
+                                             f"one per agent; this {cfg.method} run has one "
+                                             f"network for all its agents")  # fmt: skip
+            return greedy_policy(weights, cfg, n_inputs, K, epsilon, escape, agent_networks)
         if K != self.n_agents and not cfg.spec.shared:
             if agent_networks != "cycle":
                 raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per "
@@ -320,7 +328,7 @@ class LoadedPolicy:
                                    f"--agent-networks cycle gives agent k network k mod "
                                    f"{self.n_agents})")  # fmt: skip
             weights = cycle_networks(weights, self.n_agents, K)
-        return greedy_policy(weights, cfg, task.observation_size(world), K, epsilon, escape)
+        return greedy_policy(weights, cfg, n_inputs, K, epsilon, escape)
 
 
 def evaluate_payload(cfg: DQNConfig, d: dict, request) -> tuple[list, list[dict], dict]:
