@@ -178,7 +178,8 @@ class PooledNetworks(torch.nn.Module):
     """``[*, K, F] -> [*, K, A]``: each agent's values from all ``n`` networks of ``net`` (a
     per-agent ``MultiAgentMLP``) on its own observation, pooled over the networks by
     :func:`~swarmq_torch.learn.seam.pool_agents`: ``"mean"`` (an ensemble) or ``"max"`` (Eq. 6's
-    element-wise max, here at acting time). Any number ``K`` of agents acts; each pays ``n`` networks' forward."""
+    element-wise max, here at acting time). Any number ``K`` of agents can act; each costs ``n``
+    networks' forward pass."""
 
     def __init__(self, net: torch.nn.Module, n: int, pool: str):
         super().__init__()
