@@ -987,7 +987,7 @@ def test_pooled_networks_give_every_agent_the_pool_of_all_networks_values(pool):
     torch.manual_seed(0)
     F, K0, K = 7, 2, 5
     small = value_network(F, K0, False, 16, 2)
-    pooled = PooledNetworks(small.module, K0, pool)
+    pooled = PooledNetworks(small, K0, pool)
     x = torch.randn(3, K, F)
     per_net = torch.stack([small.module(x[:, k, None].expand(3, K0, F)) for k in range(K)], 1)
     want = per_net.mean(2) if pool == "mean" else per_net.amax(2)  # [3, K, K0, A] -> [3, K, A]
@@ -997,7 +997,7 @@ def test_pooled_networks_give_every_agent_the_pool_of_all_networks_values(pool):
     one = value_network(F, 1, False, 16, 2)
     one.load_state_dict(cycle_networks(small.state_dict(), K0, 1))
     q_one = one.module(x.reshape(15, 1, F)).reshape(3, K, -1)
-    assert torch.allclose(PooledNetworks(same.module, K0, pool)(x), q_one, atol=1e-6)
+    assert torch.allclose(PooledNetworks(same, K0, pool)(x), q_one, atol=1e-6)
 
 
 def test_a_run_acts_with_pooled_networks_on_any_agent_count_and_a_shared_run_is_refused(tmp_path):

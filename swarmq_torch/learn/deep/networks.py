@@ -132,8 +132,8 @@ def policy_modules(value: TensorDictModule, action_spec, eps_start: float, eps_e
 
 
 def all_networks_on(value: TensorDictModule, obs: torch.Tensor, n_agents: int) -> torch.Tensor:
-    """``obs [N, F]`` -> ``[N, K, A]``: every agent's network on every observation."""
-    x = obs[:, None, :].expand(obs.shape[0], n_agents, obs.shape[1])
+    """``obs [*, F]`` -> ``[*, K, A]``: every agent's network on every observation."""
+    x = obs.unsqueeze(-2).expand(*obs.shape[:-1], n_agents, obs.shape[-1])
     return value.module(x)
 
 
@@ -175,19 +175,18 @@ def cycle_networks(weights: dict, n_from: int, n_to: int) -> dict:
 
 
 class PooledNetworks(torch.nn.Module):
-    """``[*, K, F] -> [*, K, A]``: each agent's values from all ``n`` networks of ``net`` (a
-    per-agent ``MultiAgentMLP``) on its own observation, pooled over the networks by
-    :func:`~swarmq_torch.learn.seam.pool_agents`: ``"mean"`` (an ensemble) or ``"max"`` (Eq. 6's
-    element-wise max, here at acting time). Any number ``K`` of agents can act; each costs ``n``
-    networks' forward pass."""
+    """``[*, K, F] -> [*, K, A]``: each agent's values from all ``n`` networks of ``value`` (a
+    per-agent :func:`value_network`) on its own observation (:func:`all_networks_on`), pooled over
+    the networks by :func:`~swarmq_torch.learn.seam.pool_agents`: ``"mean"`` (an ensemble) or
+    ``"max"`` (Eq. 6's element-wise max, here at acting time). Any number ``K`` of agents can act;
+    each costs ``n`` networks' forward pass."""
 
-    def __init__(self, net: torch.nn.Module, n: int, pool: str):
+    def __init__(self, value: TensorDictModule, n: int, pool: str):
         super().__init__()
-        self.net, self.n, self.pool = net, n, pool
+        self.value, self.n, self.pool = value, n, pool
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        q = self.net(obs.unsqueeze(-2).expand(*obs.shape[:-1], self.n, obs.shape[-1]))
-        return pool_agents(q, -2, self.pool)
+        return pool_agents(all_networks_on(self.value, obs, self.n), -2, self.pool)
 
 
 def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: float = 0.0,
@@ -206,7 +205,7 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
     except RuntimeError as e:
         raise ValueError(f"checkpoint: the value network does not load ({e})") from None
     if pool:
-        value = TensorDictModule(PooledNetworks(value.module, n_nets, pool), in_keys=[OBS_KEY],
+        value = TensorDictModule(PooledNetworks(value, n_nets, pool), in_keys=[OBS_KEY],
                                  out_keys=[VALUE_KEY])  # fmt: skip
     K = n_agents
     spec = Composite(agents=Composite(action=Categorical(A, shape=(K,)), shape=(K,)))
