@@ -310,16 +310,18 @@ def test_sie_shares_and_dqn_does_not():
 
 
 @pytest.mark.parametrize("method", ["dqn-shared", "dqn-sie-distill", "dqn-se-max", "last-move",
-                                    "assigned", "walled", "sparse",
+                                    "assigned", "walled", "sparse", "bf16",
                                     "dqn-se-max-late"])  # fmt: skip
 def test_resume_is_exact(tmp_path, method):
     """A run stopped and resumed is the run made whole (dqn-se-max-late: its target switches at
     eps_frames, after the stop)."""
     extra = {"last-move": {"task": {"last_move": True}}, "sparse": {"first_layer": "sparse"},
+             "bf16": {"precision": "bfloat16"},
              "assigned": {"task": {"target_path": True, "path_to": "assigned"}},
              "walled": {"task": {"target_path": True, "path_to": "assigned",
                                  "path_walls": "finished", "agent_blocking": True}}}.get(method, {})  # fmt: skip
-    method = "dqn-shared" if method in ("last-move", "assigned", "walled", "sparse") else method
+    shared = ("last-move", "assigned", "walled", "sparse", "bf16")
+    method = "dqn-shared" if method in shared else method
     cfg = tiny(method=method, distill_every=8, distill_steps=2, eval_maps=2, learning_starts=64,
                **extra)  # fmt: skip
     whole = train(cfg, out=tmp_path / "whole")

@@ -344,9 +344,11 @@ def run_bench(
             )
     dqn_rows, dqn_collection, dqn_large = [], [], None
     if only in (None, "dqn") and not smoke:
+        from swarmq_torch.bench.deep import LOOPS
+
         for th in thread_opts:
             for m in ("dqn-shared", "dqn"):
-                for kind in ("present", "torchrl", "fused", "sparse"):
+                for kind in LOOPS:
                     r = _sub({"kind": "dqn", "method": m, "loop": kind, "threads": th})
                     dqn_rows.append(r)
                     print(f"{m:10s} {kind:8s} threads={th}: {r['frames_per_s']:8,.0f} frames/s, "
@@ -503,7 +505,9 @@ def _dqn_md(rows: list[dict], large: dict | None, collection: list[dict]) -> lis
              "warm-up, each loop in its own process; `present` is the plain TorchRL loop with the "
              "torch observation (the loop before the fused path), `torchrl` the same with the fused "
              "local view, `fused` the fast path (the default). These three are the same run, bit for bit; "
-             "`sparse` is `fused` with `first_layer=sparse` (the same maths in another rounding).",
+             "`sparse` is `fused` with `first_layer=sparse` (the same maths in another rounding), "
+             "`bf16` is `fused` with `precision=bfloat16` (the hidden layers in bfloat16: "
+             "another rounding).",
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
     base = {(x["method"], x["threads"]): x for x in rows if x["kind"] == "present"}
     for x in rows:

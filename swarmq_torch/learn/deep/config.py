@@ -223,6 +223,13 @@ class DQNConfig(RunConfig):
     the same maths in another float32 rounding, so another run, reproducible on any CPU; the fused
     loop on CPU only, in training (evaluation runs the dense module on the same weights;
     docs/benchmarks.md, "The sparse first layer")."""
+    precision: str = checked("float32", Choice(choices=("float32", "bfloat16")))
+    """float32: every layer in float32 (the torchrl loop's run, bit for bit) | bfloat16: the fused
+    loop's hidden layers (acting and the TD loss) in bfloat16 on float32 weights, the output layer
+    in float32: another rounding, so another run, reproducible bit for bit on one machine; its
+    products 2-3 x faster on a CPU with bfloat16 instructions (this project's, AVX512-BF16; on one
+    without them torch emulates the type: not measured here). Evaluation runs the float32 module
+    on the same weights (docs/benchmarks.md, "bfloat16 hidden layers")."""
     collector: str = checked(
         "single", Choice(choices=("single", "multi-sync", "multi-async", "ray"))
     )
@@ -253,6 +260,16 @@ class DQNConfig(RunConfig):
         if self.task.kind != "form" or not self.task.revisit_window:
             raise _err("loop_escape", "counts an agent's returns over task.revisit_window moves "
                                       "(kind=form); give task.revisit_window > 0 too")  # fmt: skip
+
+    def _check_precision(self) -> None:
+        """A ``precision`` below float32 runs where its products are written; errors name it."""
+        if self.loop != "fused":
+            raise _err("precision", f"{self.precision} hidden layers run in the fused loop "
+                                    "(loop='fused'); TorchRL's MultiAgentMLP runs its "
+                                    "parameters' float32")  # fmt: skip
+        if self.first_layer != "dense":
+            raise _err("precision", f"{self.precision} hidden layers need first_layer='dense' "
+                                    "(the sparse first layer is a float32 kernel)")  # fmt: skip
 
     def __post_init__(self) -> None:
         validate_fields(self)
@@ -291,6 +308,8 @@ class DQNConfig(RunConfig):
             if not self.device.startswith("cpu"):
                 raise _err("first_layer", f"the sparse first layer is a CPU kernel; on "
                                           f"device={self.device!r} use first_layer='dense'")  # fmt: skip
+        if self.precision != "float32":
+            self._check_precision()
         if self.prioritized:
             _check_prioritized()
             if self.loop == "fused":

@@ -88,7 +88,7 @@ def collect(run) -> dict:
 def _acting_values(run) -> torch.Tensor:
     """``[B, K, A]`` the values the loop acts on: the network's, with the path prior (and its loop
     escape, ``DQNConfig.loop_escape``, on the env's revisit counts)."""
-    q = mlp_forward(run.online, run.shared, run.obs, run.sparse)
+    q = mlp_forward(run.online, run.shared, run.obs, run.sparse, hidden=run.hidden)
     if run.escape_prior is not None:
         return run.escape_prior(q, run.obs, run.env.revisits()[..., None])
     return _with_prior(run.prior, q, run.obs)
@@ -159,7 +159,7 @@ def _values(run, layers, obs: torch.Tensor, every: bool) -> torch.Tensor:
     """``obs [N, K, F]`` -> ``[N, K, M, A]``: each agent's own network on its observation
     (``M = 1``), or ``every`` network on every agent's observation (``M = K``, network ``m`` at
     ``[:, :, m]``)."""
-    q = mlp_forward(layers, run.shared, obs, run.sparse, every)
+    q = mlp_forward(layers, run.shared, obs, run.sparse, every, run.hidden)
     if not every:
         return _with_prior(run.value_prior, q, obs)[:, :, None, :]
     N, K = obs.shape[:2]

@@ -231,7 +231,7 @@ def _suffix(flat: dict, end: str) -> torch.Tensor:
 
 
 def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
-                every: bool = False) -> torch.Tensor:  # fmt: skip
+                every: bool = False, hidden: torch.dtype | None = None) -> torch.Tensor:  # fmt: skip
     """``MultiAgentMLP``'s forward (ReLU between layers) as plain tensor operations, bit for bit:
     one ``linear`` per layer when the agents share the network, one batched ``matmul`` over the
     agent dim (``[N, K, F]`` against ``[K, F, O]``) when each agent has its own (what the module's
@@ -241,7 +241,11 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
     ``every``: ``x [N, K, F]`` through every agent's network -> ``[N * K, K, A]`` (network ``m`` on
     agent ``k``'s row at ``[n * K + k, m]``). ``sparse``: the first layer on the nonzero inputs only
     (:mod:`~swarmq_torch.learn.deep.sparse_input`, ``DQNConfig.first_layer``): the same maths,
-    another rounding.
+    another rounding. ``hidden``: the dtype of the layers before the output layer
+    (``DQNConfig.precision``; None: the parameters' own): their inputs and parameters are cast to
+    it, and the output layer reads their ReLU in float32, so the values (and the argmax among
+    close ones) keep float32's resolution; the gradients reach the float32 parameters through the
+    casts (mixed precision: float32 master weights).
 
     Biases and ReLUs are applied in place (the same values as fresh tensors): in ``dqn-sie``'s
     every-network passes each activation is megabytes, and a fresh one per operation cost more in
@@ -249,14 +253,26 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
     activations network-major, ``[K, N, U]``, so each batched product reads contiguous rows; the
     result is a ``[N, K, A]`` view of it."""
     w, b = layers[0]
+    hidden = hidden if len(layers) > 1 else None  # one layer: it is the output layer
     if sparse:
         h = (sparse_first_layer(x, w, b, True, every) if shared
              else network_major_first_layer(x, w, b, every))  # fmt: skip
     else:
+        x, w, b = _cast(hidden, x, w, b)
         h = _layer(every_network(x) if every else x, w, b, shared, first=True)
-    for w, b in layers[1:]:
-        h = _layer(torch.relu_(h), w, b, shared)
+    for i, (w, b) in enumerate(layers[1:], 2):
+        h = torch.relu_(h)
+        if i < len(layers):
+            w, b = _cast(hidden, w, b)
+        elif hidden is not None:
+            h = h.float()
+        h = _layer(h, w, b, shared)
     return h if shared else h.transpose(-3, -2)
+
+
+def _cast(dtype: torch.dtype | None, *ts: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``ts`` in ``dtype`` (differentiable casts), or as they are when ``dtype`` is None."""
+    return ts if dtype is None else tuple(t.to(dtype) for t in ts)
 
 
 def _layer(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared: bool,

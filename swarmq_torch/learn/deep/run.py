@@ -145,6 +145,7 @@ class DeepRun:
             self.gamma = self.loss.value_estimator.gamma
             self.shared = cfg.spec.shared
             self.sparse = cfg.first_layer == "sparse"
+            self.hidden = {"float32": None, "bfloat16": torch.bfloat16}[cfg.precision]
             self.online = mlp_layers(self.value.module.params)
             self.target_layers = mlp_layers(self.loss.target_value_network_params)
             self.collector = None
