@@ -8,10 +8,12 @@ import torch
 from test_dqn import _weights, tiny
 
 from swarmq_torch.config import ConfigError
+from swarmq_torch.learn.deep import sparse_input
 from swarmq_torch.learn.deep.networks import mlp_forward
 from swarmq_torch.runs.lifecycle import train
 
 BF16 = torch.bfloat16
+needs_numba = pytest.mark.skipif(not sparse_input.AVAILABLE, reason="needs numba ([fast] extra)")
 
 
 def _net(shared: bool, K: int, sizes=(12, 16, 16, 4), seed=0):
@@ -77,20 +79,45 @@ def test_every_network_in_bfloat16_is_each_network_on_each_row():
         assert torch.allclose(every.reshape(4, K, K, -1)[:, :, m], rows, rtol=1e-2, atol=1e-2)
 
 
+@needs_numba
+@pytest.mark.parametrize("shared", [True, False])
+def test_with_the_sparse_first_layer_the_layers_after_it_are_bfloat16(shared):
+    """The sparse layer's float32 output, then the specification's bfloat16 and float32 layers."""
+    K = 3
+    layers = _net(shared, K)
+    x = torch.randint(0, 3, (5, K, 12)).float() * (torch.rand(5, K, 12) < 0.3)
+    out = mlp_forward(layers, shared, x, sparse=True, hidden=BF16)
+    w, b = layers[0]
+    first = (sparse_input.sparse_first_layer(x, w, b, True) if shared
+             else sparse_input.network_major_first_layer(x, w, b).transpose(0, 1))  # fmt: skip
+    (w2, b2), (w3, b3) = layers[1:]
+    h = torch.relu(first).to(BF16)
+    h = (torch.nn.functional.linear(h, w2.to(BF16), b2.to(BF16)) if shared
+         else torch.einsum("nkf,kof->nko", h, w2.to(BF16)) + b2.to(BF16))  # fmt: skip
+    h = torch.relu(h).float()
+    ref = (torch.nn.functional.linear(h, w3, b3) if shared
+           else torch.einsum("nkf,kof->nko", h, w3) + b3)  # fmt: skip
+    assert out.dtype == torch.float32
+    assert torch.allclose(out, ref, rtol=1e-2, atol=1e-2)
+    assert not torch.equal(out, mlp_forward(layers, shared, x, sparse=True))
+    out.sum().backward()
+    assert all(w.grad.dtype == torch.float32 and w.grad.abs().sum() > 0 for w, _ in layers)
+
+
 def test_bfloat16_is_refused_where_it_cannot_run():
     with pytest.raises(ConfigError, match="^precision: bfloat16 hidden layers run in the fused"):
         tiny(precision="bfloat16", loop="torchrl")
-    with pytest.raises(ConfigError, match="^precision: bfloat16 hidden layers need first_layer"):
-        tiny(precision="bfloat16", first_layer="sparse")
     with pytest.raises(ConfigError, match="^precision: got 'float16'"):
         tiny(precision="float16")
 
 
-@pytest.mark.parametrize("method", ["dqn-shared", "dqn", "dqn-se-max"])
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn", "dqn-se-max", "sparse"])
 def test_a_bfloat16_run_is_its_own_run_reproducibly(method):
     """Same seed, same weights; another rounding than the float32 run (the weights differ, close),
     the same episodes while acting is all random (epsilon 1: the rounding cannot flip an action)."""
     kw = dict(method=method, eval_maps=0, eps0=1.0, eps_min=1.0)
+    if method == "sparse":
+        kw.update(method="dqn-sie", first_layer="sparse")
     ra, rd = train(tiny(precision="bfloat16", **kw)), train(tiny(**kw))
     a, d = _weights(ra), _weights(rd)
     b = _weights(train(tiny(precision="bfloat16", **kw)))

@@ -507,7 +507,7 @@ def _dqn_md(rows: list[dict], large: dict | None, collection: list[dict]) -> lis
              "local view, `fused` the fast path (the default). These three are the same run, bit for bit; "
              "`sparse` is `fused` with `first_layer=sparse` (the same maths in another rounding), "
              "`bf16` is `fused` with `precision=bfloat16` (the hidden layers in bfloat16: "
-             "another rounding).",
+             "another rounding), `sparse-bf16` both.",
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
     base = {(x["method"], x["threads"]): x for x in rows if x["kind"] == "present"}
     for x in rows:

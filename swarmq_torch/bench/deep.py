@@ -1,13 +1,14 @@
 """``swarmq bench --only dqn``: the deep loop's cost, phase by phase, in one run.
 
-Five loops of the same config are measured side by side, each in its own process (so its peak RSS
+Six loops of the same config are measured side by side, each in its own process (so its peak RSS
 is its own): ``present``, the plain TorchRL loop with the torch observation (the loop as it was before
 the fused path; the baseline of the ratio), ``torchrl``, the plain TorchRL loop with the fused local
 view, and ``fused``, the fast path (the default). All three are the same run, bit for bit
 (``test_dqn.py::test_the_fused_loop_is_the_torchrl_loop``), so a ratio compares the same work.
 A fourth, ``sparse``, is the fused loop with ``first_layer="sparse"``: the same work in another
 rounding (another run, same maths); a fifth, ``bf16``, the fused loop with
-``precision="bfloat16"``: the hidden layers' products in bfloat16 (another run, another rounding).
+``precision="bfloat16"``: the hidden layers' products in bfloat16 (another run, another rounding),
+and a sixth, ``sparse-bf16``, both.
 
 Phases: the env's step (``env_step``, the observation excluded), the env's observation
 (``observation``), the policy (the value network and the exploration), replay writes and samples (a
@@ -30,6 +31,8 @@ LOOPS = {
     "fused": {"loop": "fused", "fast_obs": True},
     "sparse": {"loop": "fused", "fast_obs": True, "cfg": {"first_layer": "sparse"}},
     "bf16": {"loop": "fused", "fast_obs": True, "cfg": {"precision": "bfloat16"}},
+    "sparse-bf16": {"loop": "fused", "fast_obs": True,
+                    "cfg": {"first_layer": "sparse", "precision": "bfloat16"}},
 }
 
 

@@ -226,7 +226,8 @@ class DQNConfig(RunConfig):
     precision: str = checked("float32", Choice(choices=("float32", "bfloat16")))
     """float32: every layer in float32 (the torchrl loop's run, bit for bit) | bfloat16: the fused
     loop's hidden layers (acting and the TD loss) in bfloat16 on float32 weights, the output layer
-    in float32: another rounding, so another run, reproducible bit for bit on one machine; its
+    in float32 (with first_layer='sparse', whose kernel is float32, the layers after the first):
+    another rounding, so another run, reproducible bit for bit on one machine; its
     products 2-3 x faster on a CPU with bfloat16 instructions (this project's, AVX512-BF16; on one
     without them torch emulates the type: not measured here). Evaluation runs the float32 module
     on the same weights (docs/benchmarks.md, "bfloat16 hidden layers")."""
@@ -267,9 +268,6 @@ class DQNConfig(RunConfig):
             raise _err("precision", f"{self.precision} hidden layers run in the fused loop "
                                     "(loop='fused'); TorchRL's MultiAgentMLP runs its "
                                     "parameters' float32")  # fmt: skip
-        if self.first_layer != "dense":
-            raise _err("precision", f"{self.precision} hidden layers need first_layer='dense' "
-                                    "(the sparse first layer is a float32 kernel)")  # fmt: skip
 
     def __post_init__(self) -> None:
         validate_fields(self)

@@ -242,8 +242,8 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
     agent ``k``'s row at ``[n * K + k, m]``). ``sparse``: the first layer on the nonzero inputs only
     (:mod:`~swarmq_torch.learn.deep.sparse_input`, ``DQNConfig.first_layer``): the same maths,
     another rounding. ``hidden``: the dtype of the layers before the output layer
-    (``DQNConfig.precision``; None: the parameters' own): their inputs and parameters are cast to
-    it, and the output layer reads their ReLU in float32, so the values (and the argmax among
+    (``DQNConfig.precision``; None: the parameters' own; the sparse first layer stays float32):
+    their inputs and parameters are cast to it, and the output layer reads their ReLU in float32, so the values (and the argmax among
     close ones) keep float32's resolution; the gradients reach the float32 parameters through the
     casts (mixed precision: float32 master weights).
 
@@ -262,8 +262,8 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
         h = _layer(every_network(x) if every else x, w, b, shared, first=True)
     for i, (w, b) in enumerate(layers[1:], 2):
         h = torch.relu_(h)
-        if i < len(layers):
-            w, b = _cast(hidden, w, b)
+        if i < len(layers):  # the sparse first layer's output is float32: cast it here
+            h, w, b = _cast(hidden, h, w, b)
         elif hidden is not None:
             h = h.float()
         h = _layer(h, w, b, shared)
