@@ -74,7 +74,9 @@ def test_every_network_in_bfloat16_is_each_network_on_each_row():
     x = torch.randn(4, K, 12)
     every = mlp_forward(layers, False, x, every=True, hidden=BF16)  # [N * K, K, A]
     for m in range(K):
-        own = [(w[m : m + 1].expand(K, *w.shape[1:]), b[m : m + 1].expand(K, -1)) for w, b in layers]
+        own = [
+            (w[m : m + 1].expand(K, *w.shape[1:]), b[m : m + 1].expand(K, -1)) for w, b in layers
+        ]
         rows = mlp_forward(own, False, x, hidden=BF16)  # network m on every agent's row
         assert torch.allclose(every.reshape(4, K, K, -1)[:, :, m], rows, rtol=1e-2, atol=1e-2)
 

@@ -31,8 +31,11 @@ LOOPS = {
     "fused": {"loop": "fused", "fast_obs": True},
     "sparse": {"loop": "fused", "fast_obs": True, "cfg": {"first_layer": "sparse"}},
     "bf16": {"loop": "fused", "fast_obs": True, "cfg": {"precision": "bfloat16"}},
-    "sparse-bf16": {"loop": "fused", "fast_obs": True,
-                    "cfg": {"first_layer": "sparse", "precision": "bfloat16"}},
+    "sparse-bf16": {
+        "loop": "fused",
+        "fast_obs": True,
+        "cfg": {"first_layer": "sparse", "precision": "bfloat16"},
+    },
 }
 
 
