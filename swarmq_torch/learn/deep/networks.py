@@ -243,9 +243,9 @@ def mlp_forward(layers, shared: bool, x: torch.Tensor, sparse: bool = False,
     (:mod:`~swarmq_torch.learn.deep.sparse_input`, ``DQNConfig.first_layer``): the same maths,
     another rounding. ``hidden``: the dtype of the layers before the output layer
     (``DQNConfig.precision``; None: the parameters' own; the sparse first layer stays float32):
-    their inputs and parameters are cast to it, and the output layer reads their ReLU in float32, so the values (and the argmax among
-    close ones) keep float32's resolution; the gradients reach the float32 parameters through the
-    casts (mixed precision: float32 master weights).
+    their inputs and parameters are cast to it, and the output layer reads their ReLU in
+    float32, so the values (and the argmax among close ones) keep float32's resolution; the
+    gradients reach the float32 parameters through the casts (float32 master weights).
 
     Biases and ReLUs are applied in place (the same values as fresh tensors): in ``dqn-sie``'s
     every-network passes each activation is megabytes, and a fresh one per operation cost more in
