@@ -227,10 +227,11 @@ class DQNConfig(RunConfig):
     """float32: every layer in float32 (the torchrl loop's run, bit for bit) | bfloat16: the fused
     loop's hidden layers (acting and the TD loss) in bfloat16 on float32 weights, the output layer
     in float32 (with first_layer='sparse', whose kernel is float32, the layers after the first):
-    another rounding, so another run, reproducible bit for bit on one machine; its
-    products 2-3 x faster on a CPU with bfloat16 instructions (this project's, AVX512-BF16; on one
-    without them torch emulates the type: not measured here). Evaluation runs the float32 module
-    on the same weights (docs/benchmarks.md, "bfloat16 hidden layers")."""
+    another rounding, so another run, reproducible bit for bit on one machine; its products
+    about 2.2 x faster on a CPU with bfloat16 instructions (this project's, AVX512-BF16;
+    scripts/bf16_products.py; on one without them torch emulates the type: not measured here).
+    Evaluation runs the float32 module on the same weights (docs/benchmarks.md, "bfloat16 hidden
+    layers")."""
     collector: str = checked(
         "single", Choice(choices=("single", "multi-sync", "multi-async", "ray"))
     )
