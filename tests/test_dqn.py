@@ -86,9 +86,10 @@ def test_loss_is_the_hand_computed_double_dqn_td_error(shared):
     torch.testing.assert_close(got, (q - target) ** 2, rtol=1e-5, atol=1e-6)
 
 
-def _hand_loss(run, batch, every: bool, pooled: bool) -> torch.Tensor:
+def _hand_loss(run, batch, every: bool, pooled: bool, weight: float = 1.0) -> torch.Tensor:
     """``[N, K]`` the loss of the sharing rules, one network and one agent at a time, from the
-    TorchRL module (the online one, and a copy holding the target weights)."""
+    TorchRL module (the online one, and a copy holding the target weights); ``weight``: the max's
+    weight against each network's own value (``max_weight``)."""
     import copy
 
     from swarmq_torch.learn.deep.networks import mlp_layers
@@ -113,9 +114,10 @@ def _hand_loss(run, batch, every: bool, pooled: bool) -> torch.Tensor:
                 pick = torch.stack([net(online, nxt[:, j], i) for i in range(K)]).amax(0)
             losses = []
             for m in range(K) if every else [j]:
-                if not pooled:
-                    q_star, pick = net(target, nxt[:, j], m), net(online, nxt[:, j], m)
-                v = q_star.gather(-1, pick.argmax(-1, keepdim=True))[:, 0]
+                q_m, pick_m = net(target, nxt[:, j], m), net(online, nxt[:, j], m)
+                v_m = q_m.gather(-1, pick_m.argmax(-1, keepdim=True))[:, 0]
+                v = q_star.gather(-1, pick.argmax(-1, keepdim=True))[:, 0] if pooled else v_m
+                v = (1 - weight) * v_m + weight * v
                 y = batch["reward"][:, j] + run.gamma * (~batch["next_terminated"][:, j]) * v
                 pred = net(online, obs[:, j], m).gather(-1, batch["action"][:, j, None])[:, 0]
                 losses.append(torch.nn.functional.smooth_l1_loss(pred, y, reduction="none"))
@@ -157,6 +159,56 @@ def test_the_loss_side_sharing_rules_are_their_hand_computed_targets(method):
     loss = got.sum()
     loss.backward()  # the gradient reaches every network
     assert all(float(w.grad[k].abs().sum()) > 0 for w, _ in run.online for k in range(K))
+
+
+@pytest.mark.parametrize("method", ["dqn-se-max", "dqn-se-max-late"])
+def test_the_weight_of_the_max_blends_each_networks_own_value_with_the_max(method):
+    """``max_weight`` lambda: network m's next value is ``(1 - lambda) v_m + lambda v_max`` (the
+    hand-computed loss); 0 is dqn-se's loss, exactly, and 1 the max alone."""
+    from swarmq_torch.learn.deep import fused
+
+    task = {"world": {"width": 8, "height": 8, "agents": 3}}
+    runs = {w: DeepRun(tiny(method=method, task=task, max_weight=w)) for w in (0.0, 0.3, 1.0)}
+    se = DeepRun(tiny(method="dqn-se", task=task))
+    for run in (*runs.values(), se):
+        run.counters.frames = run.cfg.eps_frames  # the late max has started
+        with torch.no_grad():  # online and target networks that differ, the same in every run
+            torch.manual_seed(3)
+            for w, _ in run.online:
+                w.add_(torch.randn_like(w) * 0.3)
+    batch = _loss_batch(5, se.K, se.env.obs_size, seed=4)
+    got = {w: fused.td_loss(run, batch) for w, run in runs.items()}
+    torch.testing.assert_close(got[0.3], _hand_loss(runs[0.3], batch, True, True, 0.3),
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+    assert torch.equal(got[0.0], fused.td_loss(se, batch))
+    assert not torch.allclose(got[0.3], got[0.0]) and not torch.allclose(got[0.3], got[1.0])
+
+
+def test_a_weight_of_the_max_trains_dqn_se_bit_for_bit_at_zero():
+    """A run's collections and updates: dqn-sie at max_weight 0 gives dqn-se's weights, tensor
+    for tensor (and at 1, its own)."""
+    task = {"world": {"width": 8, "height": 8, "agents": 3}}
+    cfgs = [tiny(method="dqn-sie", max_weight=w, task=task) for w in (0.0, 1.0)]
+    weights = []
+    for cfg in [*cfgs, tiny(method="dqn-se", task=task)]:
+        run = DeepRun(cfg)
+        for _ in range(2):
+            batch = next(run.batches())
+            run.store(batch)
+            run.learn(run.replay.sample())
+        weights.append([w.detach().clone() for w, _ in run.online])
+    zero, one, se = weights
+    assert all(torch.equal(a, b) for a, b in zip(zero, se))
+    assert not all(torch.equal(a, b) for a, b in zip(one, se))
+
+
+@pytest.mark.parametrize("method", ["dqn", "dqn-shared", "dqn-se", "dqn-sie-target",
+                                    "dqn-sie-distill"])  # fmt: skip
+def test_a_weight_of_the_max_is_refused_where_there_is_no_max_to_weigh(method):
+    with pytest.raises(ConfigError, match="^max_weight"):
+        tiny(method=method, max_weight=0.5)
+    with pytest.raises(ConfigError, match="^max_weight"):
+        tiny(method="dqn-sie", max_weight=1.5)
 
 
 def test_the_late_max_is_dqn_se_before_epsilons_floor_and_dqn_se_max_from_it():

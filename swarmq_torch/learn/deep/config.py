@@ -172,6 +172,12 @@ class DQNConfig(RunConfig):
     """acting: the prior biases the choice of action only; Q is learned by the plain TD rule (HAQL)
     | values: the prior is part of the values, in the TD target and the loss too (the network
     learns ``Q - xi * target_step``: a skip connection of fixed weight)."""
+    max_weight: float = checked(1.0, Float(0.0, 1.0))
+    """lambda, the weight of Eq. 6's max in the TD target of a method with the max and shared
+    experience (dqn-sie, dqn-se-max, dqn-se-max-late): network ``m``'s next value is ``(1 -
+    lambda) * v_m + lambda * v_max``, ``v_m`` its own double-DQN value (dqn-se's) and ``v_max``
+    the max over the networks' (the action picked by the max over the online ones). 1: the max
+    alone (every recorded run); 0: dqn-se's target (docs/dqn.md, "The weight of the max")."""
     loop_escape: float = checked(0.0, Float(0.0, 1e3))
     """The loop escape in training (``swarmq evaluate --loop-escape`` is its evaluation form): an
     agent back on a cell it left ``n`` times in its last ``task.revisit_window`` moves acts with the
@@ -263,6 +269,14 @@ class DQNConfig(RunConfig):
             raise _err("loop_escape", "counts an agent's returns over task.revisit_window moves "
                                       "(kind=form); give task.revisit_window > 0 too")  # fmt: skip
 
+    def _check_max_weight(self) -> None:
+        """A ``max_weight`` below 1 blends a max that the method has; errors name the field."""
+        spec = self.spec
+        if spec.target != "max" or spec.experience != "all":
+            raise _err("max_weight", f"{self.max_weight} weighs the max of a method with the max "
+                                     "and shared experience (dqn-sie, dqn-se-max, "
+                                     f"dqn-se-max-late); method {self.method!r} has none")  # fmt: skip
+
     def _check_precision(self) -> None:
         """A ``precision`` below float32 runs where its products are written; errors name it."""
         if self.loop != "fused":
@@ -309,6 +323,8 @@ class DQNConfig(RunConfig):
                                           f"device={self.device!r} use first_layer='dense'")  # fmt: skip
         if self.precision != "float32":
             self._check_precision()
+        if self.max_weight != 1.0:
+            self._check_max_weight()
         if self.prioritized:
             _check_prioritized()
             if self.loop == "fused":

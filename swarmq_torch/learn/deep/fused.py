@@ -122,8 +122,9 @@ def anneal(egreedy, frames: int) -> None:
 def td_loss(run, batch: dict) -> torch.Tensor:
     """``[N, K]`` per-agent TD losses of a sampled batch, as ``DQNLoss`` computes them; with the
     method's sharing in the loss (``DeepSpec.target``, ``DeepSpec.experience``), the max over the
-    agents' target networks in the target, and every network on every agent's transition (each
-    agent's loss then the mean over the networks)."""
+    agents' target networks in the target (weighed against each network's own value by
+    ``DQNConfig.max_weight``), and every network on every agent's transition (each agent's loss
+    then the mean over the networks)."""
     cfg, spec = run.cfg, run.cfg.spec
     every = spec.experience == "all"
     q = _values(run, run.online, batch["observation"], every)  # [N, K, M, A]
@@ -134,16 +135,18 @@ def td_loss(run, batch: dict) -> torch.Tensor:
         pooled = spec.pools(run.counters.frames, cfg.eps_frames)
         next_q = _values(run, run.target_layers, nxt, every or pooled)
         pick = _values(run, run.online, nxt, every or pooled) if cfg.double_dqn else next_q
+        # The env's action_mask also pins an agent on its target to action 0; such an agent is
+        # terminated, so its target never reads the next value, and the moves' legality is all
+        # the target needs (the same target as TorchRL's loss on the stored masks, tested).
+        legal = (run.env.legal_actions(batch["map"].long(), batch["next_pos"])
+                 if cfg.action_mask else None)  # fmt: skip
+        w = cfg.max_weight
+        own = _next_value(next_q, pick, legal) if pooled and w < 1 else None  # [N, K, M]
         if pooled:  # Eq. 6 before the update: every network's best estimate, for every network
             next_q, pick = agent_max(next_q, dim=2), agent_max(pick, dim=2)
-        if cfg.action_mask:
-            # The env's action_mask also pins an agent on its target to action 0; such an agent is
-            # terminated, so its target never reads the next value, and the moves' legality is all
-            # the target needs (the same target as TorchRL's loss on the stored masks, tested).
-            legal = run.env.legal_actions(batch["map"].long(), batch["next_pos"])
-            pick = _masked(pick, legal[..., None, :])
-        next_action = pick.argmax(-1, keepdim=True)
-        next_value = next_q.gather(-1, next_action).squeeze(-1)  # [N, K, M or 1]
+        next_value = _next_value(next_q, pick, legal)  # [N, K, M or 1]
+        if own is not None:
+            next_value = (1 - w) * own + w * next_value
         reward = batch["reward"][..., None]
         not_terminated = (~batch["next_terminated"][..., None]).int()
         target = reward + run.gamma * not_terminated * next_value
@@ -153,6 +156,14 @@ def td_loss(run, batch: dict) -> torch.Tensor:
     else:
         td = F.smooth_l1_loss(pred, target, reduction="none")
     return td.squeeze(-1) if td.shape[-1] == 1 else td.mean(-1)
+
+
+def _next_value(next_q: torch.Tensor, pick: torch.Tensor, legal: torch.Tensor | None):
+    """``[N, K, M]`` double DQN's next value: ``next_q [N, K, M, A]`` at the action ``pick``
+    ranks first among the ``legal [N, K, A]`` ones (None: all)."""
+    if legal is not None:
+        pick = _masked(pick, legal[..., None, :])
+    return next_q.gather(-1, pick.argmax(-1, keepdim=True)).squeeze(-1)
 
 
 def _values(run, layers, obs: torch.Tensor, every: bool) -> torch.Tensor:
