@@ -326,7 +326,7 @@ def cmd_bench(args) -> int:
     from swarmq_torch.bench import run_bench
 
     run_bench(args.out, quick=args.quick, exp1=args.exp1, device=args.device or "cpu",
-              worlds=args.worlds, smoke=args.smoke, only=args.only)  # fmt: skip
+              worlds=args.worlds, smoke=args.smoke, only=args.only, rounds=args.rounds)  # fmt: skip
     return 0
 
 
@@ -340,6 +340,16 @@ def _int_list(s):
     if any(v < 1 for v in vals):
         raise argparse.ArgumentTypeError(f"every number of worlds must be >= 1, got {s!r}")
     return ",".join(map(str, vals))
+
+
+def _rounds(s):
+    try:
+        n = int(s)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of rounds >= 1, got {s!r}")
+    return n
 
 
 # --------------------------------------------------------------------------- the parser
@@ -554,6 +564,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--only", choices=["startup", "env", "dqn"],
                    help="one part alone: startup (the README's main job, cold and warm), env "
                    "(FormationEnv) or dqn (the deep loop)")  # fmt: skip
+    b.add_argument("--rounds", type=_rounds, default=1,
+                   help="the deep loops measured this many times, in a rotated order each round "
+                   "(the table reports medians and each round's ratio; default 1)")  # fmt: skip
     b.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
     b.set_defaults(func=cmd_bench)
     return p

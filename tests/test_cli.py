@@ -151,6 +151,32 @@ def test_bench_smoke(tmp_path):
     assert (tmp_path / "bench.md").is_file()
 
 
+def test_the_deep_bench_pairs_each_round_with_its_own_present_loop():
+    """``bench --rounds R``: the loops run in a rotated order each round; a loop's ratio is its
+    frames/s over the present loop's of the same round, reported as the median over the rounds."""
+    from swarmq_torch.bench import _dqn_md
+    from swarmq_torch.bench.deep import PHASES, combine_rounds, rotated
+
+    assert [rotated(["a", "b", "c"], r) for r in range(4)] == [
+        ["a", "b", "c"], ["b", "c", "a"], ["c", "a", "b"], ["a", "b", "c"]]  # fmt: skip
+    fps = {("present", 0): 100.0, ("fused", 0): 300.0, ("present", 1): 50.0, ("fused", 1): 200.0,
+           ("present", 2): 80.0, ("fused", 2): 160.0}  # fmt: skip
+    phase = {"seconds": 1.0, "share": 0.5, "us_per_frame": 10.0}
+    rows = [{"method": "dqn-shared", "threads": 1, "kind": k, "round": r, "frames_per_s": v,
+             "agent_steps_per_s": 16 * v,
+             "phases": {**{p: phase for p in (*PHASES, "other")},
+                        "loss_update": dict(phase, us_per_frame=r)},
+             "peak_rss_mb": 500.0 + r, "replay_bytes_per_transition": 300.0, "checkpoint_mb": 4.0}
+            for (k, r), v in fps.items()]  # fmt: skip
+    out = {x["kind"]: x for x in combine_rounds(rows)}
+    assert out["fused"]["ratios"] == [3.0, 4.0, 2.0] and out["fused"]["ratio"] == 3.0
+    assert out["fused"]["frames_per_s"] == 200.0  # the median, not the ratio of medians (2.5)
+    assert out["present"]["ratio"] == 1.0 and out["fused"]["peak_rss_mb"] == 502.0
+    assert out["fused"]["phases"]["loss_update"]["us_per_frame"] == 1.0
+    md = "\n".join(_dqn_md(list(out.values()), None, []))
+    assert "3 rounds" in md and "| 3.00 (2.00-4.00) |" in md
+
+
 def test_world_command(tmp_path):
     p = swarmq(
         "world",
@@ -179,6 +205,7 @@ def test_world_command(tmp_path):
         (["train", "--set", "nonsense=1", "--out", "x"], "nonsense: unknown key"),
         (["train", "--agents", "30", "--episodes", "1", "--out", "x"], "formation"),
         (["bench", "--worlds", "1,x", "--out", "x"], "--worlds"),
+        (["bench", "--only", "dqn", "--rounds", "0", "--out", "x"], "--rounds"),
         (["reproduce", "exp9", "--out", "x"], "invalid choice"),
     ],
 )

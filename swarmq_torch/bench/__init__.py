@@ -251,6 +251,7 @@ def run_bench(
     worlds: str | None = None,
     smoke: bool = False,
     only: str | None = None,
+    rounds: int = 1,
 ) -> dict:
     import torch
 
@@ -344,13 +345,13 @@ def run_bench(
             )
     dqn_rows, dqn_collection, dqn_large = [], [], None
     if only in (None, "dqn") and not smoke:
-        from swarmq_torch.bench.deep import LOOPS
+        from swarmq_torch.bench.deep import LOOPS, combine_rounds, rotated
 
         for th in thread_opts:
             for m in ("dqn-shared", "dqn"):
-                for kind in LOOPS:
+                for rnd, kind in [(i, k) for i in range(rounds) for k in rotated(list(LOOPS), i)]:
                     r = _sub({"kind": "dqn", "method": m, "loop": kind, "threads": th})
-                    dqn_rows.append(r)
+                    dqn_rows.append({**r, "round": rnd} if rounds > 1 else r)
                     print(f"{m:10s} {kind:8s} threads={th}: {r['frames_per_s']:8,.0f} frames/s, "
                           f"{r['agent_steps_per_s']:10,.0f} agent-steps/s, peak {r['peak_rss_mb']:.0f} "
                           f"MB, replay {r['replay_bytes_per_transition']:,.0f} B/transition, "
@@ -365,7 +366,8 @@ def run_bench(
               f"{dqn_large['peak_rss_mb']:.0f} MB (replay {dqn_large['replay_mb']:.0f} MB)", flush=True)  # fmt: skip
     result = {
         "machine": _machine(),
-        "dqn": dqn_rows,
+        "dqn": combine_rounds(dqn_rows) if rounds > 1 else dqn_rows,
+        "dqn_rounds": dqn_rows if rounds > 1 else None,
         "dqn_large": dqn_large,
         "dqn_collection": dqn_collection,
         "quick": quick,
@@ -495,6 +497,15 @@ def bench_md(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _rounds_md(rows: list[dict]) -> str:
+    """What a bench run of several rounds reports (nothing for one round)."""
+    if not rows or "ratios" not in rows[0]:
+        return ""
+    return (f" {rows[0]['rounds']} rounds, the loops in a rotated order each round: frames/s is the "
+            "median over the rounds, `x present` the median of each round's ratio to the same "
+            "round's present loop (lowest-highest in brackets), the phases their mean.")  # fmt: skip
+
+
 def _dqn_md(rows: list[dict], large: dict | None, collection: list[dict]) -> list[str]:
     from swarmq_torch.bench.deep import PHASES
 
@@ -507,13 +518,15 @@ def _dqn_md(rows: list[dict], large: dict | None, collection: list[dict]) -> lis
              "local view, `fused` the fast path (the default). These three are the same run, bit for bit; "
              "`sparse` is `fused` with `first_layer=sparse` (the same maths in another rounding), "
              "`bf16` is `fused` with `precision=bfloat16` (the hidden layers in bfloat16: "
-             "another rounding), `sparse-bf16` both.",
+             "another rounding), `sparse-bf16` both." + _rounds_md(rows),
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
     base = {(x["method"], x["threads"]): x for x in rows if x["kind"] == "present"}
     for x in rows:
         b = base[(x["method"], x["threads"])]["frames_per_s"]
+        ratio = (f"{x['ratio']:.2f} ({min(x['ratios']):.2f}-{max(x['ratios']):.2f})"
+                 if "ratios" in x else f"{x['frames_per_s'] / b:.2f}")  # fmt: skip
         lines.append(f"| {x['method']} | {x['threads']} | {x['kind']} | {x['frames_per_s']:,.0f} | "
-                     f"{x['agent_steps_per_s']:,.0f} | {x['frames_per_s'] / b:.2f} | "
+                     f"{x['agent_steps_per_s']:,.0f} | {ratio} | "
                      f"{x['peak_rss_mb']:.0f} | {x['replay_bytes_per_transition']:,.0f} | "
                      f"{x['checkpoint_mb']:.1f} |")  # fmt: skip
     cols = [*PHASES, "other"]

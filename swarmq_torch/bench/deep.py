@@ -39,6 +39,39 @@ LOOPS = {
 }
 
 
+def rotated(kinds: list[str], r: int) -> list[str]:
+    """The loops in round ``r``'s order, rotated by ``r``: no loop always runs first or last, so
+    the machine's drift over a bench run falls on every loop."""
+    i = r % len(kinds)
+    return kinds[i:] + kinds[:i]
+
+
+def combine_rounds(rows: list[dict]) -> list[dict]:
+    """Rows of several rounds (each with its ``round``) -> one row per method, threads and loop,
+    in first-seen order: the median frames/s and agent-steps/s over the rounds, ``ratios`` each
+    round's frames/s over the ``present`` loop's of the same round (``ratio`` their median), the
+    phases' mean, the largest peak RSS; the replay's bytes and the checkpoint are the same in
+    every round."""
+    import statistics
+
+    present = {(x["method"], x["threads"], x["round"]): x["frames_per_s"]
+               for x in rows if x["kind"] == "present"}  # fmt: skip
+    groups: dict[tuple, list[dict]] = {}
+    for x in rows:
+        groups.setdefault((x["method"], x["threads"], x["kind"]), []).append(x)
+    out = []
+    for xs in groups.values():
+        ratios = [x["frames_per_s"] / present[(x["method"], x["threads"], x["round"])] for x in xs]
+        phases = {p: {k: statistics.fmean(x["phases"][p][k] for x in xs) for k in xs[0]["phases"][p]}
+                  for p in xs[0]["phases"]}  # fmt: skip
+        out.append({**xs[0], "rounds": len(xs), "ratios": ratios, "ratio": statistics.median(ratios),
+                    "frames_per_s": statistics.median(x["frames_per_s"] for x in xs),
+                    "agent_steps_per_s": statistics.median(x["agent_steps_per_s"] for x in xs),
+                    "phases": phases, "peak_rss_mb": max(x["peak_rss_mb"] for x in xs)})  # fmt: skip
+        del out[-1]["round"]
+    return out
+
+
 class _Clock:
     """Seconds per phase, from wrapped calls (nested calls are not counted twice)."""
 
