@@ -50,8 +50,9 @@ def combine_rounds(rows: list[dict]) -> list[dict]:
     """Rows of several rounds (each with its ``round``) -> one row per method, threads and loop,
     in first-seen order: the median frames/s and agent-steps/s over the rounds, ``ratios`` each
     round's frames/s over the ``present`` loop's of the same round (``ratio`` their median), the
-    phases' mean, the largest peak RSS; the replay's bytes and the checkpoint are the same in
-    every round."""
+    phases' mean, the largest peak RSS; the other fields (the replay's bytes and the checkpoint,
+    the same in every round, and the seconds) are the first round's (``dqn_rounds`` in
+    bench.json keeps every round's row)."""
     import statistics
 
     present = {(x["method"], x["threads"], x["round"]): x["frames_per_s"]
