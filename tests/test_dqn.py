@@ -1320,3 +1320,89 @@ def test_the_give_way_rule_is_an_evaluation_option_of_masked_runs_under_blocking
         TrainConfig.from_dict({"task": {"agent_blocking": True, "give_way": 3}})
     assert e.value.field == "task.give_way"
     _refused_by_a_tabular_run(tmp_path, give_way=3)
+
+
+# --------------------------------------------------------------------------- cycled networks
+#: 4 agents on 2 networks: agents 0 and 2 on network 0, agents 1 and 3 on network 1.
+CYCLED = dict(networks=2, task={"world": dict(width=8, height=8, agents=4)})
+
+
+@pytest.mark.parametrize("method", ["dqn", "dqn-sie-distill"])
+def test_cycled_networks_train_the_same_in_the_fused_and_the_torchrl_loop(method):
+    """``networks=N`` below ``K``: TorchRL's ``MultiAgentMLP`` of N networks on the agents grouped
+    by N (``CycledMLP``) and the fused loop's plain products train the same weights, bit for bit,
+    and book the same episodes; the checkpoint holds N networks."""
+    kw = dict(method=method, frames=1024, learning_starts=128, distill_every=8, distill_steps=2,
+              eval_maps=2, **CYCLED)  # fmt: skip
+    a, b = train(tiny(loop="torchrl", **kw)), train(tiny(loop="fused", **kw))
+    wa, wb = _weights(a), _weights(b)
+    assert all(v.shape[0] == 2 for v in wa.values())
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a.run.counters.episodes == b.run.counters.episodes
+    assert b.run.state_dict()["value_agents"] == 2
+
+
+def test_as_many_networks_as_agents_is_the_run_with_one_per_agent():
+    """``networks=K`` builds and trains what ``networks=0`` does, bit for bit."""
+    kw = dict(method="dqn-se-max", frames=768, learning_starts=128, eval_maps=0,
+              task={"world": dict(width=8, height=8, agents=4)})  # fmt: skip
+    a, b = _weights(train(tiny(**kw))), _weights(train(tiny(networks=4, **kw)))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("method,every", [("dqn", False), ("dqn-se", True)])
+def test_a_cycled_network_learns_from_its_own_agents_or_with_shared_experience_from_all(
+    method, every
+):
+    """Agent ``k``'s values are network ``k mod N``'s on its own observation; its TD loss reaches
+    that network alone (``dqn``), or every network (shared experience); the max of ``dqn-sie``'s
+    target is over the N networks."""
+    from swarmq_torch.learn.deep import fused
+
+    run = DeepRun(tiny(method=method, frames=512, learning_starts=64, **CYCLED))
+    for data in run.batches():
+        run.store(data)
+        break
+    batch = run.replay.sample()
+    obs = batch["observation"]  # [M, 4, F]
+    q = fused._forward(run, run.online, obs)
+    for k in range(4):
+        own = [(w[k % 2 : k % 2 + 1], b[k % 2 : k % 2 + 1]) for w, b in run.online]
+        alone = fused.mlp_forward(own, False, obs[:, k : k + 1])[:, 0]
+        torch.testing.assert_close(q[:, k], alone, rtol=1e-5, atol=1e-6)
+    for k in range(4):
+        run.opt.zero_grad()
+        fused.td_loss(run, batch)[:, k].sum().backward()
+        w = run.online[0][0].grad  # [N, U, F]
+        touched = [bool(w[m].abs().sum() > 0) for m in range(2)]
+        assert touched == ([True, True] if every else [m == k % 2 for m in range(2)])
+    sie = DeepRun(tiny(method="dqn-sie", frames=512, learning_starts=64, **CYCLED))
+    q = fused._values(sie, sie.target_layers, batch["next_observation"], True)
+    assert q.shape[2] == 2 and fused.agent_max(q, dim=2).shape[2] == 1
+
+
+@pytest.mark.parametrize("kw,says", [(dict(method="dqn-shared", networks=2), "one network"),
+                                     (dict(method="dqn", networks=3), "divisor of 4")])  # fmt: skip
+def test_networks_that_cannot_cycle_are_refused_naming_the_field(kw, says):
+    with pytest.raises(ConfigError, match=says) as e:
+        tiny(task={"world": dict(width=8, height=8, agents=4)}, **kw)
+    assert e.value.field == "networks"
+
+
+def test_a_run_trained_on_cycled_networks_acts_cycled_on_any_agent_count(tmp_path):
+    """``swarmq evaluate`` of a run trained with ``networks=2`` on 4 agents: on 3-agent maps it
+    cycles without being asked (what ``--agent-networks cycle`` gives), on 2-agent maps it acts
+    with the 2 networks as they are."""
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    run = tmp_path / "run"
+    train(tiny(method="dqn-se", frames=512, eval_maps=0, **CYCLED), out=run)
+    three = tmp_path / "three"
+    three.mkdir()
+    (three / "m.txt").write_text("A......T\nA......T\nA......T\n")
+    plain, cyc = (evaluate_run(run, str(three), agent_networks=a) for a in ("own", "cycle"))
+    assert plain["per_map"] == cyc["per_map"] and len(plain["per_map"]) == 1
+    two = tmp_path / "two"
+    two.mkdir()
+    (two / "m.txt").write_text("A......T\nA......T\n")
+    assert len(evaluate_run(run, str(two))["per_map"]) == 1

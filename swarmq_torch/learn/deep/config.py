@@ -198,6 +198,13 @@ class DQNConfig(RunConfig):
     """Final exploration rate."""
     eps_frames: int = checked(400_000, Int(1))
     """Frames over which epsilon falls linearly from eps0 to eps_min."""
+    networks: int = checked(0, Int(0, 65536))
+    """N, the per-agent value networks of a method with one per agent (every method but
+    dqn-shared), cycled over the ``K`` agents: agent ``k`` acts with network ``k mod N`` and its
+    transitions train that network (with shared experience, every network trains on all of them
+    anyway). ``N`` must divide ``task.world.agents``; evaluation on maps of another agent count
+    cycles the same way. 0: one network per agent (``N = K``; every recorded run). docs/dqn.md,
+    "Training on 64 agents"."""
     hidden: int = checked(128, Int(1, 65536))
     """Units per hidden layer."""
     depth: int = checked(2, Int(1, 16))
@@ -277,6 +284,17 @@ class DQNConfig(RunConfig):
                                      "and shared experience (dqn-sie, dqn-se-max, "
                                      f"dqn-se-max-late); method {self.method!r} has none")  # fmt: skip
 
+    def _check_networks(self) -> None:
+        """``networks`` cycles per-agent networks over the agents; errors name the field."""
+        K = self.task.world.agents
+        if self.spec.shared:
+            raise _err("networks", f"{self.networks} per-agent networks; method {self.method!r} "
+                                   "has one network for all its agents")  # fmt: skip
+        if K % self.networks:
+            raise _err("networks", f"{self.networks} networks do not cycle evenly over the "
+                                   f"task's {K} agents (task.world.agents); give a divisor "
+                                   f"of {K}")  # fmt: skip
+
     def _check_precision(self) -> None:
         """A ``precision`` below float32 runs where its products are written; errors name it."""
         if self.loop != "fused":
@@ -325,6 +343,8 @@ class DQNConfig(RunConfig):
             self._check_precision()
         if self.max_weight != 1.0:
             self._check_max_weight()
+        if self.networks:
+            self._check_networks()
         if self.prioritized:
             _check_prioritized()
             if self.loop == "fused":

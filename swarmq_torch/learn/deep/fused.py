@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from swarmq_torch.learn.deep.networks import mlp_forward
+from swarmq_torch.learn.deep.networks import by_network, mlp_forward
 from swarmq_torch.learn.seam import agent_max
 
 
@@ -88,7 +88,7 @@ def collect(run) -> dict:
 def _acting_values(run) -> torch.Tensor:
     """``[B, K, A]`` the values the loop acts on: the network's, with the path prior (and its loop
     escape, ``DQNConfig.loop_escape``, on the env's revisit counts)."""
-    q = mlp_forward(run.online, run.shared, run.obs, run.sparse, hidden=run.hidden)
+    q = _forward(run, run.online, run.obs)
     if run.escape_prior is not None:
         return run.escape_prior(q, run.obs, run.env.revisits()[..., None])
     return _with_prior(run.prior, q, run.obs)
@@ -170,11 +170,21 @@ def _values(run, layers, obs: torch.Tensor, every: bool) -> torch.Tensor:
     """``obs [N, K, F]`` -> ``[N, K, M, A]``: each agent's own network on its observation
     (``M = 1``), or ``every`` network on every agent's observation (``M = K``, network ``m`` at
     ``[:, :, m]``)."""
-    q = mlp_forward(layers, run.shared, obs, run.sparse, every, run.hidden)
+    q = _forward(run, layers, obs, every)
     if not every:
         return _with_prior(run.value_prior, q, obs)[:, :, None, :]
     N, K = obs.shape[:2]
-    return _with_prior(run.value_prior, q.reshape(N, K, K, -1), obs[:, :, None, :])
+    return _with_prior(run.value_prior, q.reshape(N, K, run.n_networks, -1), obs[:, :, None, :])
+
+
+def _forward(run, layers, obs: torch.Tensor, every: bool = False) -> torch.Tensor:
+    """``mlp_forward`` of ``obs [*, K, F]``: ``[*, K, A]`` (``every``: ``[prod(*) * K, N, A]``),
+    the run's ``N`` per-agent networks cycled over its ``K`` agents where ``N < K``
+    (:func:`~swarmq_torch.learn.deep.networks.by_network`; the rows stay in agent order)."""
+    if run.shared or run.n_networks == obs.shape[-2]:
+        return mlp_forward(layers, run.shared, obs, run.sparse, every, run.hidden)
+    q = mlp_forward(layers, False, by_network(obs, run.n_networks), run.sparse, every, run.hidden)
+    return q if every else q.reshape(*obs.shape[:-1], -1)
 
 
 def _with_prior(prior, q: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:

@@ -43,15 +43,17 @@ REVISITS_KEY = ("agents", "revisits")
 
 
 def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth: int, device=None,
-                  n_actions: int = N_ACTIONS):  # fmt: skip
+                  n_actions: int = N_ACTIONS, networks: int | None = None):  # fmt: skip
     """``[*, K, F] -> [*, K, A]`` Q-values: ``K`` MLPs (or one, ``shared``) of ``depth`` hidden layers
-    of ``hidden`` units with ReLU."""
+    of ``hidden`` units with ReLU; ``networks`` (``N``, a divisor of ``K``; None: ``K``) MLPs cycled
+    over the agents (:func:`cycled_mlp`)."""
     from torchrl.modules import MultiAgentMLP
 
-    net = MultiAgentMLP(
+    cycled = networks is not None and networks != n_agents and not shared
+    net = (cycled_mlp() if cycled else MultiAgentMLP)(
         n_agent_inputs=n_inputs,
         n_agent_outputs=n_actions,
-        n_agents=n_agents,
+        n_agents=networks if cycled else n_agents,
         centralised=False,
         share_params=shared,
         depth=depth,
@@ -60,6 +62,41 @@ def value_network(n_inputs: int, n_agents: int, shared: bool, hidden: int, depth
         device=device,
     )
     return TensorDictModule(net, in_keys=[OBS_KEY], out_keys=[VALUE_KEY])
+
+
+def by_network(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``x [*, K, F]`` -> ``[prod(*) * K / n, n, F]``: agent ``k``'s row in network ``k mod n``'s
+    slot (agents ``q * n .. q * n + n - 1`` side by side), so ``n`` per-agent networks act on
+    ``K`` agents as if each group of ``n`` were a team of its own."""
+    return x.reshape(-1, n, x.shape[-1])
+
+
+_CYCLED = []
+
+
+def cycled_mlp():
+    """``CycledMLP``: a ``MultiAgentMLP`` of ``n_agents = N`` networks that takes ``[*, K, F]``
+    for any ``K`` divisible by ``N``, agent ``k`` through network ``k mod N``
+    (:func:`by_network`). Its parameters and their names are the plain ``MultiAgentMLP``'s, so a
+    checkpoint of ``N`` networks reads the same whatever ``K`` trained them. Made on first use
+    (TorchRL imports in seconds) and named in this module, so it pickles (for collector
+    workers)."""
+    if not _CYCLED:
+        from torchrl.modules import MultiAgentMLP
+
+        class CycledMLP(MultiAgentMLP):
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                return super().forward(by_network(x, self.n_agents)).reshape(*x.shape[:-1], -1)
+
+        CycledMLP.__module__, CycledMLP.__qualname__ = __name__, "CycledMLP"
+        _CYCLED.append(CycledMLP)
+    return _CYCLED[0]
+
+
+def __getattr__(name: str):
+    if name == "CycledMLP":
+        return cycled_mlp()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class PathPrior(torch.nn.Module):

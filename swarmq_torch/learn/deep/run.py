@@ -92,6 +92,8 @@ class DeepRun:
             device=self.device, seed=cfg.seed,
         )  # fmt: skip
         self.K = self.env.n_agents
+        #: The per-agent value networks (``DQNConfig.networks``; agent ``k`` on network ``k mod N``).
+        self.n_networks = cfg.networks or self.K
         self.shaper = (
             Shaping(self.env, cfg.shaping, cfg.gamma, self.device) if cfg.shaping else None
         )
@@ -107,7 +109,7 @@ class DeepRun:
         cfg, env = self.cfg, self.env
         spec = env.full_action_spec_unbatched
         self.value = value_network(env.obs_size, self.K, cfg.spec.shared, cfg.hidden,
-                                   cfg.depth, self.device, env.n_actions)  # fmt: skip
+                                   cfg.depth, self.device, env.n_actions, self.n_networks)  # fmt: skip
         self.prior = path_prior(cfg, env.obs_size)
         # The fused loop's acting prior with the loop escape (None: ``self.prior``); the policy
         # modules keep the plain prior, so the run's own held-out check acts without the escape.
@@ -268,7 +270,7 @@ class DeepRun:
         flat = obs[active][-cfg.distill_batch :]
         if flat.shape[0] == 0:  # every recent agent was already on its target
             return {"frames": c.frames, "observations": 0, "skipped": True}
-        out = share_max(self.value, self.share_opt, flat, self.K, cfg.distill_steps)
+        out = share_max(self.value, self.share_opt, flat, self.n_networks, cfg.distill_steps)
         out["frames"] = c.frames
         out["observations"] = int(flat.shape[0])
         c.shares.append(out)
@@ -280,7 +282,7 @@ class DeepRun:
             **{name: getattr(self, name).state_dict() for name in PARTS},
             # The trained network alone, for evaluation (its weights are also in the loss's state).
             "value": self.value.state_dict(),
-            "value_agents": self.K,
+            "value_agents": self.n_networks,
             "counters": self.counters.to_json(),
             "env": self.env.get_state(),
             "torch_rng": torch.get_rng_state(),

@@ -309,7 +309,8 @@ class LoadedPolicy:
         """The greedy (or ``epsilon``-greedy) policy for maps of ``world``'s shape under ``task``
         (default: the run's evaluation task). A run with one network per agent acts on maps of
         its own agent count, or on any with ``agent_networks="cycle"`` (agent ``k`` acting with
-        network ``k mod K``: :func:`cycle_networks`), ``"mean"`` or ``"max"`` (every agent acting
+        network ``k mod K``: :func:`cycle_networks`; the default of a run trained so,
+        ``DQNConfig.networks``), ``"mean"`` or ``"max"`` (every agent acting
         on all ``K`` networks' values, pooled: :class:`~.networks.PooledNetworks`). ``escape``: the
         path prior's loop escape (:class:`~.networks.PathPrior`; ``task.revisit_window`` set)."""
         cfg, task = self.config, task or eval_task(self.config)
@@ -322,7 +323,8 @@ class LoadedPolicy:
                                              f"network for all its agents")  # fmt: skip
             return greedy_policy(weights, cfg, n_inputs, K, epsilon, escape, agent_networks)
         if K != self.n_agents and not cfg.spec.shared:
-            if agent_networks != "cycle":
+            # A run trained with its networks cycled (DQNConfig.networks) acts the same way on any K.
+            if agent_networks != "cycle" and not cfg.networks:
                 raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per "
                                    f"agent for {self.n_agents} agents (dqn-shared runs take any K; "
                                    f"--agent-networks cycle gives agent k network k mod "
