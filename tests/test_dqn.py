@@ -1406,3 +1406,64 @@ def test_a_run_trained_on_cycled_networks_acts_cycled_on_any_agent_count(tmp_pat
     two.mkdir()
     (two / "m.txt").write_text("A......T\nA......T\n")
     assert len(evaluate_run(run, str(two))["per_map"]) == 1
+
+
+# --------------------------------------------------------------------------- warm starts
+def test_a_run_started_from_another_run_takes_its_networks_and_resumes_exactly(tmp_path):
+    """``init_from``: a 4-agent run on 2 cycled networks starts from a 2-agent run's 2 trained
+    networks, online and target alike; ``run.json`` names the source, a resume keeps the name and
+    ends where the whole run ends, and the run is not the one from a fresh network."""
+    from swarmq_torch.learn import registry
+    from swarmq_torch.learn.deep.networks import mlp_layers
+    from swarmq_torch.learn.deep.trainer import DeepTrainer
+    from swarmq_torch.runs.lifecycle import initialise
+
+    src = tmp_path / "src"
+    first = train(tiny(method="dqn-sie", frames=512, eval_maps=0), out=src)
+    cfg = tiny(method="dqn-sie", frames=768, eval_maps=0, learning_starts=64, init_from=str(src),
+               **CYCLED)  # fmt: skip
+    t = DeepTrainer(cfg)
+    info = initialise(t, cfg.init_from, registry.family_of(cfg))
+    want = _weights(first)
+    assert all(torch.equal(t.run.value.state_dict()[k], want[k]) for k in want)
+    target = mlp_layers(t.run.loss.target_value_network_params)
+    assert all(torch.equal(a, b) for pair, tpair in zip(t.run.online, target)
+               for a, b in zip(pair, tpair))  # fmt: skip
+    src_id = json.loads((src / "run.json").read_text())["run_id"]
+    assert info["run_id"] == src_id and info["method"] == "dqn-sie"
+    whole = train(cfg, out=tmp_path / "whole")
+    part = tmp_path / "part"
+    train(cfg, out=part, stop_after=3 * BATCH)
+    resumed = train(cfg, out=part, resume=True)
+    assert json.loads((part / "run.json").read_text())["initialised_from"]["run_id"] == src_id
+    a, b = _weights(whole), _weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    fresh = _weights(train(cfg.replace(init_from=None)))
+    assert not all(torch.equal(a[k], fresh[k]) for k in a)
+
+
+@pytest.mark.parametrize("case,says", [("missing", "no run folder"),
+                                       ("shared", "one shared network"),
+                                       ("networks", "2 per-agent networks"),
+                                       ("hidden", "does not fit"),
+                                       ("own", "own folder")])  # fmt: skip
+def test_a_warm_start_that_does_not_fit_is_refused_naming_the_field(tmp_path, case, says):
+    """``init_from`` names a run folder with a checkpoint of this run's networks; a missing
+    folder, a shared network for per-agent ones, another number of networks, another width, or
+    the run's own folder is refused before anything is written."""
+    src = tmp_path / "src"
+    train(tiny(method="dqn-shared" if case == "shared" else "dqn", frames=256, eval_maps=0,
+               learning_starts=64), out=src)  # fmt: skip
+    kw = {"missing": dict(init_from=str(tmp_path / "none")), "hidden": dict(hidden=16)}.get(
+        case, {}
+    )
+    if case == "networks":
+        kw = dict(networks=4, task={"world": dict(width=8, height=8, agents=4)})
+    cfg = tiny(method="dqn", frames=256, eval_maps=0, learning_starts=64,
+               **{"init_from": str(src), **kw})  # fmt: skip
+    out = src if case == "own" else tmp_path / "dst"
+    with pytest.raises(ConfigError, match=says) as e:
+        train(cfg, out=out, force=case == "own")
+    assert e.value.field == "init_from"
+    left = [p.name for p in (tmp_path / "dst").glob("*") if p.name != ".lock"] if out != src else []
+    assert left == [] and (src / "checkpoint.pt").is_file() and (src / "run.json").is_file()

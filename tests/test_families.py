@@ -395,3 +395,22 @@ def test_sql_sie_retrained_on_each_map_learns_there_and_reports_its_seconds(tmp_
         "episodes": 20,
         "seed": 1,
     }
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 6), st.integers(1, 30), st.integers(1, 7),
+       st.integers(0, 2**31 - 1))  # fmt: skip
+def test_the_flat_gather_is_the_three_index_gather(M, J, K, N, seed):
+    """``gather3``: ``D[i, j, k]`` on broadcast index tensors, the same values and shape, on
+    contiguous fields and (by the fallback) on a transposed view."""
+    import torch
+
+    gather3 = bounds.gather3
+    g = torch.Generator().manual_seed(seed)
+    D = torch.randint(0, 1000, (M, J, K), generator=g, dtype=torch.int32)
+    i = torch.randint(0, M, (N, 1, 1), generator=g)
+    j = torch.randint(0, J, (1, 3, 1), generator=g)
+    k = torch.randint(0, K, (N, 1, 2), generator=g)
+    assert torch.equal(gather3(D, i, j, k), D[i, j, k])
+    T = D.transpose(1, 2)  # [M, K, J], not contiguous
+    assert torch.equal(gather3(T, i, k.clamp(max=K - 1), j), T[i, k, j])

@@ -155,6 +155,25 @@ def _check_branch(branch_from, out, resume: bool) -> None:
         raise _err("branch_from", f"{src} is the run's own folder: resume continues it there")
 
 
+def initialise(trainer, path, family, own: Path | None = None) -> dict:
+    """A fresh run's warm start (``init_from``): the checkpoint of the run in ``path`` read and
+    checked as ``swarmq evaluate`` reads one, then handed to ``trainer.start_from``; returns what
+    ``run.json`` records of it. Errors name ``init_from``; ``own`` is the run's own folder."""
+    if not Path(path).is_dir():
+        raise _err("init_from", f"no run folder {path}")
+    if own is not None and Path(path).resolve() == own.resolve():
+        raise _err("init_from", f"{path} is the run's own folder")
+    try:
+        with RunFolder(path, "init_from") as src:
+            ck = src.checkpoint()
+    except (FileNotFoundError, ValueError) as e:
+        raise _err("init_from", f"{path}: {e}") from None
+    if registry.family_of(ck.config) is not family:
+        raise _err("init_from", f"{path} is a {ck.config.method} run, not a {family.name} one")
+    trainer.start_from(ck.payload, ck.config, ck.where)
+    return {"run_id": ck.run_id, "folder": str(src.path), "method": ck.config.method}
+
+
 class _Session:
     """One call of :func:`train`."""
 
@@ -225,7 +244,8 @@ class _Session:
         if resume:
             ck, self.run_id, _done = self._continued(folder)
             info = folder.run_info() or {}
-            self.info = {k: info[k] for k in ("branched_from",) if k in info}  # kept on resume
+            kept = ("branched_from", "initialised_from")
+            self.info = {k: info[k] for k in kept if k in info}  # kept on resume
         elif self.branch_from is not None:
             ck, parent = self._parent()
         trainer = family.load("trainer")(cfg)
@@ -244,6 +264,9 @@ class _Session:
             cfg.save(folder.path / "config.json")
             self.saved_at = trainer.done()
         else:
+            if getattr(cfg, "init_from", None) is not None:  # read before the folder is claimed
+                own = None if folder is None else folder.path
+                self.info = {"initialised_from": initialise(trainer, cfg.init_from, family, own)}
             if folder is not None and not resume:
                 self.run_id = folder.start(cfg, force)
             elif folder is not None:  # resumed before its first checkpoint: start it again

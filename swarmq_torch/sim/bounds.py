@@ -207,6 +207,16 @@ def assign_free_targets(field, pos, finished, taken, none: int = 0):
     return out
 
 
+def gather3(D: torch.Tensor, i: torch.Tensor, j: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """``D[i, j, k]`` of a 3-d ``D`` on broadcast index tensors, as one gather on the flat storage
+    (the same values; three advanced indices cost about 3x more, in the shaping of every
+    collected transition)."""
+    if not D.is_contiguous():
+        return D[i, j, k]
+    _, J, K = D.shape
+    return D.view(-1)[(i * J + j) * K + k]
+
+
 def path_distance(D: torch.Tensor, map_idx: torch.Tensor, cells: torch.Tensor, taken: torch.Tensor,
                   assigned: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
     """``[N, K, ...]`` float: the BFS distance (fields ``D`` ``[M, Kt, S]``, ``S`` where
@@ -218,13 +228,13 @@ def path_distance(D: torch.Tensor, map_idx: torch.Tensor, cells: torch.Tensor, t
     if assigned is None:
         flat = cells.reshape(N, -1).long()  # [N, C]
         j = torch.arange(Kt, device=cells.device)
-        d = D[map_idx[:, None, None], j[None, None, :], flat[:, :, None]].float()  # [N, C, Kt]
+        d = gather3(D, map_idx[:, None, None], j[None, None, :], flat[:, :, None]).float()
         d = d.masked_fill(taken[:, None, :] | (d >= S), float("inf"))
         return d.amin(-1).reshape(N, *cells.shape[1:])
     tail = (1,) * (cells.dim() - 2)  # the cells' dims after [N, K]
     a = assigned.long().reshape(*assigned.shape, *tail)
     m = map_idx.reshape(N, 1, *tail)
-    d = D[m, a.clamp(max=Kt - 1), cells.long()].float()
+    d = gather3(D, m, a.clamp(max=Kt - 1), cells.long()).float()
     return d.masked_fill((a >= Kt) | (d >= S), float("inf"))
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from swarmq_torch.config import (
     Bool,
     Choice,
+    FilePath,
     Float,
     Int,
     checked,
@@ -205,6 +206,15 @@ class DQNConfig(RunConfig):
     anyway). ``N`` must divide ``task.world.agents``; evaluation on maps of another agent count
     cycles the same way. 0: one network per agent (``N = K``; every recorded run). docs/dqn.md,
     "Training on 64 agents"."""
+    init_from: str | None = checked(None, FilePath(optional=True))
+    """A deep run folder whose trained value network this run starts from: a warm start (for
+    example on another map family or agent count). The online and the target network take its
+    weights; the optimiser, the replay and the counters start fresh. Its networks must be this
+    run's: one shared network, or the same number of per-agent ones (``networks``), of the same
+    observation size, ``hidden``, ``depth`` and actions (refused, naming the field; what the
+    observation's features mean is the user's to keep). Read when the run starts, not on resume
+    (the run's checkpoint holds its weights); ``run.json`` names the run (``initialised_from``).
+    None: a fresh network (docs/dqn.md, "Training on both agent counts")."""
     hidden: int = checked(128, Int(1, 65536))
     """Units per hidden layer."""
     depth: int = checked(2, Int(1, 16))

@@ -148,7 +148,7 @@ class DeepRun:
             self.shared = cfg.spec.shared
             self.sparse = cfg.first_layer == "sparse"
             self.hidden = {"float32": None, "bfloat16": torch.bfloat16}[cfg.precision]
-            self.online = mlp_layers(self.value.module.params)
+            self.online = self.online_layers()
             self.target_layers = mlp_layers(self.loss.target_value_network_params)
             self.collector = None
             return
@@ -275,6 +275,24 @@ class DeepRun:
         out["observations"] = int(flat.shape[0])
         c.shares.append(out)
         return out
+
+    def start_from(self, weights: dict) -> None:
+        """The online and the target network both take the value-network ``weights`` (a state
+        dict of this run's ``value``); ``ValueError`` where they do not fit."""
+        try:
+            self.value.load_state_dict(weights)
+        except RuntimeError as e:
+            raise ValueError(f"its value network does not fit this run's ({e})") from None
+        with torch.no_grad():
+            for (w, b), (tw, tb) in zip(
+                self.online_layers(), mlp_layers(self.loss.target_value_network_params)
+            ):
+                tw.copy_(w)
+                tb.copy_(b)
+
+    def online_layers(self) -> list:
+        """``[(weight, bias)]`` of the online network (the tensors the optimiser updates)."""
+        return mlp_layers(self.value.module.params)
 
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

@@ -88,6 +88,23 @@ class DeepTrainer:
         self.log_seconds = cfg.log_seconds
         self.parts: dict = {"build": time.perf_counter() - self.t0}
 
+    def start_from(self, d: dict, saved: DQNConfig, where: str) -> None:
+        """``DQNConfig.init_from``: the run starts from the trained value network of another deep
+        run's checkpoint payload ``d`` (its config ``saved``), refused, naming the field, where its
+        networks are not this run's."""
+        cfg, run = self.cfg, self.run
+        src = LoadedPolicy.from_payload(saved, d, None, where)
+        mine = "one shared network" if cfg.spec.shared else f"{run.n_networks} per-agent networks"
+        theirs = ("one shared network" if saved.spec.shared
+                  else f"{src.n_agents} per-agent networks")  # fmt: skip
+        if mine != theirs:
+            raise _err("init_from", f"{where}: a {saved.method} run of {theirs}; this "
+                                    f"{cfg.method} run has {mine}")  # fmt: skip
+        try:
+            run.start_from(src.weights)
+        except ValueError as e:
+            raise _err("init_from", f"{where}: {e}") from None
+
     @staticmethod
     def saved_done(payload: dict, where: str) -> int:
         """Frames a checkpoint's run has done (before validation)."""
