@@ -1467,3 +1467,18 @@ def test_a_warm_start_that_does_not_fit_is_refused_naming_the_field(tmp_path, ca
     assert e.value.field == "init_from"
     left = [p.name for p in (tmp_path / "dst").glob("*") if p.name != ".lock"] if out != src else []
     assert left == [] and (src / "checkpoint.pt").is_file() and (src / "run.json").is_file()
+
+
+def test_cycled_networks_pickle_for_collector_workers():
+    """A value network of N networks cycled over K agents pickles and acts the same after."""
+    import pickle
+
+    from swarmq_torch.learn.deep.networks import value_network
+
+    v = value_network(10, 4, False, 8, 2, networks=2)
+    td = TensorDict({("agents", "observation"): torch.rand(3, 4, 10)}, batch_size=[3])
+    w = pickle.loads(pickle.dumps(v))
+    assert type(w.module).__name__ == "CycledMLP" and w.module.n_agents == 2
+    assert torch.equal(
+        v(td.clone())["agents", "action_value"], w(td.clone())["agents", "action_value"]
+    )

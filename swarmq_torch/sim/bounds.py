@@ -210,7 +210,8 @@ def assign_free_targets(field, pos, finished, taken, none: int = 0):
 def gather3(D: torch.Tensor, i: torch.Tensor, j: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """``D[i, j, k]`` of a 3-d ``D`` on broadcast index tensors, as one gather on the flat storage:
     the same values, without torch's three-index advanced indexing, the slower path for the
-    shaping of every collected transition (the note of 2026-12-25 has the measurement)."""
+    shaping of every collected transition (the note of 2026-12-25 has the measurement). The
+    indices must be in range and not negative (as the env's cells, maps and targets are)."""
     if not D.is_contiguous():
         return D[i, j, k]
     _, J, K = D.shape
