@@ -1482,3 +1482,31 @@ def test_cycled_networks_pickle_for_collector_workers():
     assert torch.equal(
         v(td.clone())["agents", "action_value"], w(td.clone())["agents", "action_value"]
     )
+
+
+@pytest.mark.parametrize("method", ["dqn-shared", "dqn-se"])
+def test_value_scale_reads_the_networks_values_as_the_policy_computes_them(tmp_path, method):
+    """``scripts/value_scale.py``: the mean value and the action spread of a run's network (one
+    shared, or 2 networks cycled over 16 agents) on a family's first observations, as the run's
+    TorchRL policy values them."""
+    from swarmq_torch.envs.formation import FormationEnv
+    from swarmq_torch.learn.deep.trainer import LoadedPolicy, eval_task
+    from swarmq_torch.runs.folder import RunFolder
+    from swarmq_torch.sim.families import family_maps
+
+    _, scale = load_script("value_scale")
+    kw = {} if method == "dqn-shared" else CYCLED
+    train(
+        tiny(method=method, frames=256, learning_starts=128, eval_maps=0, **kw), out=tmp_path / "r"
+    )
+    got = scale.value_scale(str(tmp_path / "r"), "paper-layout:validation", 2)
+    with RunFolder(tmp_path / "r", "run") as f:
+        ck = f.checkpoint()
+    worlds = family_maps("paper-layout:validation", 2)
+    task = eval_task(ck.config, True)
+    env = FormationEnv.from_config(task, batch_size=2, worlds=worlds, resample_maps=False)
+    td = env.reset()
+    pol = LoadedPolicy.from_payload(ck.config, ck.payload, None, "test").policy(worlds[0], task=task)
+    q = pol(td)["agents", "action_value"]
+    assert got["value_mean"] == round(float(q.mean()), 3)
+    assert got["spread_max"] == round(float((q.amax(-1) - q.amin(-1)).max()), 3)
