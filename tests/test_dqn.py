@@ -1506,7 +1506,9 @@ def test_value_scale_reads_the_networks_values_as_the_policy_computes_them(tmp_p
     task = eval_task(ck.config, True)
     env = FormationEnv.from_config(task, batch_size=2, worlds=worlds, resample_maps=False)
     td = env.reset()
-    pol = LoadedPolicy.from_payload(ck.config, ck.payload, None, "test").policy(worlds[0], task=task)
+    pol = LoadedPolicy.from_payload(ck.config, ck.payload, None, "test").policy(
+        worlds[0], task=task
+    )
     q = pol(td)["agents", "action_value"]
     assert got["value_mean"] == round(float(q.mean()), 3)
     assert got["spread_max"] == round(float((q.amax(-1) - q.amin(-1)).max()), 3)
