@@ -18,7 +18,7 @@ import json
 import torch
 
 from swarmq_torch.envs.formation import FormationEnv
-from swarmq_torch.learn.deep.networks import cycle_networks, mlp_forward
+from swarmq_torch.learn.deep.networks import cycle_networks, mlp_forward, mlp_layers
 from swarmq_torch.learn.deep.trainer import eval_task
 from swarmq_torch.runs.folder import RunFolder
 from swarmq_torch.sim.families import family_maps
@@ -36,11 +36,8 @@ def value_scale(run: str, maps: str, n_maps: int) -> dict:
     weights = d["value"]
     if not cfg.spec.shared and d["value_agents"] != env.n_agents:
         weights = cycle_networks(weights, d["value_agents"], env.n_agents)
-    index = sorted({int(k.split(".")[-2]) for k in weights})
-    layers = [(weights[f"module.params.{i}.weight"], weights[f"module.params.{i}.bias"])
-              for i in index]  # fmt: skip
     with torch.no_grad():
-        q = mlp_forward(layers, cfg.spec.shared, obs)  # [B, K, A]
+        q = mlp_forward(mlp_layers(weights), cfg.spec.shared, obs)  # [B, K, A]
     spread = q.amax(-1) - q.amin(-1)
     return {"run": run, "maps": maps, "n_maps": len(worlds), "value_mean": round(float(q.mean()), 3),
             "spread_mean": round(float(spread.mean()), 3),

@@ -254,8 +254,10 @@ def greedy_policy(weights: dict, cfg, n_inputs: int, n_agents: int, epsilon: flo
 def mlp_layers(params) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``[(weight, bias)]`` of a ``MultiAgentMLP``'s linear layers, in order, from its parameters
     (a TensorDict keyed ``"0", "weight"``, ``"2", "weight"``, ...; its ``params``, or the target
-    copy a loss keeps). The tensors themselves, so in-place updates stay visible."""
-    flat = {".".join(k) if isinstance(k, tuple) else k: v for k, v in params.items(True, True)}
+    copy a loss keeps), or from a state dict of the value network (a checkpoint's ``value``). The
+    tensors themselves, so in-place updates stay visible."""
+    items = params.items() if isinstance(params, dict) else params.items(True, True)
+    flat = {".".join(k) if isinstance(k, tuple) else k: v for k, v in items}
     idx = sorted({int(k.split(".")[-2]) for k in flat})
     return [(flat[f"{i}.weight"] if f"{i}.weight" in flat else _suffix(flat, f"{i}.weight"),
              flat[f"{i}.bias"] if f"{i}.bias" in flat else _suffix(flat, f"{i}.bias"))
