@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from swarmq_torch.cli import main
 from swarmq_torch.config import field_checks
 from swarmq_torch.learn import registry
+from swarmq_torch.learn.deep.config import MixConfig
 from swarmq_torch.sim.dynamics import RewardScheme
 from swarmq_torch.sim.maps import MapDistribution
 from swarmq_torch.sim.task import TaskConfig
@@ -23,7 +24,7 @@ def _bad_fields(family) -> list[tuple[str, object]]:
     parts = [("", family.config), ("task.", TaskConfig), ("task.world.", WorldConfig),
              ("task.rewards.", RewardScheme)]  # fmt: skip
     if family is registry.DEEP:
-        parts.append(("task.maps.", MapDistribution))
+        parts += [("task.maps.", MapDistribution), ("mix.", MixConfig)]
     out = []
     for prefix, cls in parts:
         for name, chk in field_checks(cls).items():

@@ -15,7 +15,7 @@ from swarmq_torch.config import (
     load_file,
     parse_assignment,
 )
-from swarmq_torch.learn.deep.config import DQNConfig
+from swarmq_torch.learn.deep.config import DQNConfig, MixConfig
 from swarmq_torch.learn.tabular.config import TrainConfig, load_config
 from swarmq_torch.sim.dynamics import RewardScheme
 from swarmq_torch.sim.maps import MapDistribution
@@ -34,6 +34,7 @@ CLASSES = {
              "task.maps.{}"),
     "rewards": (RewardScheme, lambda n, v: TrainConfig.from_dict({"task": {"rewards": {n: v}}}),
                 "task.rewards.{}"),
+    "mix": (MixConfig, lambda n, v: DQNConfig.from_dict({"mix": {n: v}}), "mix.{}"),
 }  # fmt: skip
 
 

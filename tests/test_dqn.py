@@ -1512,3 +1512,93 @@ def test_value_scale_reads_the_networks_values_as_the_policy_computes_them(tmp_p
     q = pol(td)["agents", "action_value"]
     assert got["value_mean"] == round(float(q.mean()), 3)
     assert got["spread_max"] == round(float((q.amax(-1) - q.amin(-1)).max()), 3)
+
+
+# --------------------------------------------------------------------------- a second pool
+#: 2 agents in the task, a second pool of 4 (the 2 networks cycled over them), both 8 x 8.
+MIXED = dict(method="dqn-sie", frames=768, learning_starts=64, eval_maps=0, mix={"agents": 4})
+
+
+def test_a_second_pool_trains_the_same_networks_on_both_agent_counts_and_resumes_exactly(tmp_path):
+    """``mix``: the run steps worlds of 4 agents beside its worlds of 2, books their episodes
+    apart, writes their maps into ``maps.json``, is not the run without them, and stopped and
+    resumed is the run made whole."""
+    cfg = tiny(**MIXED)
+    whole = train(cfg, out=tmp_path / "whole")
+    run = whole.run
+    assert run.mix.K == 4 and run.K == 2 and run.mix.cfg.num_envs == 4  # 8 worlds x 2 / 4
+    assert len(run.mix.replay) == 768 // 8 * 4 and run.counters.mix_episodes
+    assert max(e[0] for e in run.counters.mix_episodes) <= 768 // 2
+    s = whole.summary()["mix"]
+    assert s["agents"] == 4 and s["frames"] == 384 and s["train_episodes"] > 0
+    maps = json.loads((tmp_path / "whole" / "maps.json").read_text())
+    assert maps["mix"]["world"]["agents"] == 4 and len(maps["mix"]["train_seeds"]) == 32
+    alone = _weights(train(cfg.replace({"mix.agents": 0})))
+    a = _weights(whole)
+    assert not all(torch.equal(a[k], alone[k]) for k in a)
+    part = tmp_path / "part"
+    train(cfg, out=part, stop_after=3 * BATCH)
+    resumed = train(cfg, out=part, resume=True)
+    b = _weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    for name in ("episodes.csv", "mix_episodes.csv"):
+        assert (tmp_path / "whole" / name).read_text() == (part / name).read_text()
+
+
+def test_a_gradient_step_with_a_second_pool_averages_over_both_batches_active_agents():
+    """One update's loss is the TD losses of the task's batch ``[N, 2]`` and of the second pool's
+    ``[N / 2, 4]`` summed over their active agents, over the count of both."""
+    from swarmq_torch.learn.deep import fused
+
+    run = DeepRun(tiny(**MIXED))
+    for data in run.batches():
+        run.store(data)
+        run.collect_mix()
+        break
+    torch.manual_seed(3)
+    one, two = run.sample()
+    assert one["observation"].shape[:2] == (16, 2) and two["observation"].shape[:2] == (8, 4)
+    with torch.no_grad():
+        td1, td2 = fused.td_loss(run, one), fused.td_loss(run.mix, two)
+        a1, a2 = ~one["terminated"], ~two["terminated"]
+        want = ((td1 * a1).sum() + (td2 * a2).sum()) / (a1.sum() + a2.sum())
+    assert run.learn(one, two) == pytest.approx(float(want), rel=1e-6)
+
+
+def test_a_run_with_a_second_pool_acts_cycled_on_its_agent_count(tmp_path):
+    """``swarmq evaluate`` of a run trained with a second pool of 4 agents on 2 networks acts on
+    maps of 4 agents without ``--agent-networks``."""
+    from swarmq_torch.runs.evaluation import evaluate_run
+
+    train(tiny(**{**MIXED, "frames": 256}), out=tmp_path / "run")
+    four = tmp_path / "four"
+    four.mkdir()
+    (four / "m.txt").write_text("A......T\nA......T\nA......T\nA......T\n")
+    got = evaluate_run(tmp_path / "run", str(four))
+    cycled = evaluate_run(tmp_path / "run", str(four), agent_networks="cycle")
+    assert got["per_map"] == cycled["per_map"] and len(got["per_map"]) == 1
+
+
+@pytest.mark.parametrize("kw,field,says", [
+    (dict(loop="torchrl", method="dqn"), "mix", "fused loop"),
+    (dict(method="dqn-sie-distill"), "mix", "distils"),
+    (dict(mix={"agents": 3}), "mix.agents", "cycle evenly"),
+    (dict(mix={"agents": 32}), "mix.num_envs", "whole number"),
+    (dict(mix={"agents": 4, "buffer_size": 2}), "mix.buffer_size", "cannot fill"),
+    (dict(mix={"agents": 4, "families": "no-such"}), "mix.families", "no map family"),
+])  # fmt: skip
+def test_a_second_pool_that_cannot_run_is_refused_naming_the_field(kw, field, says):
+    with pytest.raises(ConfigError, match=says) as e:
+        tiny(**{**MIXED, **kw})
+    assert e.value.field == field
+
+
+def test_a_checkpoint_written_before_the_second_pool_reads_its_counters():
+    """Counters saved without ``mix_episodes`` (before 2026-12-25's second pool) read back."""
+    from swarmq_torch.learn.deep.run import Counters
+
+    d = json.loads(Counters(frames=64).to_json())
+    del d["mix_episodes"]
+    assert Counters.from_json(json.dumps(d)).frames == 64
+    with pytest.raises(ValueError, match="counters"):
+        Counters.from_json(json.dumps({**d, "other": 1}))

@@ -12,16 +12,19 @@ from dataclasses import dataclass
 from swarmq_torch.config import (
     Bool,
     Choice,
+    ConfigBase,
+    ConfigError,
     FilePath,
     Float,
     Int,
+    Nested,
     checked,
     validate_fields,
 )
 from swarmq_torch.config import err as _err
 from swarmq_torch.learn.config import RunConfig, task_field
 from swarmq_torch.sim.dynamics import RewardScheme
-from swarmq_torch.sim.maps import MapDistribution
+from swarmq_torch.sim.maps import FamilyNames, MapDistribution
 from swarmq_torch.sim.task import TaskConfig
 
 
@@ -111,6 +114,38 @@ DEEP_RETIRED = {
     "share_period": "renamed distill_every, which counts the episodes of all worlds together "
     "(distill_every = the old share_period x num_envs)",
 }
+
+
+@dataclass
+class MixConfig(ConfigBase):
+    """A second training pool, of another agent count (and map family or size), that the run's
+    networks train on beside the task's own pool: its worlds are stepped and replayed beside the
+    task's, and every gradient step takes a batch of each (docs/dqn.md, "Training on both agent
+    counts in one run"). Each field left at None is the run's own."""
+
+    agents: int = checked(0, Int(0, 4096))
+    """K2, the agents of the second pool's worlds; 0: no second pool (every recorded run)."""
+    families: str | None = checked(None, FamilyNames(optional=True))
+    """The second pool's map families (``task.maps.families``'s form); None: the task's."""
+    width: int | None = checked(None, Int(1, 4096, optional=True))
+    """The second pool's grid width (``task.world.width``); None: the task's."""
+    height: int | None = checked(None, Int(1, 4096, optional=True))
+    """The second pool's grid height; None: the task's."""
+    roi_size: int | None = checked(None, Int(1, 4096, optional=True))
+    """The second pool's ROI side (``task.world.roi_size``); None: the task's."""
+    base_size: int | None = checked(None, Int(1, 4096, optional=True))
+    """The second pool's base side; None: the task's."""
+    num_envs: int | None = checked(None, Int(1, 4096, optional=True))
+    """Worlds of the second pool stepped together; None: ``num_envs * K / K2``, so both pools
+    give the same agent transitions per collection."""
+    batch_size: int | None = checked(None, Int(1, optional=True))
+    """World transitions of the second pool's replay in each gradient step; None:
+    ``batch_size * K / K2`` (the same agent rows as the task's batch)."""
+    buffer_size: int | None = checked(None, Int(1, optional=True))
+    """The second pool's replay capacity in world transitions; None: ``buffer_size * K / K2``."""
+
+    def __post_init__(self) -> None:
+        validate_fields(self)
 
 
 def deep_task() -> TaskConfig:
@@ -215,6 +250,11 @@ class DQNConfig(RunConfig):
     observation's features mean is the user's to keep). Read when the run starts, not on resume
     (the run's checkpoint holds its weights); ``run.json`` names the run (``initialised_from``).
     None: a fresh network (docs/dqn.md, "Training on both agent counts")."""
+    mix: MixConfig = checked(check=Nested(MixConfig, "mix fields", default=MixConfig),
+                             factory=MixConfig)  # fmt: skip
+    """A second training pool of another agent count (``mix.agents``, with its map family and
+    size), trained on by the same networks in the same run (``MixConfig``; the fused loop, kind
+    form). Default: none."""
     hidden: int = checked(128, Int(1, 65536))
     """Units per hidden layer."""
     depth: int = checked(2, Int(1, 16))
@@ -305,6 +345,58 @@ class DQNConfig(RunConfig):
                                    f"task's {K} agents (task.world.agents); give a divisor "
                                    f"of {K}")  # fmt: skip
 
+    def mix_task(self) -> TaskConfig:
+        """The task of the second pool (``mix``): the task with ``mix``'s world and families."""
+        m = self.mix
+        over = {"world.agents": m.agents}
+        for name in ("width", "height", "roi_size", "base_size"):
+            if getattr(m, name) is not None:
+                over[f"world.{name}"] = getattr(m, name)
+        if m.families is not None:
+            over["maps.families"] = m.families
+        try:
+            return self.task.replace(over)
+        except ConfigError as e:
+            raise _err("mix", f"its task does not build ({e})") from None
+
+    def mix_counts(self) -> tuple[int, int, int]:
+        """``(num_envs, batch_size, buffer_size)`` of the second pool (``mix``): its own, or the
+        task's scaled by ``K / K2`` (refused, naming the field, where that is no whole number)."""
+        m, K = self.mix, self.task.world.agents
+        out = []
+        for name in ("num_envs", "batch_size", "buffer_size"):
+            mine = getattr(m, name)
+            if mine is None:
+                whole = getattr(self, name) * K
+                if whole % m.agents or whole < m.agents:
+                    raise _err(f"mix.{name}", f"{name}={getattr(self, name)} x {K} agents is no "
+                                              f"whole number of worlds of {m.agents} agents; "
+                                              f"give mix.{name}")  # fmt: skip
+                mine = whole // m.agents
+            out.append(mine)
+        if out[2] < out[1]:
+            raise _err("mix.buffer_size", f"{out[2]} world transitions cannot fill a batch of "
+                                          f"mix.batch_size={out[1]}")  # fmt: skip
+        return out[0], out[1], out[2]
+
+    def _check_mix(self) -> None:
+        """A second pool (``mix``) runs in the fused loop on the task's networks; errors name
+        the field."""
+        K2 = self.mix.agents
+        if self.loop != "fused":
+            raise _err("mix", "a second training pool runs in the fused loop (loop='fused')")
+        if self.task.kind != "form":
+            raise _err("mix", "a second training pool is for kind=form")
+        if self.spec.sharing == "distill":
+            raise _err("mix", f"method {self.method!r} distils on its own replay only; a second "
+                              "pool is for the methods that share in the TD loss")  # fmt: skip
+        N = self.networks or self.task.world.agents
+        if not self.spec.shared and K2 % N:
+            raise _err("mix.agents", f"{K2} agents do not cycle evenly over the run's {N} "
+                                     "per-agent networks (networks, or task.world.agents)")  # fmt: skip
+        self.mix_task()
+        self.mix_counts()
+
     def _check_precision(self) -> None:
         """A ``precision`` below float32 runs where its products are written; errors name it."""
         if self.loop != "fused":
@@ -355,6 +447,8 @@ class DQNConfig(RunConfig):
             self._check_max_weight()
         if self.networks:
             self._check_networks()
+        if self.mix.agents:
+            self._check_mix()
         if self.prioritized:
             _check_prioritized()
             if self.loop == "fused":

@@ -26,12 +26,14 @@ def iterations(run: DeepRun):
     for data in run.batches():  # [num_envs, steps_per_batch] world transitions
         run.book(data)
         run.store(data)
+        if run.mix is not None:  # the second pool (DQNConfig.mix), at the same epsilon
+            run.collect_mix()
         c.frames += frames_per_batch
         run.anneal(frames_per_batch)
         t2 = time.perf_counter()
-        if c.frames >= cfg.learning_starts and len(run.replay) >= cfg.batch_size:
+        if run.learning_due():
             for _ in range(cfg.updates_per_batch):
-                c.losses.append(run.learn(run.replay.sample()))
+                c.losses.append(run.learn(*run.sample()))
         t3 = time.perf_counter()
         if run.share_due():
             run.share()

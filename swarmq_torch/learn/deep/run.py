@@ -10,6 +10,7 @@ same thread count: the same weights, bit for bit on CPU, in either loop.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 from dataclasses import dataclass, field
@@ -48,6 +49,8 @@ class Counters:
     episodes: list = field(default_factory=list)
     losses: list = field(default_factory=list)
     shares: list = field(default_factory=list)
+    #: ``episodes``' rows of the second pool's worlds (``DQNConfig.mix``), their frames its own.
+    mix_episodes: list = field(default_factory=list)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self))
@@ -56,7 +59,8 @@ class Counters:
     def from_json(cls, text: str) -> Counters:
         d = json.loads(text)
         names = {f.name for f in dataclasses.fields(cls)}
-        if not isinstance(d, dict) or set(d) != names:
+        # A checkpoint written before the second pool existed has no mix_episodes.
+        if not isinstance(d, dict) or not names - {"mix_episodes"} <= set(d) <= names:
             raise ValueError("counters: not the run's counters")
         return cls(**d)
 
@@ -100,6 +104,8 @@ class DeepRun:
         self._build_learner()
         self.counters = Counters(next_share=cfg.distill_every)
         self._build_collection()
+        #: The second pool (``DQNConfig.mix``; None: none), this run seen through another env.
+        self.mix = self._build_mix() if cfg.mix.agents else None
 
     def seed(self) -> None:
         """The run's seeding, in one place."""
@@ -163,6 +169,41 @@ class DeepRun:
             compile_policy=True if cfg.compile else None,
         )  # fmt: skip
 
+    def _build_mix(self) -> DeepRun:
+        """The second pool (``DQNConfig.mix``): a shallow copy of the run that shares its networks,
+        optimiser, epsilon and counters, with its own env, replay and shaping, so the fused loop's
+        collection and TD loss run on it unchanged."""
+        from swarmq_torch.config import err
+        from swarmq_torch.envs.formation import FormationEnv
+        from swarmq_torch.rng import GOLDEN, mix32
+
+        cfg = self.cfg
+        n_envs, batch, buffer = cfg.mix_counts()
+        part = copy.copy(self)
+        part.cfg = dataclasses.replace(cfg, task=cfg.mix_task(), num_envs=n_envs, batch_size=batch,
+                                       buffer_size=buffer, mix=type(cfg.mix)())  # fmt: skip
+        task = part.cfg.env_task()
+        try:
+            part.worlds = task.train_pool()
+        except ValueError as e:
+            raise err("mix", f"its training maps do not build ({e})") from None
+        part.env = FormationEnv.from_config(
+            task, batch_size=n_envs, worlds=part.worlds, resample_maps=True, device=self.device,
+            seed=int(mix32((cfg.seed ^ GOLDEN) & 0xFFFFFFFF)),  # its own stream of map draws
+        )  # fmt: skip
+        if part.env.obs_size != self.env.obs_size:
+            raise err("mix", f"its observations have {part.env.obs_size} features, the task's "
+                             f"{self.env.obs_size}: one network cannot read both")  # fmt: skip
+        part.K = part.env.n_agents
+        part.shaper = (
+            Shaping(part.env, cfg.shaping, cfg.gamma, self.device) if cfg.shaping else None
+        )
+        part.replay = CompactReplay(buffer, batch, part.env, len(part.worlds), self.device)
+        part.env.reset()
+        part.obs = part.env.observe()
+        part.mix = None
+        return part
+
     def close(self) -> None:
         if self.collector is not None:
             self.collector.shutdown()
@@ -183,6 +224,30 @@ class DeepRun:
 
     def book(self, data) -> int:
         """Record the episodes that ended in a collection ``[B, T]``; returns how many."""
+        return self._book(data, self.counters.episodes, self.counters.frames)
+
+    def collect_mix(self) -> None:
+        """One collection of the second pool (``DQNConfig.mix``), booked and stored."""
+        part, c = self.mix, self.counters
+        data = fused.collect(part)
+        # Its episodes are stamped with its own world steps (collections x its num_envs x steps).
+        part._book(data, c.mix_episodes, c.frames // self.cfg.num_envs * part.cfg.num_envs)
+        part.store(data)
+
+    def learning_due(self) -> bool:
+        """Whether the run has collected enough for gradient steps (each replay fills a batch)."""
+        ready = self.counters.frames >= self.cfg.learning_starts
+        ready = ready and len(self.replay) >= self.cfg.batch_size
+        return ready and (self.mix is None or len(self.mix.replay) >= self.mix.cfg.batch_size)
+
+    def sample(self) -> tuple:
+        """The batches of one gradient step: the replay's, and the second pool's where it has one."""
+        if self.mix is None:
+            return (self.replay.sample(),)
+        return self.replay.sample(), self.mix.replay.sample()
+
+    def _book(self, data, episodes: list, frames0: int) -> int:
+        """:meth:`book` into ``episodes``, with frames counted from ``frames0``."""
         if self.fused:
             done, steps = data["done"], data["next_step"]
             success, on = data["success"], data["on_targets"]
@@ -195,10 +260,10 @@ class DeepRun:
         B = done.shape[0]
         b, t = done.nonzero(as_tuple=True)
         steps, success, on = steps[b, t], success[b, t], on[b, t]
-        frames = self.counters.frames + (t + 1) * B
+        frames = frames0 + (t + 1) * B
         order = torch.argsort(frames * B + b)
         for i in order.tolist():
-            self.counters.episodes.append(
+            episodes.append(
                 [int(frames[i]), int(b[i]), int(steps[i]), int(bool(success[i])), int(on[i])]
             )
         return int(b.numel())
@@ -221,9 +286,10 @@ class DeepRun:
             self.shaper.apply(flat)
         self.replay.extend(flat)
 
-    def learn(self, batch) -> float:
+    def learn(self, batch, mix_batch=None) -> float:
         """One gradient step on a sampled batch: the per-agent TD losses averaged over the agents
-        still active (an agent on its target is frozen; its transitions hold nothing to learn)."""
+        still active (an agent on its target is frozen; its transitions hold nothing to learn),
+        with ``mix_batch`` of the second pool's replay (``DQNConfig.mix``) those of both batches."""
         if self.fused:
             td, active = fused.td_loss(self, batch), ~batch["terminated"]
         else:
@@ -232,7 +298,11 @@ class DeepRun:
         w = active.float()
         if self.cfg.prioritized:
             w = w * _importance_weights(batch).to(w.dtype)[:, None]
-        loss = (td * w).sum() / active.sum().clamp(min=1)
+        total, n = (td * w).sum(), active.sum()
+        if mix_batch is not None:
+            td2, active2 = fused.td_loss(self.mix, mix_batch), ~mix_batch["terminated"]
+            total, n = total + (td2 * active2.float()).sum(), n + active2.sum()
+        loss = total / n.clamp(min=1)
         self.opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.grad_clip)
@@ -305,6 +375,8 @@ class DeepRun:
             "env": self.env.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
+        if self.mix is not None:
+            d["mix"] = {"env": self.mix.env.get_state(), "replay": self.mix.replay.state_dict()}
         if self.collector is not None and self.cfg.collector == "single":
             # TorchRL's Collector keeps the observation of the next step in a private carrier,
             # and has no public way to restart from one: it is saved and restored as it is.
@@ -323,6 +395,11 @@ class DeepRun:
             elif self.cfg.collector == "single":
                 self.collector._carrier.update(d["carrier"])
             self.counters = Counters.from_json(d["counters"])
+            if self.mix is not None:
+                self.mix.replay.load_state_dict(d["mix"]["replay"])
+                self.mix.env.set_state(d["mix"]["env"])
+                self.mix.obs = self.mix.env.observe()
+                self.mix.counters = self.counters
             torch.set_rng_state(d["torch_rng"])
         except (KeyError, RuntimeError, TypeError, ValueError, AttributeError) as e:
             raise ValueError(f"does not match this run's networks, replay or env ({e})") from None

@@ -55,9 +55,12 @@ class DeepResult:
         return [line]
 
     def tables(self) -> dict[str, tuple[list, list]]:
-        rows = [[i, *e] for i, e in enumerate(self.run.counters.episodes)]
-        return {"episodes.csv": (["episode", "frames", "world", "team_steps", "success",
-                                  "on_targets"], rows)}  # fmt: skip
+        head = ["episode", "frames", "world", "team_steps", "success", "on_targets"]
+        c = self.run.counters
+        out = {"episodes.csv": (head, [[i, *e] for i, e in enumerate(c.episodes)])}
+        if self.run.mix is not None:  # the second pool's (DQNConfig.mix), in its own frames
+            out["mix_episodes.csv"] = (head, [[i, *e] for i, e in enumerate(c.mix_episodes)])
+        return out
 
     def curve(self) -> dict | None:
         ep = self.run.counters.episodes
@@ -139,7 +142,10 @@ class DeepTrainer:
                 f"{r['team_steps']:.1f} success {r['success']:.2f}")  # fmt: skip
 
     def state_dict(self) -> dict:
-        return {**self.run.state_dict(), "pool_hash": worlds_hash(pool_worlds(self.run.worlds))}
+        d = {**self.run.state_dict(), "pool_hash": worlds_hash(pool_worlds(self.run.worlds))}
+        if self.run.mix is not None:
+            d["mix_pool_hash"] = worlds_hash(pool_worlds(self.run.mix.worlds))
+        return d
 
     def load_state_dict(self, d: dict, saved: DQNConfig, where: str) -> None:
         """Restore a checkpoint's payload, checked first: the training pool its config builds, every
@@ -147,6 +153,10 @@ class DeepTrainer:
         if d.get("pool_hash") != worlds_hash(pool_worlds(self.run.worlds)):
             raise ValueError(f"{where}: its training maps differ from the ones its config builds "
                              "(an edited config?)")  # fmt: skip
+        mix = self.run.mix
+        if mix is not None and d.get("mix_pool_hash") != worlds_hash(pool_worlds(mix.worlds)):
+            raise ValueError(f"{where}: its second pool's training maps (mix) differ from the "
+                             "ones its config builds")  # fmt: skip
         _check_finite(d, where)
         try:
             self.run.load_state_dict(d)
@@ -197,6 +207,12 @@ class DeepTrainer:
             "heldout": ev,
             "timings": {"parts": self.parts},
         }
+        if run.mix is not None:
+            m = run.mix
+            mix_frames = c.frames // cfg.num_envs * m.cfg.num_envs
+            summary["mix"] = {"agents": m.K, "frames": mix_frames, "agent_steps": mix_frames * m.K,
+                              "train_episodes": len(c.mix_episodes),
+                              "recent_training": recent(run, episodes=c.mix_episodes)}  # fmt: skip
         return DeepResult(cfg, summary, run.value, run)
 
 
@@ -214,6 +230,10 @@ def start_files(cfg: DQNConfig) -> dict[str, str]:
         "heldout_density": list(task.maps.heldout_range()),
         "rule": "train seeds lie in [0, 2**31), held-out seeds in [2**31, 2**32) (sim/maps.py)",
     }
+    if cfg.mix.agents:  # the second pool's maps (DQNConfig.mix)
+        mix = cfg.mix_task()
+        d["mix"] = {"distribution": mix.maps.to_dict(), "world": mix.world.to_dict(),
+                    "train_seeds": [pool_seed(mix.maps, i) for i in range(mix.maps.n_train)]}  # fmt: skip
     if task.kind == "move":
         seeds = lambda pool: [int(w.seed) for w in pool_worlds(pool)]  # noqa: E731
         d["train_seeds"] = seeds(task.train_pool())
@@ -243,9 +263,10 @@ def same_start_file(name: str, saved: str, text: str) -> bool:
     return a == b
 
 
-def recent(run: DeepRun, n: int = RECENT) -> dict:
-    """Mean team steps, success and agents on targets of the last ``n`` training episodes."""
-    ep = run.counters.episodes[-n:]
+def recent(run: DeepRun, n: int = RECENT, episodes: list | None = None) -> dict:
+    """Mean team steps, success and agents on targets of the last ``n`` training episodes (of
+    ``episodes``; default the run's)."""
+    ep = (run.counters.episodes if episodes is None else episodes)[-n:]
     if not ep:
         nan = float("nan")
         return {"episodes": 0, "team_steps": nan, "success": nan, "on_targets": nan}
@@ -340,8 +361,9 @@ class LoadedPolicy:
                                              f"network for all its agents")  # fmt: skip
             return greedy_policy(weights, cfg, n_inputs, K, epsilon, escape, agent_networks)
         if K != self.n_agents and not cfg.spec.shared:
-            # A run trained with its networks cycled (DQNConfig.networks) acts the same way on any K.
-            if agent_networks != "cycle" and not cfg.networks:
+            # A run trained with its networks cycled (DQNConfig.networks, or a second pool of
+            # another agent count, DQNConfig.mix) acts the same way on any K.
+            if agent_networks != "cycle" and not cfg.networks and not cfg.mix.agents:
                 raise _err("maps", f"maps of {K} agents; this {cfg.method} run has one network per "
                                    f"agent for {self.n_agents} agents (dqn-shared runs take any K; "
                                    f"--agent-networks cycle gives agent k network k mod "
