@@ -1543,6 +1543,8 @@ def test_a_second_pool_trains_the_same_networks_on_both_agent_counts_and_resumes
     assert all(torch.equal(a[k], b[k]) for k in a)
     for name in ("episodes.csv", "mix_episodes.csv"):
         assert (tmp_path / "whole" / name).read_text() == (part / name).read_text()
+    train(cfg.replace({"mix.agents": 0}), out=part, force=True)  # the earlier run's file goes
+    assert not (part / "mix_episodes.csv").exists()
 
 
 def test_a_gradient_step_with_a_second_pool_averages_over_both_batches_active_agents():

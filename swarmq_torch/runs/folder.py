@@ -35,6 +35,7 @@ RUN_FILES = (
     "config.json",
     "checkpoint.pt",
     "episodes.csv",
+    "mix_episodes.csv",
     "summary.json",
     "roi_steps.csv",
     "learning_curve.png",
