@@ -5,7 +5,9 @@ the rule's seeds (from each run's ``episodes.csv``).
         --bin 20000 --out docs/figures/curves.png   # --ranges: mean (min-max) over seeds
 
 Prints a Markdown table (success per bin, per rule) and, with ``--out``, draws the figure.
-An episode counts in the bin of the frame count at which it ended.
+An episode counts in the bin of the frame count at which it ended. A run given as a CSV file
+instead of a folder is read as it is (``runs/a-s0/mix_episodes.csv``: the episodes of a run's
+second pool, ``DQNConfig.mix``, in that pool's own frames).
 """
 
 from __future__ import annotations
@@ -17,10 +19,16 @@ import statistics
 from pathlib import Path
 
 
+def episodes_file(run: str | Path) -> Path:
+    """The episodes table of ``run``: a run folder's ``episodes.csv``, or the CSV file given."""
+    p = Path(run)
+    return p if p.suffix == ".csv" else p / "episodes.csv"
+
+
 def binned_success(run: str | Path, width: int) -> dict[int, float]:
     """``{bin end frame: success rate of the episodes that ended in that bin}`` of one run."""
     sums: dict[int, list[int]] = {}
-    with open(Path(run) / "episodes.csv", newline="") as f:
+    with open(episodes_file(run), newline="") as f:
         for row in csv.DictReader(f):
             end = -(-int(row["frames"]) // width) * width
             sums.setdefault(end, []).append(int(row["success"]))
@@ -182,9 +190,9 @@ def main() -> None:
     a = p.parse_args()
     if a.bin < 1 or a.every < 1:
         p.error("--bin and --every must be >= 1")
-    missing = [r for _, runs in a.rule for r in runs if not (Path(r) / "episodes.csv").is_file()]
+    missing = [r for _, runs in a.rule for r in runs if not episodes_file(r).is_file()]
     if missing:
-        p.error(f"--rule: {', '.join(missing)} has no episodes.csv (not a run folder?)")
+        p.error(f"--rule: {', '.join(missing)} has no episodes table (not a run folder?)")
     if a.pace is not None:
         if not 0 < a.pace <= 1:
             p.error(f"--pace: a training success in (0, 1], got {a.pace}")

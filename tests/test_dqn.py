@@ -951,6 +951,10 @@ def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
     assert got["r"][40] == (0.5, pytest.approx(0.7071068), 2, 0.0, 1.0)
     assert curves.table(got).splitlines()[2] == "| 20 | 0.25 ± 0.35 |"
     assert curves.table(got, ranges=True).splitlines()[3] == "| 40 | 0.500 (0.000-1.000) |"
+    (tmp_path / "b" / "episodes.csv").rename(tmp_path / "b" / "mix_episodes.csv")
+    as_file = {"r": [str(tmp_path / "a"), str(tmp_path / "b" / "mix_episodes.csv")]}
+    assert curves.rule_curves(as_file, width=20) == got  # a second pool's table, named as a file
+    (tmp_path / "b" / "mix_episodes.csv").rename(tmp_path / "b" / "episodes.csv")
     curves.draw(got, tmp_path / "c.png", "t")
     assert (tmp_path / "c.png").stat().st_size > 0
     for name, (succ, secs) in {"a": (0.5, 100.0), "b": (1.0, 300.0)}.items():
