@@ -1523,11 +1523,18 @@ def test_value_scale_reads_the_networks_values_as_the_policy_computes_them(tmp_p
 MIXED = dict(method="dqn-sie", frames=768, learning_starts=64, eval_maps=0, mix={"agents": 4})
 
 
-def test_a_second_pool_trains_the_same_networks_on_both_agent_counts_and_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("recipe", [False, True])
+def test_a_second_pool_trains_the_same_networks_on_both_agent_counts_and_resumes_exactly(
+    tmp_path, recipe
+):
     """``mix``: the run steps worlds of 4 agents beside its worlds of 2, books their episodes
     apart, writes their maps into ``maps.json``, is not the run without them, and stopped and
-    resumed is the run made whole."""
-    cfg = tiny(**MIXED)
+    resumed is the run made whole; also with the recipe's mask, blocking and walled path prior
+    (the second pool's TD target takes its own env's legal moves)."""
+    walled = {"target_path": True, "path_to": "assigned", "path_walls": "finished",
+              "agent_blocking": True}  # fmt: skip
+    kw = dict(action_mask=True, path_prior=1.0, task=walled) if recipe else {}
+    cfg = tiny(**MIXED, **kw)
     whole = train(cfg, out=tmp_path / "whole")
     run = whole.run
     assert run.mix.K == 4 and run.K == 2 and run.mix.cfg.num_envs == 4  # 8 worlds x 2 / 4
