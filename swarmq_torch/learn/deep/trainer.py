@@ -138,8 +138,12 @@ class DeepTrainer:
         r = recent(self.run)
         losses = self.run.counters.losses[-50:]
         loss = sum(losses) / max(len(losses), 1)
-        return (f"eps {float(self.run.egreedy.eps):.3f} loss {loss:.4f} team steps "
+        line = (f"eps {float(self.run.egreedy.eps):.3f} loss {loss:.4f} team steps "
                 f"{r['team_steps']:.1f} success {r['success']:.2f}")  # fmt: skip
+        if self.run.mix is not None:  # the second pool's recent success (DQNConfig.mix)
+            m = recent(self.run, episodes=self.run.counters.mix_episodes)
+            line += f"; K={self.run.mix.K} success {m['success']:.2f}"
+        return line
 
     def state_dict(self) -> dict:
         d = {**self.run.state_dict(), "pool_hash": worlds_hash(pool_worlds(self.run.worlds))}
