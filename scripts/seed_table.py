@@ -115,10 +115,11 @@ def welch_p(a: list[float], b: list[float]) -> str:
 
 
 def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success",
-               against: tuple[str, ...] = BASELINES) -> str:  # fmt: skip
+               against: tuple[str, ...] = BASELINES, families: tuple[str, ...] = ()) -> str:  # fmt: skip
     """Per family: each rule's ``metric`` (``METRICS``: mean ± std over its seeds, n), then Welch's
     p of every other rule against each baseline rule given (``against``, in order; two baselines
-    are tested once, the earlier against the later)."""
+    are tested once, the earlier against the later). ``families``: only those (their sets, as
+    ``maze`` for ``maze:validation``), in the rows and in the mean; () for all."""
     values = METRICS[metric][0]
     reps = {rule: [family_reports(s, blocking) for s in seeds] for rule, seeds in rules.items()}
     bases = [b for b in against if b in rules]
@@ -126,7 +127,8 @@ def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success",
     tests = [(r, b) for b in bases for r in rules if r != b and not later(r, b)]
     head = [f"`{r}`" for r in rules] + [f"p, `{r}` vs `{b}`" for r, b in tests]
     lines = ["| family | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
-    names = _ordered({n for rs in reps.values() for r in rs for n in r})
+    names = _ordered({n for rs in reps.values() for r in rs for n in r
+                      if not families or n.split(":")[0] in families})  # fmt: skip
     for name in names:
         succ = {rule: values(rs, name) for rule, rs in reps.items()}
         cells = [f"{_mean_sd(s)} ({len(s)})" if s else "n/a" for s in succ.values()]
@@ -184,6 +186,9 @@ def main() -> None:
     p.add_argument("--per-map", action="store_true",
                    help="with --rule: per map, the seeds that solved it and their team steps / "
                    "bound")  # fmt: skip
+    p.add_argument("--families", type=lambda t: tuple(t.split(",")), default=(),
+                   help="with --rule: only these families (comma-separated), in the rows and the "
+                   "mean")  # fmt: skip
     p.add_argument("--against", action="append", metavar="RULE",
                    help="with --rule: a rule every other is tested against (repeatable; default: "
                    + " and ".join(BASELINES) + ")")  # fmt: skip
@@ -199,7 +204,8 @@ def main() -> None:
         if a.per_map:
             print(per_map_table(dict(a.rule), a.blocking))
         else:
-            print(rule_table(dict(a.rule), a.blocking, a.metric, tuple(a.against or BASELINES)))
+            print(rule_table(dict(a.rule), a.blocking, a.metric, tuple(a.against or BASELINES),
+                             a.families))  # fmt: skip
     else:
         print(table(a.folders, a.blocking))
 

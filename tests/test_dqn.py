@@ -851,6 +851,8 @@ def test_path_agreement_and_seed_table_scripts(tmp_path):
         == "| mean of 2 families | 0.750 ± 0.000 (2) | 0.812 ± 0.088 (2) | 0.500 |"
     )
     assert "mean of" not in rules
+    only = seeds.rule_table({"dqn": [f"{s1}+{more}"] * 2}, False, families=("rooms",))
+    assert only.splitlines()[2:] == ["| rooms | 0.750 ± 0.000 (2) |"]  # one family, no mean row
     # With blocking, --metric solvable scores the maps the rules leave solvable only.
     blk = {"maps": "random-20", "agent_blocking": True, "success_rate": {"mean": 0.25, "n": 4},
            "success_rate_solvable": {"mean": 0.5, "n": 2}, "per_map": rows}  # fmt: skip
