@@ -226,12 +226,16 @@ class DeepRun:
         """Record the episodes that ended in a collection ``[B, T]``; returns how many."""
         return self._book(data, self.counters.episodes, self.counters.frames)
 
+    def mix_frames(self) -> int:
+        """The second pool's world steps so far (collections x its ``num_envs`` x steps)."""
+        return self.counters.frames // self.cfg.num_envs * self.mix.cfg.num_envs
+
     def collect_mix(self) -> None:
-        """One collection of the second pool (``DQNConfig.mix``), booked and stored."""
-        part, c = self.mix, self.counters
+        """One collection of the second pool (``DQNConfig.mix``), booked (in its own frames) and
+        stored."""
+        part = self.mix
         data = fused.collect(part)
-        # Its episodes are stamped with its own world steps (collections x its num_envs x steps).
-        part._book(data, c.mix_episodes, c.frames // self.cfg.num_envs * part.cfg.num_envs)
+        part._book(data, self.counters.mix_episodes, self.mix_frames())
         part.store(data)
 
     def learning_due(self) -> bool:

@@ -212,8 +212,7 @@ class DeepTrainer:
             "timings": {"parts": self.parts},
         }
         if run.mix is not None:
-            m = run.mix
-            mix_frames = c.frames // cfg.num_envs * m.cfg.num_envs
+            m, mix_frames = run.mix, run.mix_frames()
             summary["mix"] = {"agents": m.K, "frames": mix_frames, "agent_steps": mix_frames * m.K,
                               "train_episodes": len(c.mix_episodes),
                               "recent_training": recent(run, episodes=c.mix_episodes)}  # fmt: skip
