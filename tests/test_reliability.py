@@ -173,6 +173,32 @@ def test_a_forged_deep_checkpoint_is_refused(tmp_path, edit, maps_too, match):
         train(ck.config.replace(frames=512), out=tmp_path, resume=True)
 
 
+def _wider_second_pool(ck):
+    ck["config"]["mix"]["width"] = 9
+
+
+def _second_pool_action_out_of_range(ck):
+    ck["payload"]["mix"]["replay"]["fields"]["action"].fill_(200)
+
+
+@pytest.mark.parametrize("edit,match", [
+    (_wider_second_pool, "second pool's training maps \\(mix\\) differ"),
+    (_second_pool_action_out_of_range, "replay action: holds values outside"),
+])  # fmt: skip
+def test_a_forged_second_pool_in_a_deep_checkpoint_is_refused(tmp_path, edit, match):
+    """``DQNConfig.mix``: the second pool's maps are checked against its config on resume, and its
+    replay is range-checked before a loss reads it."""
+    from swarmq_torch.learn.deep.trainer import start_files
+    from swarmq_torch.runs.checkpoint import read_checkpoint
+
+    train(_deep_cfg(method="dqn-sie", mix={"agents": 4}), out=tmp_path)
+    _forge(tmp_path / "checkpoint.pt", edit)
+    ck = read_checkpoint(tmp_path / "checkpoint.pt")
+    (tmp_path / "maps.json").write_text(start_files(ck.config)["maps.json"])
+    with pytest.raises(ValueError, match=match):
+        train(ck.config.replace(frames=512), out=tmp_path, resume=True)
+
+
 def test_another_methods_checkpoint_with_the_run_id_pasted_in_is_refused(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     train(_deep_cfg(method="dqn"), out=a)
