@@ -937,6 +937,29 @@ def test_the_mixture_preset_is_the_recipe_docs_dqn_md_measured():
     assert _preset_config("suite-blocking", 1).task.path_walls == "finished"
 
 
+def test_the_both_counts_preset_is_the_command_docs_dqn_md_measured():
+    """``--preset suite-blocking-both`` is the training command of "A smaller share of the second
+    pool" (``runs/bquart-sie-sS``: ``suite-blocking-mix`` with a quarter-share second pool and
+    bfloat16), field for field, and ``suite-blocking-mix`` is left as it was measured."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from swarmq_torch.cli import build_config, make_parser
+
+    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
+    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-sie --preset "
+                     r"suite-blocking-mix --seed S [^`]*--out runs/bquart-sie-sS)`", doc).group(1)  # fmt: skip
+    argv = shlex.split(line.replace("--seed S", "--seed 4").replace("-sS", "-s4"))[3:]
+    recipe = build_config(make_parser().parse_args(argv)).to_dict()
+    argv = ["train", "--method", "dqn-sie", "--seed", "4", "--preset", "suite-blocking-both",
+            "--threads", "1", "--set", "eval_maps=0", "--out", "x"]  # fmt: skip
+    assert build_config(make_parser().parse_args(argv)).to_dict() == recipe
+    assert recipe["mix"]["agents"] == 64 and recipe["precision"] == "bfloat16"
+    assert (recipe["mix"]["num_envs"], recipe["mix"]["batch_size"]) == (2, 4)
+    assert _preset_config("suite-blocking-mix", 4).mix.agents == 0
+
+
 def test_the_curves_script_bins_success_and_averages_over_seeds(tmp_path):
     """``scripts/curves.py``: per rule, the success of the episodes ending in each frame bin, mean
     and std over seeds, over the bins every seed reached; and its figure."""

@@ -166,3 +166,40 @@ register(
         family="deep",
     )
 )
+
+#: The mixture recipe with a second training pool of 64 agents on ``large-64``'s maps, a quarter of
+#: the 16-agent pool's share, in bfloat16 (docs/dqn.md, "A smaller share of the second pool"): chosen
+#: on validation maps over 5 seeds against the recipe and the 64-agent runs, both kept as they were
+#: measured.
+_BOTH_WHY = "docs/dqn.md, 'A smaller share of the second pool': "
+_mixture = PRESETS["suite-blocking-mix"]
+_second = {"mix.agents": 64, "mix.families": "large-64", "mix.width": 100, "mix.height": 100,
+           "mix.roi_size": 16, "mix.base_size": 16}  # fmt: skip
+_share = {"mix.num_envs": 2, "mix.batch_size": 4}
+register(
+    Preset(
+        "suite-blocking-both",
+        "suite-blocking-mix with a second training pool of 64 agents on large-64's 100 x 100 "
+        "maps (mix.agents=64, the 16 networks cycled over them; 2 worlds, 4 world transitions "
+        "per gradient step), in bfloat16",
+        {**_mixture.fields, **_second, **_share, "precision": "bfloat16"},
+        {
+            **_mixture.cites,
+            **{
+                k: _BOTH_WHY + "trained on 16 agents alone the recipe collapses on some seeds' "
+                "large-64 maps; trained on 64 alone it loses random maps and mazes"
+                for k in _second
+            },  # fmt: skip
+            **{
+                k: _BOTH_WHY + "a quarter of the first pool's agent transitions and rows per step "
+                "keeps the 16-agent paths (level on every validation family); half of them or "
+                "all lengthen them on six families of eight (10 seeds each)"
+                for k in _share
+            },  # fmt: skip
+            "precision": _BOTH_WHY + "the study's runs; docs/benchmarks.md, 'bfloat16 hidden "
+            "layers' (on a CPU without bfloat16 instructions torch emulates the type: give "
+            "--set precision=float32)",
+        },
+        family="deep",
+    )
+)
