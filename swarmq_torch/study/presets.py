@@ -189,13 +189,13 @@ register(
                 k: _BOTH_WHY + "trained on 16 agents alone the recipe collapses on some seeds' "
                 "large-64 maps; trained on 64 alone it loses random maps and mazes"
                 for k in _second
-            },  # fmt: skip
+            },
             **{
                 k: _BOTH_WHY + "a quarter of the first pool's agent transitions and rows per step "
                 "keeps the 16-agent paths (level on every validation family); half of them or "
                 "all lengthen them on six families of eight (10 seeds each)"
                 for k in _share
-            },  # fmt: skip
+            },
             "precision": _BOTH_WHY + "the study's runs; docs/benchmarks.md, 'bfloat16 hidden "
             "layers' (on a CPU without bfloat16 instructions torch emulates the type: give "
             "--set precision=float32)",
