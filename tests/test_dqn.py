@@ -883,9 +883,9 @@ def test_the_seed_table_reads_each_map_over_seeds(tmp_path):
     assert got[3] == "| files | 1 | 1/2, 2.00 x | 0/1 |"
 
 
-def _doc_recipe(out: str, seed: int) -> dict:
-    """The config of docs/dqn.md's ``train --method dqn-shared --seed $s ... --out runs/OUT-s$s``
-    command, with ``$s`` = ``seed``."""
+def _doc_recipe(out: str, seed: int, method: str = "dqn-shared", var: str = "$s") -> dict:
+    """The config of docs/dqn.md's ``train --method METHOD ... --seed VAR ... --out runs/OUT-sVAR``
+    command, with ``VAR`` (``$s``, or ``S``) = ``seed``."""
     import re
     import shlex
     from pathlib import Path
@@ -893,17 +893,18 @@ def _doc_recipe(out: str, seed: int) -> dict:
     from swarmq_torch.cli import build_config, make_parser
 
     doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
-    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-shared --seed \$s [^`]*"
-                     rf"--out runs/{re.escape(out)}-s\$s)`", doc).group(1)  # fmt: skip
-    argv = shlex.split(line.replace("$s", str(seed)))[3:]
-    return build_config(make_parser().parse_args(argv)).to_dict()
+    v, m = re.escape(var), re.escape(method)
+    line = re.search(rf"`(python3 -m swarmq_torch train --method {m} [^`]*--seed {v} [^`]*"
+                     rf"--out runs/{re.escape(out)}-s{v})`", doc).group(1)  # fmt: skip
+    line = line.replace(f"--seed {var}", f"--seed {seed}").replace(f"-s{var}", f"-s{seed}")
+    return build_config(make_parser().parse_args(shlex.split(line)[3:])).to_dict()
 
 
-def _preset_config(preset: str, seed: int, *extra: str):
-    """The config of ``train --method dqn-shared --seed SEED --preset PRESET --threads 1 EXTRA``."""
+def _preset_config(preset: str, seed: int, *extra: str, method: str = "dqn-shared"):
+    """The config of ``train --method METHOD --seed SEED --preset PRESET --threads 1 EXTRA``."""
     from swarmq_torch.cli import build_config, make_parser
 
-    argv = ["train", "--method", "dqn-shared", "--seed", str(seed), "--preset", preset,
+    argv = ["train", "--method", method, "--seed", str(seed), "--preset", preset,
             "--threads", "1", *extra, "--out", "x"]  # fmt: skip
     return build_config(make_parser().parse_args(argv))
 
@@ -941,20 +942,9 @@ def test_the_both_counts_preset_is_the_command_docs_dqn_md_measured():
     """``--preset suite-blocking-both`` is the training command of "A smaller share of the second
     pool" (``runs/bquart-sie-sS``: ``suite-blocking-mix`` with a quarter-share second pool and
     bfloat16), field for field, and ``suite-blocking-mix`` is left as it was measured."""
-    import re
-    import shlex
-    from pathlib import Path
-
-    from swarmq_torch.cli import build_config, make_parser
-
-    doc = (Path(__file__).parents[1] / "docs" / "dqn.md").read_text()
-    line = re.search(r"`(python3 -m swarmq_torch train --method dqn-sie --preset "
-                     r"suite-blocking-mix --seed S [^`]*--out runs/bquart-sie-sS)`", doc).group(1)  # fmt: skip
-    argv = shlex.split(line.replace("--seed S", "--seed 4").replace("-sS", "-s4"))[3:]
-    recipe = build_config(make_parser().parse_args(argv)).to_dict()
-    argv = ["train", "--method", "dqn-sie", "--seed", "4", "--preset", "suite-blocking-both",
-            "--threads", "1", "--set", "eval_maps=0", "--out", "x"]  # fmt: skip
-    assert build_config(make_parser().parse_args(argv)).to_dict() == recipe
+    recipe = _doc_recipe("bquart-sie", 4, method="dqn-sie", var="S")
+    both = _preset_config("suite-blocking-both", 4, "--set", "eval_maps=0", method="dqn-sie")
+    assert both.to_dict() == recipe
     assert recipe["mix"]["agents"] == 64 and recipe["precision"] == "bfloat16"
     assert (recipe["mix"]["num_envs"], recipe["mix"]["batch_size"]) == (2, 4)
     assert _preset_config("suite-blocking-mix", 4).mix.agents == 0
