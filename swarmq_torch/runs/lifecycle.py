@@ -11,7 +11,9 @@ supplies only what differs, a trainer (``learn/tabular/trainer.py``, ``learn/dee
 ``unit``, ``total``, ``done()``  what the run counts (episodes per world, or frames), its size, how far
 ``start(should_stop)``      the state before the first unit (ROI pre-training polls ``should_stop``)
 ``start_files()``           optional: files the run folder gets at the start (``maps.json``)
-``iterate()``               a generator that advances the run and yields at every consistent point
+``iterate()``               a generator that advances the run and yields at every consistent point;
+                            it yields nothing once ``done()`` reaches ``total`` (a resume from the
+                            checkpoint of a run killed while its outputs were written)
 ``state_dict()`` / ``load_state_dict(d, saved_cfg, where)``  the checkpoint payload, and its restore
                             (checked against the config it was saved under before any use)
 ``log_rows(lo, hi)``        ``(tag, value, step)`` scalars of the units ``(lo, hi]``

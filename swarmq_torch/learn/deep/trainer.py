@@ -132,7 +132,10 @@ class DeepTrainer:
         """Nothing to do: a deep run starts from the state it was built with."""
 
     def iterate(self):
-        yield from iterations(self.run)
+        # The collector never runs dry, so a run resumed from its last checkpoint (a kill while its
+        # outputs were written, or a finished run) must not start another batch.
+        if self.done() < self.total:
+            yield from iterations(self.run)
 
     def status(self) -> str:
         r = recent(self.run)
