@@ -82,12 +82,11 @@ def test_a_deep_run_stopped_by_any_signal_resumes_exactly(deep_whole, tmp_path, 
     assert (out / "episodes.csv").read_text() == (deep_whole / "episodes.csv").read_text()
 
 
-
 # The kill -9 case above failed about once in two when its moment fell after the last checkpoint:
 # the resume ran one more batch (2080 frames). These two are that moment, made without a signal.
 @pytest.mark.parametrize("lost", [(), ("episodes.csv", "summary.json", "learning_curve.png")],
                          ids=["finished", "killed-while-writing-outputs"])  # fmt: skip
-def test_a_deep_run_resumed_from_its_last_checkpoint_runs_no_more_frames(deep_whole, tmp_path, lost):
+def test_a_deep_run_resumed_from_its_last_checkpoint_runs_no_frames(deep_whole, tmp_path, lost):
     out = tmp_path / "run"
     shutil.copytree(deep_whole, out, ignore=shutil.ignore_patterns(".lock", *lost))
     r = _swarmq("train", "--resume", "--quiet", "--out", out)
@@ -95,6 +94,7 @@ def test_a_deep_run_resumed_from_its_last_checkpoint_runs_no_more_frames(deep_wh
     assert json.loads((out / "run.json").read_text())["frames_done"] == 2048
     assert _final_weights(out) == _final_weights(deep_whole)
     assert (out / "episodes.csv").read_text() == (deep_whole / "episodes.csv").read_text()
+
 
 # --------------------------------------------------------------------------- 2, 3, 7: folders
 def test_the_lock_survives_a_replaced_lock_file(tmp_path):
