@@ -170,7 +170,7 @@ register(
 #: The mixture recipe with a second training pool of 64 agents on ``large-64``'s maps, a quarter of
 #: the 16-agent pool's share, in bfloat16 (docs/dqn.md, "A smaller share of the second pool"): chosen
 #: on validation maps over 5 seeds against the recipe and the 64-agent runs, both kept as they were
-#: measured.
+#: measured; at 10 seeds its paths condition is not confirmed ("The preset at 10 seeds").
 _BOTH_WHY = "docs/dqn.md, 'A smaller share of the second pool': "
 _mixture = PRESETS["suite-blocking-mix"]
 _second = {"mix.agents": 64, "mix.families": "large-64", "mix.width": 100, "mix.height": 100,
@@ -192,8 +192,9 @@ register(
             },
             **{
                 k: _BOTH_WHY + "a quarter of the first pool's agent transitions and rows per step "
-                "keeps the 16-agent paths (level on every validation family); half of them or "
-                "all lengthen them on six families of eight (10 seeds each)"
+                "kept the 16-agent paths level on every validation family at 5 seeds (at 10, 1 % "
+                "longer on rooms and mazes, p <= 0.050: 'The preset at 10 seeds'); half of them "
+                "or all lengthen them on six families of eight (10 seeds each)"
                 for k in _share
             },
             "precision": _BOTH_WHY + "the study's runs; docs/benchmarks.md, 'bfloat16 hidden "
