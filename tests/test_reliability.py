@@ -89,6 +89,9 @@ def test_a_deep_run_stopped_by_any_signal_resumes_exactly(deep_whole, tmp_path, 
 def test_a_deep_run_resumed_from_its_last_checkpoint_runs_no_frames(deep_whole, tmp_path, lost):
     out = tmp_path / "run"
     shutil.copytree(deep_whole, out, ignore=shutil.ignore_patterns(".lock", *lost))
+    if lost:  # as the folder is between the last checkpoint and run.json's "finished"
+        info = json.loads((out / "run.json").read_text())
+        (out / "run.json").write_text(json.dumps({**info, "status": "running"}))
     r = _swarmq("train", "--resume", "--quiet", "--out", out)
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "run.json").read_text())["frames_done"] == 2048
