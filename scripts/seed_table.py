@@ -17,6 +17,7 @@ does the same for each seed's mean over the families that every seed of every ru
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import warnings
@@ -44,9 +45,15 @@ def family_reports(seed: str | Path, blocking: bool) -> dict[str, dict]:
     return out
 
 
-def ratio(rep: dict) -> str:
+def mean_ratio(rep: dict) -> float | None:
+    """Team steps over the bound, the mean over the maps solved (None: none solved)."""
     r = [m["team_steps"] / m["lower_bound"] for m in rep["per_map"] if m["success_rate"] == 1]
-    return f"{sum(r) / len(r):.2f}" if r else "-"
+    return sum(r) / len(r) if r else None
+
+
+def ratio(rep: dict) -> str:
+    v = mean_ratio(rep)
+    return "-" if v is None else f"{v:.2f}"
 
 
 def _ordered(names) -> list[str]:
@@ -58,10 +65,12 @@ def _successes(reps: list[dict], name: str) -> list[float]:
     return [r[name]["success_rate"]["mean"] for r in reps if name in r]
 
 
-def _ratios(reps: list[dict], name: str) -> list[float]:
+def _ratios(reps: list[dict], name: str, decimals: int | None = None) -> list[float]:
     """Per seed, the mean ratio of team steps to the bound over the maps it solved (seeds that
-    solved none are left out)."""
-    return [float(ratio(r[name])) for r in reps if name in r and ratio(r[name]) != "-"]
+    solved none are left out), at full precision; ``decimals``: rounded first, as this script did
+    before 2026-12-25's twenty-third session (to 2), so the tables made then can be read again."""
+    vals = [v for r in reps if name in r and (v := mean_ratio(r[name])) is not None]
+    return vals if decimals is None else [round(v, decimals) for v in vals]
 
 
 def _solvable(reps: list[dict], name: str) -> list[float]:
@@ -115,12 +124,16 @@ def welch_p(a: list[float], b: list[float]) -> str:
 
 
 def rule_table(rules: dict[str, list], blocking: bool, metric: str = "success",
-               against: tuple[str, ...] = BASELINES, families: tuple[str, ...] = ()) -> str:  # fmt: skip
+               against: tuple[str, ...] = BASELINES, families: tuple[str, ...] = (),
+               ratio_decimals: int | None = None) -> str:  # fmt: skip
     """Per family: each rule's ``metric`` (``METRICS``: mean ± std over its seeds, n), then Welch's
     p of every other rule against each baseline rule given (``against``, in order; two baselines
     are tested once, the earlier against the later). ``families``: only those (their sets, as
-    ``maze`` for ``maze:validation``), in the rows and in the mean; () for all."""
+    ``maze`` for ``maze:validation``), in the rows and in the mean; () for all.
+    ``ratio_decimals``: see :func:`_ratios`."""
     values = METRICS[metric][0]
+    if metric == "ratio" and ratio_decimals is not None:
+        values = functools.partial(_ratios, decimals=ratio_decimals)
     reps = {rule: [family_reports(s, blocking) for s in seeds] for rule, seeds in rules.items()}
     bases = [b for b in against if b in rules]
     later = lambda r, b: r in bases and bases.index(r) > bases.index(b)  # noqa: E731
@@ -192,6 +205,10 @@ def main() -> None:
     p.add_argument("--against", action="append", metavar="RULE",
                    help="with --rule: a rule every other is tested against (repeatable; default: "
                    + " and ".join(BASELINES) + ")")  # fmt: skip
+    p.add_argument("--ratio-decimals", type=int, choices=range(0, 7), default=None,
+                   help="with --metric ratio: round each seed's ratio to this many decimals "
+                   "before the mean and the test, as the script did (2) before 2026-12-25's "
+                   "twenty-third session; default: full precision")  # fmt: skip
     a = p.parse_args()
     if bool(a.folders) == bool(a.rule):
         p.error("give seed folders or --rule, one of the two")
@@ -205,7 +222,7 @@ def main() -> None:
             print(per_map_table(dict(a.rule), a.blocking))
         else:
             print(rule_table(dict(a.rule), a.blocking, a.metric, tuple(a.against or BASELINES),
-                             a.families))  # fmt: skip
+                             a.families, a.ratio_decimals))  # fmt: skip
     else:
         print(table(a.folders, a.blocking))
 

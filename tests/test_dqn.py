@@ -883,6 +883,21 @@ def test_the_seed_table_reads_each_map_over_seeds(tmp_path):
     assert got[3] == "| files | 1 | 1/2, 2.00 x | 0/1 |"
 
 
+def test_the_seed_table_tests_ratios_at_full_precision(tmp_path):
+    """``seed_table.py --metric ratio`` takes each seed's mean ratio unrounded (a 1 % difference
+    is what the path rules test); ``--ratio-decimals 2`` reads the tables made before it again."""
+    _, seeds = load_script("seed_table")
+    d = tmp_path / "s0"
+    d.mkdir()
+    rows = [{"success_rate": 1.0, "team_steps": 1004, "lower_bound": 1000}]
+    (d / "r.json").write_text(json.dumps({"maps": "maze", "agent_blocking": True, "per_map": rows}))
+    rules = {"a": [str(d), str(d)]}
+    got = seeds.rule_table(rules, True, "ratio", against=("a",)).splitlines()[-1]
+    assert got == "| maze | 1.004 ± 0.000 (2) |"
+    old = seeds.rule_table(rules, True, "ratio", against=("a",), ratio_decimals=2)
+    assert old.splitlines()[-1] == "| maze | 1.000 ± 0.000 (2) |"
+
+
 def _doc_recipe(out: str, seed: int, method: str = "dqn-shared", var: str = "$s") -> dict:
     """The config of docs/dqn.md's ``train --method METHOD ... --seed VAR ... --out runs/OUT-sVAR``
     command, with ``VAR`` (``$s``, or ``S``) = ``seed``."""

@@ -193,7 +193,7 @@ register(
             **{
                 k: _BOTH_WHY + "a quarter of the first pool's agent transitions and rows per step "
                 "kept the 16-agent paths level on every validation family at 5 seeds (at 10, 1 % "
-                "longer on rooms and mazes, p <= 0.050: 'The preset at 10 seeds'); half of them "
+                "longer on rooms and mazes, p <= 0.020: 'The preset at 10 seeds'); half of them "
                 "or all lengthen them on six families of eight (10 seeds each)"
                 for k in _share
             },
