@@ -214,6 +214,8 @@ def main() -> None:
         p.error("give seed folders or --rule, one of the two")
     if a.per_map and not a.rule:
         p.error("--per-map: a reading of --rule")
+    if a.ratio_decimals is not None and (a.metric != "ratio" or a.per_map or not a.rule):
+        p.error("--ratio-decimals: a reading of --rule with --metric ratio")
     if a.rule:
         missing = [r for r in a.against or () if r not in dict(a.rule)]
         if missing:

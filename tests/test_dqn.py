@@ -883,7 +883,7 @@ def test_the_seed_table_reads_each_map_over_seeds(tmp_path):
     assert got[3] == "| files | 1 | 1/2, 2.00 x | 0/1 |"
 
 
-def test_the_seed_table_tests_ratios_at_full_precision(tmp_path):
+def test_the_seed_table_tests_ratios_at_full_precision(tmp_path, monkeypatch, capsys):
     """``seed_table.py --metric ratio`` takes each seed's mean ratio unrounded (a 1 % difference
     is what the path rules test); ``--ratio-decimals 2`` reads the tables made before it again."""
     _, seeds = load_script("seed_table")
@@ -896,6 +896,12 @@ def test_the_seed_table_tests_ratios_at_full_precision(tmp_path):
     assert got == "| maze | 1.004 ± 0.000 (2) |"
     old = seeds.rule_table(rules, True, "ratio", against=("a",), ratio_decimals=2)
     assert old.splitlines()[-1] == "| maze | 1.000 ± 0.000 (2) |"
+    for metric in ("solvable", "ratio --per-map"):  # where it would round nothing: refused
+        monkeypatch.setattr("sys.argv", ["seed_table.py", "--rule", f"a={d}", "--metric",
+                                         *metric.split(), "--ratio-decimals", "2"])  # fmt: skip
+        with pytest.raises(SystemExit) as e:
+            seeds.main()
+        assert e.value.code == 2 and "--ratio-decimals: a reading of" in capsys.readouterr().err
 
 
 def _doc_recipe(out: str, seed: int, method: str = "dqn-shared", var: str = "$s") -> dict:
